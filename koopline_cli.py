@@ -1,0 +1,55 @@
+"""`koopline` command line: one entry point, one sub-command group per area.
+
+Each area registers its own sub-commands (``simulator.cli``, ``model_store.cli``,
+``service.cli``); heavy libraries (torch, casadi, fastapi) are imported only inside the
+handler that needs them, so ``koopline serve`` never loads torch.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+
+
+class CliError(Exception):
+    """A user error on the command line: printed as one clear line, exit status 2."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from model_store import cli as model_cli
+    from service import cli as service_cli
+    from simulator import cli as sim_cli
+
+    p = argparse.ArgumentParser(
+        prog="koopline",
+        description="Feed-forward quality control for multistage manufacturing lines.",
+    )
+    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    sim_cli.register(sub)
+    model_cli.register(sub)
+    service_cli.register(sub)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.INFO,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+    )
+    try:
+        rc = args.func(args)
+    except (CliError, ValueError, FileNotFoundError) as e:
+        # ValueError covers SchemaError, BundleError and friends: messages meant for people.
+        print(f"koopline: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+    return int(rc or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

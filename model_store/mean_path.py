@@ -1,0 +1,209 @@
+"""The mean path of a stage-propagation model, as plain arrays and as CasADi functions.
+
+With ε = 0 (the paper's approximation for control) a trained SDK reduces to, per stage k::
+
+    x̄_k   = (X_k − x_mean_k) / x_std_k                     (normalisation)
+    μ_k   = enc_k(x̄_k) + K_k μ_{k−1}                       (K_1 = 0: stage 1 starts the chain)
+    Y_k   = head_k(μ_k) · y_std_k + y_mean_k               (quality head, physical units)
+
+where ``enc_k`` (the encoder's mean output μ̂_k) and ``head_k`` are small MLPs.  A linear
+stream-of-variation model is the same structure with one linear layer each, so every bundle
+kind exposes this one mean path.  This module is torch-free: weights are numpy arrays, and the
+CasADi functions are built natively from them (no libtorch at run time).
+
+Stage indices here are 0-based (``stages[0]`` is stage 1 on the wire).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+__all__ = ["ACTIVATIONS", "Dense", "MeanPath", "MeanPathFunctions", "StageWeights"]
+
+# name -> (numpy, casadi) implementations; smooth ones are preferred for IPOPT/Newton.
+ACTIVATIONS = {
+    "identity": (lambda z: z, lambda z: z),
+    "tanh": (np.tanh, ca.tanh),
+    "relu": (lambda z: np.maximum(z, 0.0), lambda z: ca.fmax(z, 0)),
+    "elu": (lambda z: np.where(z > 0, z, np.expm1(np.minimum(z, 0))),
+            lambda z: ca.if_else(z > 0, z, ca.exp(z) - 1)),
+    "softplus": (lambda z: np.logaddexp(0.0, z), lambda z: ca.log1p(ca.exp(-ca.fabs(z))) + ca.fmax(z, 0)),
+    "silu": (lambda z: z / (1 + np.exp(-z)), lambda z: z / (1 + ca.exp(-z))),
+    "sigmoid": (lambda z: 1 / (1 + np.exp(-z)), lambda z: 1 / (1 + ca.exp(-z))),
+}
+
+
+@dataclass(frozen=True)
+class Dense:
+    """One affine layer y = W z + b followed by `activation` (W: out × in)."""
+
+    W: np.ndarray
+    b: np.ndarray
+    activation: str = "identity"
+
+    def __post_init__(self) -> None:
+        if self.activation not in ACTIVATIONS:
+            raise ValueError(f"unknown activation {self.activation!r}; known: {sorted(ACTIVATIONS)}")
+        if self.W.ndim != 2 or self.b.shape != (self.W.shape[0],):
+            raise ValueError(f"layer shapes W{self.W.shape} b{self.b.shape} do not match")
+
+
+def _mlp_np(layers: list[Dense], z: np.ndarray) -> np.ndarray:
+    for L in layers:
+        z = ACTIVATIONS[L.activation][0](L.W @ z + L.b)
+    return z
+
+
+def _mlp_ca(layers: list[Dense], z):
+    for L in layers:
+        z = ACTIVATIONS[L.activation][1](ca.mtimes(ca.DM(L.W), z) + ca.DM(L.b))
+    return z
+
+
+@dataclass(frozen=True)
+class StageWeights:
+    """Mean-path weights of one stage.  `K` is None for stage 1 (d_k × d_{k−1} otherwise)."""
+
+    encoder: list[Dense]
+    head: list[Dense]
+    K: np.ndarray | None
+    x_mean: np.ndarray
+    x_std: np.ndarray
+    y_mean: np.ndarray
+    y_std: np.ndarray
+
+    @property
+    def n_inputs(self) -> int:
+        return self.encoder[0].W.shape[1]
+
+    @property
+    def latent_dim(self) -> int:
+        return self.encoder[-1].W.shape[0]
+
+    @property
+    def n_qualities(self) -> int:
+        return self.head[-1].W.shape[0]
+
+
+@dataclass(frozen=True)
+class MeanPathFunctions:
+    """CasADi functions in physical units.
+
+    ``propagate[0](x_1) -> h_1``; ``propagate[k](h_k, x_{k+1}) -> h_{k+1}`` for k ≥ 1;
+    ``predict[k](h_{k+1}) -> y_{k+1}``.
+    """
+
+    propagate: list[ca.Function]
+    predict: list[ca.Function]
+
+
+@dataclass(frozen=True)
+class MeanPath:
+    stages: list[StageWeights]
+    _fns: list = field(default_factory=list, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        for k, st in enumerate(self.stages):
+            if k == 0 and st.K is not None:
+                raise ValueError("stage 1 has no upstream: its K must be None")
+            if k > 0:
+                want = (st.latent_dim, self.stages[k - 1].latent_dim)
+                if st.K is None or st.K.shape != want:
+                    got = None if st.K is None else st.K.shape
+                    raise ValueError(f"stage {k + 1}: K has shape {got}, expected {want}")
+            if st.head[0].W.shape[1] != st.latent_dim:
+                raise ValueError(f"stage {k + 1}: head input does not match latent dim")
+            for name, n in (("x", st.n_inputs), ("y", st.n_qualities)):
+                for part in ("mean", "std"):
+                    a = getattr(st, f"{name}_{part}")
+                    if a.shape != (n,):
+                        raise ValueError(f"stage {k + 1}: {name}_{part} has shape {a.shape}, expected ({n},)")
+
+    @property
+    def n_stages(self) -> int:
+        return len(self.stages)
+
+    # --- numpy evaluation (reference; also what the tests compare against) ------------
+    def propagate_np(self, k: int, h_prev: np.ndarray | None, x: np.ndarray) -> np.ndarray:
+        st = self.stages[k]
+        h = _mlp_np(st.encoder, (np.asarray(x, float) - st.x_mean) / st.x_std)
+        if k > 0:
+            h = h + st.K @ np.asarray(h_prev, float)
+        return h
+
+    def predict_np(self, k: int, h: np.ndarray) -> np.ndarray:
+        st = self.stages[k]
+        return _mlp_np(st.head, np.asarray(h, float)) * st.y_std + st.y_mean
+
+    # --- CasADi ---------------------------------------------------------------------------
+    def casadi_functions(self) -> MeanPathFunctions:
+        """Build (once) SX functions of the mean path, natively from the weights."""
+        if not self._fns:
+            prop, pred = [], []
+            for k, st in enumerate(self.stages):
+                x = ca.SX.sym("x", st.n_inputs)
+                xn = (x - ca.DM(st.x_mean)) / ca.DM(st.x_std)
+                mu = _mlp_ca(st.encoder, xn)
+                if k == 0:
+                    prop.append(ca.Function(f"propagate_{k + 1}", [x], [mu], ["x"], ["h"]))
+                else:
+                    hp = ca.SX.sym("h_prev", self.stages[k - 1].latent_dim)
+                    mu = mu + ca.mtimes(ca.DM(st.K), hp)
+                    prop.append(ca.Function(f"propagate_{k + 1}", [hp, x], [mu], ["h_prev", "x"], ["h"]))
+                h = ca.SX.sym("h", st.latent_dim)
+                y = _mlp_ca(st.head, h) * ca.DM(st.y_std) + ca.DM(st.y_mean)
+                pred.append(ca.Function(f"predict_{k + 1}", [h], [y], ["h"], ["y"]))
+            self._fns.append(MeanPathFunctions(prop, pred))
+        return self._fns[0]
+
+    # --- storage: one .npz of named arrays + activation names ------------------------------
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        out: dict[str, np.ndarray] = {"n_stages": np.array(self.n_stages)}
+        for k, st in enumerate(self.stages):
+            p = f"stage{k}"
+            for part in ("encoder", "head"):
+                layers = getattr(st, part)
+                out[f"{p}/{part}/n"] = np.array(len(layers))
+                for j, L in enumerate(layers):
+                    out[f"{p}/{part}/{j}/W"] = L.W
+                    out[f"{p}/{part}/{j}/b"] = L.b
+                    out[f"{p}/{part}/{j}/activation"] = np.array(L.activation)
+            if st.K is not None:
+                out[f"{p}/K"] = st.K
+            for a in ("x_mean", "x_std", "y_mean", "y_std"):
+                out[f"{p}/{a}"] = getattr(st, a)
+        return out
+
+    @classmethod
+    def from_arrays(cls, arr: dict[str, np.ndarray]) -> MeanPath:
+        try:
+            stages = []
+            for k in range(int(arr["n_stages"])):
+                p = f"stage{k}"
+                parts = {}
+                for part in ("encoder", "head"):
+                    parts[part] = [
+                        Dense(np.asarray(arr[f"{p}/{part}/{j}/W"], float),
+                              np.asarray(arr[f"{p}/{part}/{j}/b"], float),
+                              str(arr[f"{p}/{part}/{j}/activation"]))
+                        for j in range(int(arr[f"{p}/{part}/n"]))
+                    ]
+                K = np.asarray(arr[f"{p}/K"], float) if f"{p}/K" in arr else None
+                stats = {a: np.asarray(arr[f"{p}/{a}"], float) for a in ("x_mean", "x_std", "y_mean", "y_std")}
+                stages.append(StageWeights(parts["encoder"], parts["head"], K, **stats))
+        except KeyError as e:
+            raise ValueError(f"mean-path weights are incomplete: missing array {e}") from None
+        return cls(stages)
+
+    def save(self, path: str | Path) -> None:
+        with open(path, "wb") as f:
+            np.savez(f, **self.to_arrays())
+
+    @classmethod
+    def load(cls, path: str | Path) -> MeanPath:
+        with np.load(path, allow_pickle=False) as z:
+            return cls.from_arrays({k: z[k] for k in z.files})
