@@ -1,0 +1,1 @@
+"""Suite-wide test configuration (area fixtures live in tests/<area>/conftest.py)."""
