@@ -22,7 +22,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-__all__ = ["ACTIVATIONS", "Dense", "MeanPath", "MeanPathFunctions", "StageWeights"]
+__all__ = ["ACTIVATIONS", "Dense", "MeanPath", "MeanPathFunctions", "StageWeights", "random_mean_path"]
 
 # name -> (numpy, casadi) implementations; smooth ones are preferred for IPOPT/Newton.
 ACTIVATIONS = {
@@ -143,22 +143,30 @@ class MeanPath:
     def casadi_functions(self) -> MeanPathFunctions:
         """Build (once) SX functions of the mean path, natively from the weights."""
         if not self._fns:
-            prop, pred = [], []
-            for k, st in enumerate(self.stages):
-                x = ca.SX.sym("x", st.n_inputs)
-                xn = (x - ca.DM(st.x_mean)) / ca.DM(st.x_std)
-                mu = _mlp_ca(st.encoder, xn)
-                if k == 0:
-                    prop.append(ca.Function(f"propagate_{k + 1}", [x], [mu], ["x"], ["h"]))
-                else:
-                    hp = ca.SX.sym("h_prev", self.stages[k - 1].latent_dim)
-                    mu = mu + ca.mtimes(ca.DM(st.K), hp)
-                    prop.append(ca.Function(f"propagate_{k + 1}", [hp, x], [mu], ["h_prev", "x"], ["h"]))
-                h = ca.SX.sym("h", st.latent_dim)
-                y = _mlp_ca(st.head, h) * ca.DM(st.y_std) + ca.DM(st.y_mean)
-                pred.append(ca.Function(f"predict_{k + 1}", [h], [y], ["h"], ["y"]))
-            self._fns.append(MeanPathFunctions(prop, pred))
+            self._fns.append(self.build_casadi_functions(ca.SX))
         return self._fns[0]
+
+    def build_casadi_functions(self, sym=ca.SX) -> MeanPathFunctions:
+        """Build new functions with symbols of type `sym` (``ca.SX`` or ``ca.MX``).
+
+        SX is fastest to evaluate and differentiate; MX keeps each weight matrix as one
+        constant, which makes a far smaller serialized file (what bundles store).
+        """
+        prop, pred = [], []
+        for k, st in enumerate(self.stages):
+            x = sym.sym("x", st.n_inputs)
+            xn = (x - ca.DM(st.x_mean)) / ca.DM(st.x_std)
+            mu = _mlp_ca(st.encoder, xn)
+            if k == 0:
+                prop.append(ca.Function(f"propagate_{k + 1}", [x], [mu], ["x"], ["h"]))
+            else:
+                hp = sym.sym("h_prev", self.stages[k - 1].latent_dim)
+                mu = mu + ca.mtimes(ca.DM(st.K), hp)
+                prop.append(ca.Function(f"propagate_{k + 1}", [hp, x], [mu], ["h_prev", "x"], ["h"]))
+            h = sym.sym("h", st.latent_dim)
+            y = _mlp_ca(st.head, h) * ca.DM(st.y_std) + ca.DM(st.y_mean)
+            pred.append(ca.Function(f"predict_{k + 1}", [h], [y], ["h"], ["y"]))
+        return MeanPathFunctions(prop, pred)
 
     # --- storage: one .npz of named arrays + activation names ------------------------------
     def to_arrays(self) -> dict[str, np.ndarray]:
@@ -207,3 +215,43 @@ class MeanPath:
     def load(cls, path: str | Path) -> MeanPath:
         with np.load(path, allow_pickle=False) as z:
             return cls.from_arrays({k: z[k] for k in z.files})
+
+
+def random_mean_path(
+    schema,
+    *,
+    latent_dim: int | list[int] = 8,
+    hidden: int = 16,
+    activation: str = "tanh",
+    seed: int = 0,
+) -> MeanPath:
+    """A randomly initialised mean path that fits `schema` (a StageSchema): for toy bundles
+    in tests and demos, not a model of anything.
+
+    Normalisation centres each variable on the middle of its physical range with one sixth
+    of the range as scale, so the schema's nominal operating point is sensible.
+    """
+    rng = np.random.default_rng(seed)
+    dims = [latent_dim] * schema.n_stages if isinstance(latent_dim, int) else list(latent_dim)
+    if len(dims) != schema.n_stages:
+        raise ValueError(f"latent_dim has {len(dims)} entries, the schema has {schema.n_stages} stages")
+
+    def layer(n_out: int, n_in: int, act: str) -> Dense:
+        return Dense(rng.normal(0, 1 / np.sqrt(n_in), (n_out, n_in)), rng.normal(0, 0.1, n_out), act)
+
+    def stats(variables) -> tuple[np.ndarray, np.ndarray]:
+        r = np.array([v.physical_range for v in variables], float)
+        return r.mean(axis=1), (r[:, 1] - r[:, 0]) / 6
+
+    stages = []
+    for k, st in enumerate(schema.stages):
+        d, p, q = dims[k], len(st.inputs), len(st.qualities)
+        xm, xs = stats(st.inputs)
+        ym, ys = stats(st.qualities)
+        K = None if k == 0 else rng.normal(0, 0.5 / np.sqrt(dims[k - 1]), (d, dims[k - 1]))
+        stages.append(StageWeights(
+            encoder=[layer(hidden, p, activation), layer(d, hidden, "identity")],
+            head=[layer(hidden, d, activation), layer(q, hidden, "identity")],
+            K=K, x_mean=xm, x_std=xs, y_mean=ym, y_std=ys,
+        ))
+    return MeanPath(stages)
