@@ -1,0 +1,176 @@
+"""Datasets of a line: one row per product, one column per schema variable (torch-free).
+
+A dataset directory holds ``dataset.parquet`` (or ``dataset.csv``) and ``schema.json``; a
+single Parquet/CSV file can be given with a separate schema.  Loading checks every schema
+variable is a numeric column, finite, and (by default) inside its physical range, and
+says which column and row break a rule.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from model_store.schema import SchemaError, StageSchema
+
+__all__ = ["DatasetError", "LineDataset", "load_dataset"]
+
+DATA_FILES = ("dataset.parquet", "dataset.csv")
+
+
+class DatasetError(ValueError):
+    """A dataset cannot be used with its schema; the message names the file and column."""
+
+
+@dataclass(frozen=True)
+class LineDataset:
+    """Products of one line.  Arrays are float64 in the schema's units.
+
+    ``X[k]``: (n, p_k) inputs of 0-based stage k in schema order; ``Y[k]``: (n, q_k) qualities.
+    """
+
+    schema: StageSchema
+    X: list[np.ndarray]
+    Y: list[np.ndarray]
+    ids: np.ndarray
+    groups: np.ndarray | None
+    fingerprint: str
+    source: str = ""
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    def subset(self, idx: np.ndarray) -> LineDataset:
+        """Rows `idx` (indices or boolean mask) as a new dataset."""
+        idx = np.asarray(idx)
+        return LineDataset(
+            self.schema, [x[idx] for x in self.X], [y[idx] for y in self.Y], self.ids[idx],
+            None if self.groups is None else self.groups[idx], self.fingerprint, self.source,
+        )
+
+    def column(self, name: str) -> np.ndarray:
+        """One variable's values (n,)."""
+        k = self.schema.stage_of(name) - 1
+        st = self.schema.stages[k]
+        if name in st.input_names:
+            return self.X[k][:, st.input_names.index(name)]
+        return self.Y[k][:, st.quality_names.index(name)]
+
+    @classmethod
+    def from_columns(cls, schema: StageSchema, columns: dict[str, np.ndarray], *,
+                     source: str = "data", fingerprint: str = "",
+                     check_ranges: bool = True) -> LineDataset:
+        """Build from named columns (e.g. a table read from disk), with every check."""
+        missing = [n for n in [*schema.input_names, *schema.quality_names] if n not in columns]
+        if missing:
+            raise DatasetError(
+                f"{source}: columns {missing} of schema {schema.line!r} are missing; found "
+                f"{sorted(columns)}"
+            )
+        arrays: dict[str, np.ndarray] = {}
+        n = None
+        for name in [*schema.input_names, *schema.quality_names]:
+            col = np.asarray(columns[name])
+            if col.dtype.kind not in "iuf":
+                raise DatasetError(f"{source}: column {name!r} is not numeric (dtype {col.dtype})")
+            col = col.astype(np.float64)
+            bad = ~np.isfinite(col)
+            if bad.any():
+                raise DatasetError(
+                    f"{source}: column {name!r} has {int(bad.sum())} NaN/inf values (first at row "
+                    f"{int(np.argmax(bad))})"
+                )
+            if check_ranges:
+                var = next(v for st in schema.stages for v in [*st.inputs, *st.qualities]
+                           if v.name == name)
+                lo, hi = var.physical_range
+                out = (col < lo) | (col > hi)
+                if out.any():
+                    i = int(np.argmax(out))
+                    raise DatasetError(
+                        f"{source}: column {name!r} has {int(out.sum())} values outside the "
+                        f"physical range [{lo}, {hi}] {var.unit} (row {i}: {col[i]}); wrong units?"
+                    )
+            arrays[name] = col
+            n = len(col) if n is None else n
+        if not n:
+            raise DatasetError(f"{source}: no rows")
+        ids = np.asarray(columns[schema.id_column]) if schema.id_column in columns else np.arange(n)
+        groups = None
+        if schema.group_column and schema.group_column in columns:
+            groups = np.asarray(columns[schema.group_column])
+        X = [np.column_stack([arrays[v] for v in st.input_names]) for st in schema.stages]
+        Y = [np.column_stack([arrays[v] for v in st.quality_names]) for st in schema.stages]
+        return cls(schema, X, Y, ids, groups, fingerprint, source)
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _read_table(path: Path) -> dict[str, np.ndarray]:
+    try:
+        if path.suffix == ".parquet":
+            import pyarrow.parquet as pq
+
+            table = pq.read_table(path)
+        elif path.suffix == ".csv":
+            import pyarrow.csv as pacsv
+
+            table = pacsv.read_csv(path)
+        else:
+            raise DatasetError(f"{path}: unsupported data file (use .parquet or .csv)")
+    except DatasetError:
+        raise
+    except Exception as e:  # noqa: BLE001 - pyarrow raises several types for unreadable files
+        raise DatasetError(f"{path}: cannot be read as a table ({e})") from None
+    return {name: table.column(name).to_numpy(zero_copy_only=False) for name in table.column_names}
+
+
+def load_dataset(path: str | Path, schema: StageSchema | str | Path | None = None, *,
+                 check_ranges: bool = True) -> LineDataset:
+    """Load a dataset directory or file.
+
+    `schema` defaults to ``schema.json`` beside the data.  If both are present and differ
+    in their variables, the given schema wins only when the directory's agrees with it on
+    stage layout; otherwise a :class:`DatasetError` says how they differ.
+    """
+    path = Path(path)
+    if path.is_dir():
+        files = [path / f for f in DATA_FILES if (path / f).is_file()]
+        if not files:
+            raise DatasetError(f"{path}: no {' or '.join(DATA_FILES)} in this directory")
+        data_file = files[0]
+        beside = path / "schema.json"
+    elif path.is_file():
+        data_file, beside = path, path.parent / "schema.json"
+    else:
+        raise DatasetError(f"dataset {path} does not exist")
+    try:
+        own = StageSchema.load(beside) if beside.is_file() else None
+        if schema is None:
+            if own is None:
+                raise DatasetError(f"{path}: no schema.json beside the data; pass a schema")
+            schema = own
+        elif not isinstance(schema, StageSchema):
+            schema = StageSchema.load(schema)
+    except SchemaError as e:
+        raise DatasetError(str(e)) from None
+    if own is not None and own is not schema:
+        a = [(st.input_names, st.quality_names) for st in own.stages]
+        b = [(st.input_names, st.quality_names) for st in schema.stages]
+        if a != b:
+            raise DatasetError(
+                f"{path}: the given schema ({schema.line!r}) does not match the dataset's own "
+                f"schema.json ({own.line!r}): stages {b} vs {a}"
+            )
+    cols = _read_table(data_file)
+    return LineDataset.from_columns(schema, cols, source=str(data_file),
+                                    fingerprint=_sha256(data_file), check_ranges=check_ranges)
