@@ -3,7 +3,126 @@
 from __future__ import annotations
 
 import argparse
+import os
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add this area's sub-commands to the top-level parser."""
+    _register_serve(sub)
+    _register_loadtest(sub)
+
+
+# --- koopline serve ---------------------------------------------------------------------
+
+# flag -> settings field; every flag also has a KOOPLINE_* env var (the flag wins)
+_SERVE_FLAGS = {
+    "host": "host", "http_port": "http_port", "grpc_port": "grpc_port",
+    "model_store": "model_store", "model_version": "model_version",
+    "state_backend": "state_backend", "redis_url": "redis_url",
+    "latency_budget_ms": "latency_budget_ms", "auth": "auth", "log_level": "log_level",
+    "controller_config": "controller_config", "drain_s": "drain_s",
+}
+
+
+def _register_serve(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "serve", help="run the control service (HTTP + gRPC in one process)",
+        description="Run the online control service: uvicorn (HTTP) and the gRPC server in "
+        "one process, sharing one model and one product state store.  Every flag has a "
+        "KOOPLINE_<FLAG> env var; tokens are read from the environment only "
+        "(KOOPLINE_API_TOKENS, KOOPLINE_ADMIN_TOKEN), never from flags.")
+    p.add_argument("--host", help="bind address (default 127.0.0.1)")
+    p.add_argument("--http-port", type=int, help="HTTP port (default 8000)")
+    p.add_argument("--grpc-port", type=int, help="gRPC port (default 50051)")
+    p.add_argument("--model-store", help="bundle registry directory")
+    p.add_argument("--model-version", help="bundle version (default: the registry's active one)")
+    p.add_argument("--state-backend", choices=["memory", "redis"])
+    p.add_argument("--redis-url", help="e.g. redis://127.0.0.1:6379/0")
+    p.add_argument("--latency-budget-ms", type=float, help="solve deadline, ms (default 10)")
+    p.add_argument("--controller-config", help="ControllerConfig file (.toml/.json)")
+    p.add_argument("--auth", choices=["on", "off"], help="'off' runs open (logged loudly)")
+    p.add_argument("--drain-s", type=float, help="not-ready seconds before stopping on SIGTERM")
+    p.add_argument("--log-level", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    p.set_defaults(func=_serve)
+
+
+def _settings_from(args: argparse.Namespace):
+    from pydantic import ValidationError
+
+    from service.settings import ServiceSettings
+
+    overrides = {f: getattr(args, a) for a, f in _SERVE_FLAGS.items()
+                 if getattr(args, a, None) is not None}
+    try:
+        return ServiceSettings(**overrides)
+    except ValidationError as e:
+        lines = []
+        for err in e.errors():
+            loc = ".".join(str(x) for x in err["loc"])
+            lines.append(f"{loc}: {err['msg']}" if loc else err["msg"])
+        raise ValueError("invalid service settings: " + "; ".join(lines)) from None
+
+
+def _serve(args: argparse.Namespace) -> int:
+    from service.server import serve
+
+    return serve(_settings_from(args))
+
+
+# --- koopline loadtest ------------------------------------------------------------------
+
+def _register_loadtest(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "loadtest", help="drive a running service at a fixed rate; report latency",
+        description="Post realistic product sequences (stage 1, 2, ..., N per product) at a "
+        "fixed rate over HTTP and/or gRPC and report p50/p99/max latency, errors and the "
+        "achieved rate.  With --spawn it starts `koopline serve` itself (from the current "
+        "KOOPLINE_* environment), measures start-up to ready with a cached solver and the "
+        "process's RSS after the load, and stops it.")
+    p.add_argument("--url", default="http://127.0.0.1:8000", help="service HTTP base URL")
+    p.add_argument("--grpc", default="127.0.0.1:50051", help="service gRPC address host:port")
+    p.add_argument("--protocols", default="http,grpc", help="comma-separated: http, grpc")
+    p.add_argument("--rate", type=float, default=300.0, help="requests per second (default 300)")
+    p.add_argument("--duration", type=float, default=60.0, help="seconds per protocol")
+    p.add_argument("--warmup", type=float, default=2.0, help="unrecorded seconds before each run")
+    p.add_argument("--connections", type=int, default=16, help="HTTP keep-alive connections")
+    p.add_argument("--dataset", help="Parquet/CSV with the schema's columns (default: the "
+                   "bundle's nominal operating point plus noise)")
+    p.add_argument("--noise", type=float, default=0.01,
+                   help="noise std as a fraction of each input's physical range")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--line-id", default="default")
+    p.add_argument("--token-env", default="KOOPLINE_LOADTEST_TOKEN",
+                   help="env var holding the bearer token (fallback: first of KOOPLINE_API_TOKENS)")
+    p.add_argument("--spawn", action="store_true", help="start and stop `koopline serve` itself")
+    p.add_argument("--serve-pid", type=int, help="pid of the serve process (for rss_mb)")
+    p.add_argument("--out", help="write the results JSON here (and a .md next to it)")
+    p.add_argument("--max-errors", type=int, default=None,
+                   help="exit 1 if more errors than this (CI: 0)")
+    p.add_argument("--max-solve-p99-ms", type=float, default=None,
+                   help="exit 1 if the solve-time p99 exceeds this (CI: 10)")
+    p.set_defaults(func=_loadtest)
+
+
+def _loadtest(args: argparse.Namespace) -> int:
+    from service.loadtest import LoadtestConfig, run_loadtest
+
+    token = os.environ.get(args.token_env) or next(
+        (t.strip() for t in os.environ.get("KOOPLINE_API_TOKENS", "").split(",") if t.strip()),
+        None)
+    protocols = [x.strip() for x in args.protocols.split(",") if x.strip()]
+    cfg = LoadtestConfig(
+        url=args.url, grpc=args.grpc, protocols=protocols, rate_rps=args.rate,
+        duration_s=args.duration, warmup_s=args.warmup, connections=args.connections,
+        dataset=args.dataset, noise=args.noise, seed=args.seed, line_id=args.line_id,
+        token=token, spawn=args.spawn, serve_pid=args.serve_pid, out=args.out)
+    report = run_loadtest(cfg)
+    print(report.summary())
+    ok = True
+    if args.max_errors is not None and report.total_errors > args.max_errors:
+        print(f"FAIL: {report.total_errors} errors > {args.max_errors}")
+        ok = False
+    if args.max_solve_p99_ms is not None and report.max_solve_p99_ms > args.max_solve_p99_ms:
+        print(f"FAIL: solve p99 {report.max_solve_p99_ms:.3f} ms > {args.max_solve_p99_ms} ms")
+        ok = False
+    return 0 if ok else 1

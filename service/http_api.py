@@ -1,0 +1,364 @@
+"""The HTTP API (FastAPI): one router per resource, errors as :class:`ErrorBody`.
+
+``create_app(runtime)`` builds the app over a :class:`~service.runtime.ServiceRuntime`;
+the app's lifespan starts loading the model in the background (``/healthz`` answers at
+once, ``/readyz`` turns 200 when the model is warm) and marks the runtime not ready on
+shutdown.  Handlers that do numeric or blocking work are plain ``def`` (FastAPI runs them
+in its worker threads, off the event loop).
+"""
+
+from __future__ import annotations
+
+import hmac
+import logging
+import time
+from contextlib import asynccontextmanager
+from typing import Annotated
+
+from fastapi import APIRouter, Depends, FastAPI, Header, Path, Query, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse, Response
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from service.contracts import (
+    ID_PATTERN,
+    ActivationResponse,
+    ErrorBody,
+    MeasurementRequest,
+    MeasurementResponse,
+    ModelsResponse,
+    ProductRecord,
+    ReadinessResponse,
+    SchemaResponse,
+)
+from service.engine import ServiceError
+from service.logs import new_request_id, request_id_var
+from service.metrics import CONTENT_TYPE
+from service.runtime import ServiceRuntime
+
+__all__ = ["create_app"]
+
+log = logging.getLogger("koopline.service")
+access_log = logging.getLogger("koopline.access")
+
+_ERRORS = {s: {"model": ErrorBody} for s in (401, 403, 404, 409, 413, 422, 503)}
+
+
+def _error_response(status: int, body: ErrorBody, headers: dict | None = None) -> JSONResponse:
+    return JSONResponse(body.model_dump(exclude_none=True), status_code=status, headers=headers)
+
+
+# --------------------------------------------------------------------------------------
+# ASGI middleware: request id, size limit, timing, access log
+# --------------------------------------------------------------------------------------
+
+class _RequestContext:
+    """Pure ASGI middleware (no per-request task switch, unlike BaseHTTPMiddleware)."""
+
+    def __init__(self, app, runtime: ServiceRuntime) -> None:
+        self.app = app
+        self.runtime = runtime
+        self.limit = runtime.settings.max_body_bytes
+        self.access = runtime.settings.access_log
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        t0 = time.perf_counter()
+        offered = None
+        length = None
+        for k, v in scope["headers"]:
+            if k == b"x-request-id":
+                offered = v.decode("latin-1")
+            elif k == b"content-length":
+                length = v
+        rid = new_request_id(offered)
+        token = request_id_var.set(rid)
+        status_holder = [500]
+        rid_header = (b"x-request-id", rid.encode())
+
+        async def send_with_id(message):
+            if message["type"] == "http.response.start":
+                status_holder[0] = message["status"]
+                message["headers"] = [*message.get("headers", []), rid_header]
+            await send(message)
+
+        try:
+            too_big = False
+            if length is not None:
+                try:
+                    too_big = int(length) > self.limit
+                except ValueError:
+                    too_big = True
+            if too_big:
+                await self._reject_413(send_with_id)
+                return
+            received = 0
+
+            async def limited_receive():
+                nonlocal received
+                message = await receive()
+                if message["type"] == "http.request":
+                    received += len(message.get("body", b""))
+                    if received > self.limit:
+                        raise _BodyTooLarge
+                return message
+
+            try:
+                await self.app(scope, limited_receive, send_with_id)
+            except _BodyTooLarge:
+                await self._reject_413(send_with_id)
+        finally:
+            dt = time.perf_counter() - t0
+            route = scope.get("route")
+            path = getattr(route, "path", "other")
+            self.runtime.metrics.http_duration.labels(
+                path, scope["method"], str(status_holder[0])).observe(dt)
+            if self.access:
+                access_log.info("request", extra={
+                    "method": scope["method"], "route": path, "path": scope["path"],
+                    "status": status_holder[0], "duration_ms": round(dt * 1e3, 3)})
+            request_id_var.reset(token)
+
+    async def _reject_413(self, send) -> None:
+        body = ErrorBody(error="body_too_large",
+                         message=f"request body exceeds {self.limit} bytes").model_dump_json(
+            exclude_none=True).encode()
+        await send({"type": "http.response.start", "status": 413,
+                    "headers": [(b"content-type", b"application/json"),
+                                (b"content-length", str(len(body)).encode()),
+                                (b"connection", b"close")]})
+        await send({"type": "http.response.body", "body": body})
+
+
+class _BodyTooLarge(Exception):
+    pass
+
+
+# --------------------------------------------------------------------------------------
+# dependencies
+# --------------------------------------------------------------------------------------
+
+def _runtime(request: Request) -> ServiceRuntime:
+    return request.app.state.runtime
+
+
+Runtime = Annotated[ServiceRuntime, Depends(_runtime)]
+
+
+def _bearer(authorization: str | None) -> str:
+    if not authorization:
+        raise ServiceError(401, "missing_token",
+                           "missing Authorization header: send 'Authorization: Bearer <token>'",
+                           field="Authorization")
+    scheme, _, token = authorization.partition(" ")
+    if scheme.lower() != "bearer" or not token.strip():
+        raise ServiceError(401, "malformed_token",
+                           "Authorization must be 'Bearer <token>'", field="Authorization")
+    return token.strip()
+
+
+def _matches(token: str, allowed: list[str]) -> bool:
+    ok = False
+    for t in allowed:  # compare with every token, in constant time each
+        ok |= hmac.compare_digest(token.encode(), t.encode())
+    return ok
+
+
+def require_api_token(rt: Runtime, authorization: Annotated[str | None, Header()] = None) -> None:
+    if rt.settings.auth == "off":
+        return
+    token = _bearer(authorization)
+    if not _matches(token, rt.api_tokens):
+        raise ServiceError(403, "invalid_token", "the bearer token is not accepted",
+                           field="Authorization")
+
+
+def require_admin_token(rt: Runtime,
+                        authorization: Annotated[str | None, Header()] = None) -> None:
+    if rt.settings.auth == "off":
+        return
+    token = _bearer(authorization)
+    admin = rt.settings.admin_token
+    if admin is None:
+        raise ServiceError(403, "admin_disabled",
+                           "model activation is disabled: KOOPLINE_ADMIN_TOKEN is not set",
+                           field="Authorization")
+    if not _matches(token, [admin.get_secret_value()]):
+        raise ServiceError(403, "invalid_token", "this operation needs the admin token",
+                           field="Authorization")
+
+
+ApiToken = Depends(require_api_token)
+AdminToken = Depends(require_admin_token)
+StageNo = Annotated[int, Path(description="1-based stage number", ge=-(2**31), le=2**31)]
+
+
+# --------------------------------------------------------------------------------------
+# routers
+# --------------------------------------------------------------------------------------
+
+measurements = APIRouter(tags=["measurements"], dependencies=[ApiToken])
+
+
+@measurements.post(
+    "/stages/{k}/measurements", operation_id="post_stage_measurements",
+    response_model=MeasurementResponse, responses=_ERRORS,
+    summary="Post a product's stage-k measurements; get the downstream commands")
+def post_stage_measurements(
+    k: StageNo, body: MeasurementRequest, rt: Runtime,
+    idempotency_key: Annotated[str | None, Header(alias="Idempotency-Key")] = None,
+) -> Response:
+    out = rt.engine.post(k, body, idempotency_key=idempotency_key, api="http")
+    headers = {"Idempotent-Replayed": "true"} if out.replayed else None
+    return Response(out.body, media_type="application/json", headers=headers)
+
+
+products = APIRouter(tags=["products"], dependencies=[ApiToken])
+
+
+@products.get("/products/{product_id}", operation_id="get_product", response_model=ProductRecord,
+              responses=_ERRORS, summary="A product's state and the commands issued")
+def get_product(
+    rt: Runtime,
+    product_id: Annotated[str, Path(pattern=ID_PATTERN)],
+    line_id: Annotated[str, Query(pattern=ID_PATTERN)] = "default",
+) -> ProductRecord:
+    state = rt.engine.product(line_id, product_id)
+    n = rt.slot.current.schema.n_stages if rt.slot.current else len(state.stages)
+    return ProductRecord(product_id=state.product_id, line_id=state.line_id,
+                         last_stage=state.last_stage, n_stages=n,
+                         complete=state.last_stage >= n, model_version=state.model_version,
+                         stages=state.stages)
+
+
+models = APIRouter(tags=["models"])
+
+
+@models.get("/schema", operation_id="get_schema", response_model=SchemaResponse,
+            responses=_ERRORS, dependencies=[ApiToken],
+            summary="The served stage schema and nominal operating point")
+def get_schema(rt: Runtime) -> Response:
+    m = rt.slot.require()
+    return Response(rt.schema_body(m), media_type="application/json")
+
+
+@models.get("/models", operation_id="list_models", response_model=ModelsResponse,
+            responses=_ERRORS, dependencies=[ApiToken], summary="Bundles in the registry")
+def list_models(rt: Runtime) -> ModelsResponse:
+    return rt.models()
+
+
+@models.post("/models/{version}/activate", operation_id="activate_model",
+             response_model=ActivationResponse, responses=_ERRORS, dependencies=[AdminToken],
+             summary="Load, warm and switch to a bundle version (admin)")
+def activate_model(rt: Runtime, version: Annotated[str, Path(max_length=100)]
+                   ) -> ActivationResponse:
+    return rt.activate(version)
+
+
+ops = APIRouter(tags=["operations"])
+
+
+@ops.get("/healthz", operation_id="healthz", summary="Liveness: the process answers")
+async def healthz() -> dict:
+    return {"status": "ok"}
+
+
+@ops.get("/readyz", operation_id="readyz", response_model=ReadinessResponse,
+         responses={503: {"model": ReadinessResponse}},
+         summary="Readiness: a model is loaded and its solver warm")
+def readyz(rt: Runtime) -> JSONResponse:
+    r = rt.readiness()
+    return JSONResponse(r.model_dump(exclude_none=True), status_code=200 if r.ready else 503)
+
+
+@ops.get("/metrics", operation_id="metrics", summary="Prometheus metrics")
+def metrics(rt: Runtime) -> Response:
+    return Response(rt.metrics.exposition(), media_type=CONTENT_TYPE)
+
+
+# --------------------------------------------------------------------------------------
+# the app
+# --------------------------------------------------------------------------------------
+
+_TYPE_CODES = {
+    "finite_number": "not_finite",
+    "missing": "missing_field",
+    "extra_forbidden": "unknown_field",
+    "json_invalid": "invalid_json",
+    "string_pattern_mismatch": "invalid_id",
+    "float_type": "wrong_type",
+    "float_parsing": "wrong_type",
+    "int_type": "wrong_type",
+    "int_parsing": "wrong_type",
+    "dict_type": "wrong_type",
+    "string_type": "wrong_type",
+    "timezone_aware": "invalid_timestamp",
+    "datetime_parsing": "invalid_timestamp",
+    "datetime_from_date_parsing": "invalid_timestamp",
+    "datetime_type": "invalid_timestamp",
+}
+
+
+def _validation_body(exc: RequestValidationError) -> ErrorBody:
+    err = exc.errors()[0]
+    loc = [str(p) for p in err.get("loc", ())]
+    if loc and loc[0] in ("body", "path", "query", "header"):
+        where, loc = loc[0], loc[1:]
+    else:
+        where = "body"
+    if err.get("type") == "json_invalid":
+        loc = []
+    field = ".".join(p for p in loc if p != "[key]") or None
+    code = _TYPE_CODES.get(err.get("type", ""), "invalid_request")
+    msg = err.get("msg", "invalid request")
+    if field is None and where == "body" and err.get("type") == "missing":
+        msg, code = "the request body is missing (send a JSON object)", "missing_body"
+    text = f"{field}: {msg}" if field else msg
+    if code == "not_finite":
+        text += " (NaN and ±Infinity are not measurements)"
+    if field == "k" and where == "path":
+        code = "unknown_stage"
+    return ErrorBody(error=code, message=text, field=field)
+
+
+def create_app(runtime: ServiceRuntime) -> FastAPI:
+    """The FastAPI app over `runtime` (the lifespan starts the model load)."""
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        runtime.start()
+        try:
+            yield
+        finally:
+            runtime.begin_drain()
+
+    app = FastAPI(
+        title="koopline control service",
+        version="1",
+        description="Feed-forward quality control for multistage lines: post a product's "
+        "stage measurements, get set-point adjustments for its downstream stages.",
+        lifespan=lifespan,
+    )
+    app.state.runtime = runtime
+    for r in (measurements, products, models, ops):
+        app.include_router(r)
+
+    @app.exception_handler(ServiceError)
+    async def _service_error(request: Request, exc: ServiceError):
+        headers = {"WWW-Authenticate": "Bearer"} if exc.status == 401 else None
+        return _error_response(exc.status, exc.body, headers)
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation_error(request: Request, exc: RequestValidationError):
+        return _error_response(422, _validation_body(exc))
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http_error(request: Request, exc: StarletteHTTPException):
+        code = {404: "not_found", 405: "method_not_allowed"}.get(exc.status_code, "http_error")
+        return _error_response(exc.status_code, ErrorBody(error=code, message=str(exc.detail)),
+                               getattr(exc, "headers", None))
+
+    app.add_middleware(_RequestContext, runtime=runtime)
+    return app

@@ -1,0 +1,91 @@
+"""Prometheus metrics of the control service (registry injected, never the global one).
+
+Names follow Prometheus conventions: base units (``_seconds``), counters end in ``_total``,
+labels have low cardinality (API, route, status, stage, quality) and never carry a product
+id.  Latency buckets start at 50 µs, so sub-millisecond answers are resolved.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from prometheus_client import CONTENT_TYPE_LATEST as CONTENT_TYPE
+from prometheus_client import (
+    CollectorRegistry,
+    Counter,
+    Gauge,
+    Histogram,
+    Info,
+    ProcessCollector,
+    generate_latest,
+)
+
+__all__ = ["CONTENT_TYPE", "LATENCY_BUCKETS_S", "ServiceMetrics"]
+
+#: seconds; dense below 5 ms (the service's budget), sparse above
+LATENCY_BUCKETS_S = (0.00005, 0.0001, 0.00025, 0.0005, 0.00075, 0.001, 0.0015, 0.002, 0.003,
+                     0.005, 0.0075, 0.01, 0.025, 0.05, 0.1, 0.25, 1.0, 2.5)
+_ITERATION_BUCKETS = (0, 1, 2, 3, 4, 5, 7, 10, 15, 20, 30, 50, 100)
+
+
+class ServiceMetrics:
+    """Every metric the service exports, registered on `registry`."""
+
+    def __init__(self, registry: CollectorRegistry | None = None, *, process: bool = True) -> None:
+        self.registry = registry if registry is not None else CollectorRegistry()
+        r = self.registry
+        if process:  # process_resident_memory_bytes etc. (Linux /proc)
+            ProcessCollector(registry=r)
+        self.http_duration = Histogram(
+            "koopline_http_request_duration_seconds", "HTTP request duration, server side",
+            ["route", "method", "status"], buckets=LATENCY_BUCKETS_S, registry=r)
+        self.grpc_duration = Histogram(
+            "koopline_grpc_request_duration_seconds", "gRPC call duration, server side",
+            ["method", "code"], buckets=LATENCY_BUCKETS_S, registry=r)
+        self.measurements = Counter(
+            "koopline_measurements_total", "Stage posts by API, stage and outcome "
+            "(ok, replayed, or the error code)", ["api", "stage", "outcome"], registry=r)
+        self.solve_duration = Histogram(
+            "koopline_solve_duration_seconds", "Feed-forward OCP solve wall time",
+            ["stage"], buckets=LATENCY_BUCKETS_S, registry=r)
+        self.solver_iterations = Histogram(
+            "koopline_solver_iterations", "Solver iterations per solve", ["stage"],
+            buckets=_ITERATION_BUCKETS, registry=r)
+        self.solves = Counter(
+            "koopline_solves_total", "Solves by stage and status", ["stage", "status"], registry=r)
+        self.fallbacks = Counter(
+            "koopline_fallbacks_total", "Answers with the safe fallback ΔX = 0", ["stage"],
+            registry=r)
+        self.deadline_misses = Counter(
+            "koopline_deadline_misses_total", "Solves that ran past the latency budget", ["stage"],
+            registry=r)
+        self.predicted_deviation = Gauge(
+            "koopline_predicted_deviation", "Latest predicted deviation from target of a "
+            "downstream quality, in the quality's unit, without and with the commands",
+            ["stage", "quality", "commands"], registry=r)
+        self.products = Gauge(
+            "koopline_products_in_state", "Products whose state the store holds", registry=r)
+        self.ready = Gauge("koopline_ready", "1 when a model is loaded and warm", registry=r)
+        self.model = Info("koopline_model", "The bundle being served", registry=r)
+        self.activations = Counter(
+            "koopline_model_activations_total", "Model activations by result", ["result"],
+            registry=r)
+        self.model_warm = Gauge(
+            "koopline_model_warm_seconds", "Seconds the last model load and solver warm-up took",
+            registry=r)
+
+    def count_products_with(self, fn: Callable[[], int]) -> None:
+        """Read the product count from `fn` at every scrape."""
+        def read() -> float:
+            try:
+                return float(fn())
+            except Exception:  # noqa: BLE001 - a scrape must not fail on a store outage
+                return float("nan")
+
+        self.products.set_function(read)
+
+    def set_model(self, version: str, kind: str, content_hash: str) -> None:
+        self.model.info({"version": version, "kind": kind, "content_hash": content_hash[:16]})
+
+    def exposition(self) -> bytes:
+        return generate_latest(self.registry)

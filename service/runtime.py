@@ -1,0 +1,164 @@
+"""One service process's parts, wired once and shared by the HTTP and gRPC servers.
+
+:class:`ServiceRuntime` owns the settings, metrics, product state store, model slot and
+engine, and the process's readiness: ready when a model is loaded and warm and the process
+is not draining.  Readiness changes are pushed to listeners (the gRPC health service).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable
+
+from prometheus_client import CollectorRegistry
+
+from model_store.registry import Registry
+from service.contracts import (
+    ActivationResponse,
+    ModelEntry,
+    ModelsResponse,
+    ReadinessResponse,
+    SchemaResponse,
+)
+from service.engine import ControlEngine, ModelSlot, ServedModel, ServiceError
+from service.metrics import ServiceMetrics
+from service.settings import ServiceSettings
+from service.state import make_store
+
+__all__ = ["ServiceRuntime"]
+
+log = logging.getLogger("koopline.service")
+
+
+class ServiceRuntime:
+    """Settings, metrics, state store, model slot and engine of one process."""
+
+    def __init__(self, settings: ServiceSettings, *,
+                 registry: CollectorRegistry | None = None) -> None:
+        self.settings = settings
+        self.api_tokens = settings.api_token_values()
+        self.metrics = ServiceMetrics(registry)
+        self.store = make_store(settings.state_backend, ttl_s=settings.state_ttl_s,
+                                redis_url=settings.redis_url, namespace=settings.state_namespace)
+        self.metrics.count_products_with(self.store.n_products)
+        self.slot = ModelSlot(Registry(settings.model_store),
+                              latency_budget_s=settings.latency_budget_ms / 1e3,
+                              controller_config_path=settings.controller_config,
+                              metrics=self.metrics)
+        self.engine = ControlEngine(self.slot, self.store, self.metrics, lines=settings.lines)
+        self.draining = False
+        self.started_at = time.monotonic()
+        self.ready_at: float | None = None
+        self._listeners: list[Callable[[bool], None]] = []
+        self._loader: threading.Thread | None = None
+        self._schema_cache: tuple[str, bytes] | None = None
+
+    # --- readiness -------------------------------------------------------------------
+    def on_readiness(self, fn: Callable[[bool], None]) -> None:
+        """Call `fn(ready)` now and at every readiness change."""
+        self._listeners.append(fn)
+        fn(self.is_ready())
+
+    def _notify(self) -> None:
+        ready = self.is_ready()
+        self.metrics.ready.set(1 if ready else 0)
+        for fn in self._listeners:
+            try:
+                fn(ready)
+            except Exception:  # noqa: BLE001 - a listener must not break the switch
+                log.exception("readiness listener failed")
+
+    def is_ready(self) -> bool:
+        return self.slot.current is not None and not self.draining
+
+    def readiness(self) -> ReadinessResponse:
+        m = self.slot.current
+        if self.draining:
+            return ReadinessResponse(ready=False, model_version=m.version if m else None,
+                                     reason="shutting down")
+        if m is None:
+            reason = self.slot.last_error or "loading the model"
+            return ReadinessResponse(ready=False, reason=reason)
+        if not self.store.ping():
+            return ReadinessResponse(ready=False, model_version=m.version,
+                                     reason="the state store does not answer")
+        return ReadinessResponse(ready=True, model_version=m.version)
+
+    # --- lifecycle -------------------------------------------------------------------
+    def start(self) -> None:
+        """Load the configured model in a background thread (the servers answer meanwhile)."""
+        if self._loader is not None:
+            return
+
+        def load() -> None:
+            try:
+                m = self.slot.activate(self.settings.model_version)
+            except ServiceError as e:
+                log.error("no model served: %s", e.body.message)
+                self._notify()
+                return
+            except Exception:  # noqa: BLE001 - keep the process up, unready, and say why
+                log.exception("model load failed")
+                self.slot.last_error = "model load failed (see the log)"
+                self._notify()
+                return
+            self.ready_at = time.monotonic()
+            log.info("ready", extra={"model_version": m.version,
+                                     "ready_s": round(self.ready_at - self.started_at, 3),
+                                     "http_port": self.settings.http_port,
+                                     "grpc_port": self.settings.grpc_port})
+            self._notify()
+
+        self._loader = threading.Thread(target=load, name="koopline-model-load", daemon=True)
+        self._loader.start()
+
+    def wait_loaded(self, timeout: float | None = None) -> bool:
+        if self._loader is not None:
+            self._loader.join(timeout)
+        return self.slot.current is not None
+
+    def begin_drain(self) -> None:
+        """Report not ready from now on (SIGTERM: load balancers stop sending)."""
+        if not self.draining:
+            self.draining = True
+            log.info("draining: not ready any more")
+            self._notify()
+
+    def close(self) -> None:
+        self.store.close()
+
+    # --- models ----------------------------------------------------------------------
+    def activate(self, version: str) -> ActivationResponse:
+        prev = self.slot.current.version if self.slot.current else None
+        served = self.slot.activate(version)
+        persisted = True
+        try:
+            self.slot.registry.activate(version)
+        except (OSError, ValueError) as e:
+            persisted = False
+            log.warning("serving %s but could not record it as the registry's active "
+                        "version: %s", version, e)
+        if self.ready_at is None:
+            self.ready_at = time.monotonic()
+        self._notify()
+        return ActivationResponse(serving=served.version, previous=prev, persisted=persisted,
+                                  warm_s=round(served.warm_s, 4))
+
+    def models(self) -> ModelsResponse:
+        serving = self.slot.current.version if self.slot.current else None
+        entries = [ModelEntry(version=s.version, kind=s.kind, active_in_registry=s.active,
+                              serving=s.version == serving, error=s.problem)
+                   for s in self.slot.registry.list()]
+        return ModelsResponse(serving=serving, models=entries)
+
+    def schema_body(self, m: ServedModel) -> bytes:
+        """``GET /schema`` body of the served model (built once per model)."""
+        cached = self._schema_cache
+        if cached is None or cached[0] != m.version:
+            body = SchemaResponse(model_version=m.version,
+                                  schema_=m.schema.model_dump(mode="json"),
+                                  nominal_inputs=m.nominal).model_dump_json().encode()
+            cached = self._schema_cache = (m.version, body)
+        return cached[1]

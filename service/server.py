@@ -1,0 +1,76 @@
+"""``koopline serve``: the HTTP (uvicorn) and gRPC servers in one process.
+
+Both servers share one :class:`~service.runtime.ServiceRuntime`: one model slot, one state
+store, one metrics registry.  Start-up: the gRPC server binds and reports NOT_SERVING, uvicorn
+binds and answers ``/healthz`` at once, the model loads and warms in the background, then
+``/readyz`` turns 200 and gRPC health SERVING.  Shutdown (SIGTERM/SIGINT): the process turns
+not-ready for ``drain_s`` seconds (load balancers stop sending), then uvicorn finishes its
+in-flight requests and the gRPC server stops with a grace period.  A second signal stops at
+once.  Run one such process per replica; several replicas share product state through
+Redis (``KOOPLINE_STATE_BACKEND=redis``).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+
+import uvicorn
+
+from service.logs import configure_logging
+from service.runtime import ServiceRuntime
+from service.settings import ServiceSettings
+
+__all__ = ["serve"]
+
+log = logging.getLogger("koopline.service")
+
+
+def serve(settings: ServiceSettings) -> int:
+    """Run both servers until a signal stops them; returns the exit status."""
+    from service.grpc_api.server import build_server
+    from service.http_api import create_app
+
+    configure_logging(settings.log_level)
+    if settings.auth == "off":
+        for _ in range(3):
+            log.warning("AUTHENTICATION IS OFF (KOOPLINE_AUTH=off): anyone who reaches this "
+                        "port can post measurements and switch models")
+    log.info("starting", extra={"settings": settings.describe()})
+    runtime = ServiceRuntime(settings)
+    grpc_server, grpc_port = build_server(runtime)
+    grpc_server.start()
+    app = create_app(runtime)
+    config = uvicorn.Config(app, host=settings.host, port=settings.http_port, loop="uvloop",
+                            http="httptools", lifespan="on", log_config=None, access_log=False,
+                            server_header=False, timeout_graceful_shutdown=10)
+    server = _DrainingServer(config, runtime)
+    log.info("listening", extra={"http": f"{settings.host}:{settings.http_port}",
+                                 "grpc": f"{settings.host}:{grpc_port}"})
+    try:
+        server.run()
+    finally:
+        runtime.begin_drain()
+        grpc_server.stop(grace=5.0).wait(10.0)
+        runtime.close()
+        log.info("stopped")
+    return 0
+
+
+class _DrainingServer(uvicorn.Server):
+    """uvicorn.Server whose first SIGTERM/SIGINT drains (not ready) before stopping."""
+
+    def __init__(self, config: uvicorn.Config, runtime: ServiceRuntime) -> None:
+        super().__init__(config)
+        self.runtime = runtime
+
+    def handle_exit(self, sig, frame) -> None:  # the signal handler, in the main thread
+        drain = self.runtime.settings.drain_s
+        first = not self.runtime.draining
+        self.runtime.begin_drain()
+        if first and drain > 0:
+            t = threading.Timer(drain, super().handle_exit, (sig, frame))
+            t.daemon = True
+            t.start()
+        else:
+            super().handle_exit(sig, frame)

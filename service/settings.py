@@ -1,0 +1,127 @@
+"""Typed settings of one service process, read from ``KOOPLINE_*`` env vars and CLI flags.
+
+Build one :class:`ServiceSettings` at start-up and pass it in; nothing reads the environment
+elsewhere.  Flags given to ``koopline serve`` override the environment.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Annotated, Literal
+
+from pydantic import Field, SecretStr, field_validator, model_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+
+__all__ = ["PLACEHOLDER_SECRETS", "ServiceSettings"]
+
+log = logging.getLogger("koopline.service")
+
+#: values that are obviously not secrets; refused as tokens
+PLACEHOLDER_SECRETS = frozenset({
+    "changeme", "change-me", "change_me", "changethis", "secret", "password", "token",
+    "admin", "test", "default", "example", "placeholder", "xxx", "none", "null",
+})
+MIN_TOKEN_LENGTH = 16
+
+
+def _check_token(name: str, value: str) -> None:
+    low = value.strip().lower()
+    if low in PLACEHOLDER_SECRETS or any(low.startswith(p) for p in ("changeme", "change-me")):
+        raise ValueError(f"{name}: {value[:2]}… is a placeholder, not a secret; set a real token")
+    if len(value) < MIN_TOKEN_LENGTH:
+        raise ValueError(f"{name}: tokens must be at least {MIN_TOKEN_LENGTH} characters")
+
+
+class ServiceSettings(BaseSettings):
+    """Configuration of ``koopline serve`` (env prefix ``KOOPLINE_``)."""
+
+    model_config = SettingsConfigDict(env_prefix="KOOPLINE_", extra="forbid",
+                                      validate_default=True)
+
+    # --- model ---------------------------------------------------------------------------
+    model_store: Path | None = Field(
+        default=None, description="bundle registry directory (default: the registry's own)")
+    model_version: str | None = Field(
+        default=None, description="bundle version to serve (default: the registry's active one)")
+
+    # --- network -------------------------------------------------------------------------
+    host: str = Field(default="127.0.0.1", description="bind address of both servers")
+    http_port: int = Field(default=8000, ge=0, le=65535)
+    grpc_port: int = Field(default=50051, ge=0, le=65535)
+    grpc_workers: int = Field(default=8, ge=1, le=256, description="gRPC thread-pool size")
+
+    # --- security ------------------------------------------------------------------------
+    auth: Literal["on", "off"] = Field(
+        default="on", description="'off' opens every endpoint (logged loudly at start)")
+    api_tokens: Annotated[list[SecretStr], NoDecode] = Field(
+        default_factory=list,
+        description="bearer tokens allowed to post measurements (comma-separated in env)")
+    admin_token: SecretStr | None = Field(
+        default=None, description="bearer token for model activation")
+    max_body_bytes: int = Field(default=64 * 1024, ge=256, description="request size limit, bytes")
+
+    # --- control -------------------------------------------------------------------------
+    latency_budget_ms: float = Field(
+        default=10.0, gt=0, description="wall-time deadline of one solve, milliseconds")
+    controller_config: Path | None = Field(
+        default=None, description="ControllerConfig file (TOML/JSON); default: its defaults")
+    lines: Annotated[list[str] | None, NoDecode] = Field(
+        default=None,
+        description="line ids accepted (comma-separated); default: 'default' and the schema's line")
+
+    # --- product state -------------------------------------------------------------------
+    state_backend: Literal["memory", "redis"] = "memory"
+    redis_url: str = "redis://127.0.0.1:6379/0"
+    state_namespace: str = Field(
+        default="koopline", pattern=r"^[A-Za-z0-9_.:-]{1,64}$",
+        description="prefix of every Redis key (several deployments can share one Redis)")
+    state_ttl_s: float = Field(
+        default=24 * 3600.0, gt=0, description="seconds a product's state and idempotency "
+        "records are kept after its last post")
+
+    # --- process -------------------------------------------------------------------------
+    log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
+    access_log: bool = Field(default=True, description="one JSON log line per request")
+    drain_s: float = Field(
+        default=1.0, ge=0, description="on SIGTERM: seconds reported not-ready before stopping")
+
+    @field_validator("api_tokens", mode="before")
+    @classmethod
+    def _split_tokens(cls, v):
+        if isinstance(v, str):
+            return [t.strip() for t in v.split(",") if t.strip()]
+        return v
+
+    @field_validator("lines", mode="before")
+    @classmethod
+    def _split_lines(cls, v):
+        if isinstance(v, str):
+            return [t.strip() for t in v.split(",") if t.strip()] or None
+        return v
+
+    @model_validator(mode="after")
+    def _secrets(self) -> ServiceSettings:
+        if self.auth == "on":
+            if not self.api_tokens:
+                raise ValueError(
+                    "KOOPLINE_API_TOKENS is empty: set at least one bearer token "
+                    "(or KOOPLINE_AUTH=off to run open, e.g. on a laptop)")
+            for i, t in enumerate(self.api_tokens):
+                _check_token(f"KOOPLINE_API_TOKENS[{i}]", t.get_secret_value())
+        if self.admin_token is not None:
+            _check_token("KOOPLINE_ADMIN_TOKEN", self.admin_token.get_secret_value())
+            if any(self.admin_token.get_secret_value() == t.get_secret_value()
+                   for t in self.api_tokens):
+                raise ValueError("KOOPLINE_ADMIN_TOKEN must differ from every API token")
+        return self
+
+    def api_token_values(self) -> list[str]:
+        return [t.get_secret_value() for t in self.api_tokens]
+
+    def describe(self) -> dict:
+        """The settings for the start-up log line, with every secret reduced to a count."""
+        d = self.model_dump(exclude={"api_tokens", "admin_token"}, mode="json")
+        d["api_tokens"] = f"{len(self.api_tokens)} token(s)"
+        d["admin_token"] = "set" if self.admin_token else "unset"
+        return d

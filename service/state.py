@@ -1,0 +1,307 @@
+"""Product state stores: per (line, product) state between a product's stage posts.
+
+A :class:`ProductState` is what the service remembers about one product: the model version
+and latent state H_k after its last stage, and one :class:`~service.contracts.StageRecord`
+per stage posted (measurements, measured and predicted qualities, commands issued).
+
+Stores keep, with a TTL counted from the product's last post:
+
+- product states, updated by compare-and-set on a revision number, so two replicas (or two
+  threads) racing on one product never both win;
+- idempotency records (``Idempotency-Key`` -> request fingerprint + stored answer), written
+  in the same atomic step as the state they belong to;
+- the line's latest reported settings (the stage inputs last measured on each line), the
+  default nominal for downstream stages.
+
+:class:`MemoryStateStore` lives in the process (the default, one replica);
+:class:`RedisStateStore` shares state between replicas through one Redis server, with
+every commit one Lua script (atomic on the server).
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from abc import ABC, abstractmethod
+from collections import OrderedDict
+from dataclasses import dataclass
+
+from pydantic import BaseModel, ConfigDict
+
+from service.contracts import StageRecord
+
+__all__ = [
+    "Commit",
+    "IdempotencyRecord",
+    "MemoryStateStore",
+    "ProductState",
+    "RedisStateStore",
+    "StateStore",
+    "StateStoreError",
+    "make_store",
+]
+
+
+class StateStoreError(RuntimeError):
+    """The state backend cannot be reached or answered nonsense (the service answers 503)."""
+
+
+class ProductState(BaseModel):
+    """One product's state after its last posted stage."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    line_id: str
+    product_id: str
+    model_version: str = ""
+    last_stage: int = 0
+    latent: list[float] = []
+    stages: list[StageRecord] = []
+
+    def to_json(self) -> str:
+        return self.model_dump_json()
+
+    @classmethod
+    def from_json(cls, text: str | bytes) -> ProductState:
+        return cls.model_validate_json(text)
+
+
+@dataclass(frozen=True)
+class IdempotencyRecord:
+    """A stored answer: `fingerprint` identifies the request, `response` is its JSON body."""
+
+    fingerprint: str
+    response: str
+
+    def to_json(self) -> str:
+        return json.dumps({"fingerprint": self.fingerprint, "response": self.response})
+
+    @classmethod
+    def from_json(cls, text: str | bytes) -> IdempotencyRecord:
+        d = json.loads(text)
+        return cls(d["fingerprint"], d["response"])
+
+
+@dataclass(frozen=True)
+class Commit:
+    """One accepted stage post: the new state, and what goes with it atomically."""
+
+    state: ProductState
+    expected_rev: int
+    stage: int
+    stage_inputs: dict[str, float]
+    idempotency_key: str | None = None
+    idempotency: IdempotencyRecord | None = None
+
+
+class StateStore(ABC):
+    """Interface of a product state store (thread-safe)."""
+
+    def __init__(self, ttl_s: float) -> None:
+        self.ttl_s = float(ttl_s)
+
+    @abstractmethod
+    def load(self, line_id: str, product_id: str) -> tuple[ProductState | None, int]:
+        """The product's state and its revision (``(None, 0)`` if unknown or expired)."""
+
+    @abstractmethod
+    def commit(self, c: Commit) -> bool:
+        """Store `c` if the product's revision is still `c.expected_rev`; False if it moved."""
+
+    @abstractmethod
+    def idempotent(self, line_id: str, key: str) -> IdempotencyRecord | None:
+        """The stored answer for an idempotency key on a line, if any."""
+
+    @abstractmethod
+    def line_settings(self, line_id: str) -> dict[int, dict[str, float]]:
+        """The latest measured inputs per stage on a line."""
+
+    @abstractmethod
+    def n_products(self) -> int:
+        """Products currently held (not expired)."""
+
+    @abstractmethod
+    def ping(self) -> bool:
+        """True if the backend answers."""
+
+    def close(self) -> None:  # noqa: B027 - optional hook
+        """Release connections."""
+
+
+class MemoryStateStore(StateStore):
+    """In-process store with TTL; expired entries are dropped as new posts arrive."""
+
+    def __init__(self, ttl_s: float) -> None:
+        super().__init__(ttl_s)
+        self._lock = threading.Lock()
+        # insertion order == expiry order, since every write moves the entry to the end
+        self._products: OrderedDict[tuple[str, str], tuple[int, str, float]] = OrderedDict()
+        self._idem: OrderedDict[tuple[str, str], tuple[str, float]] = OrderedDict()
+        self._lines: dict[str, dict[int, dict[str, float]]] = {}
+
+    def _purge(self, now: float) -> None:
+        for od in (self._products, self._idem):
+            while od:
+                key, val = next(iter(od.items()))
+                if val[-1] > now:
+                    break
+                od.popitem(last=False)
+
+    def load(self, line_id: str, product_id: str) -> tuple[ProductState | None, int]:
+        with self._lock:
+            entry = self._products.get((line_id, product_id))
+        if entry is None or entry[2] <= time.monotonic():
+            return None, 0
+        return ProductState.from_json(entry[1]), entry[0]
+
+    def commit(self, c: Commit) -> bool:
+        key = (c.state.line_id, c.state.product_id)
+        data = c.state.to_json()
+        now = time.monotonic()
+        with self._lock:
+            self._purge(now)
+            entry = self._products.get(key)
+            rev = entry[0] if entry is not None else 0
+            if rev != c.expected_rev:
+                return False
+            self._products[key] = (rev + 1, data, now + self.ttl_s)
+            self._products.move_to_end(key)
+            if c.idempotency_key is not None and c.idempotency is not None:
+                ikey = (c.state.line_id, c.idempotency_key)
+                self._idem[ikey] = (c.idempotency.to_json(), now + self.ttl_s)
+                self._idem.move_to_end(ikey)
+            self._lines.setdefault(c.state.line_id, {})[c.stage] = dict(c.stage_inputs)
+        return True
+
+    def idempotent(self, line_id: str, key: str) -> IdempotencyRecord | None:
+        with self._lock:
+            entry = self._idem.get((line_id, key))
+        if entry is None or entry[1] <= time.monotonic():
+            return None
+        return IdempotencyRecord.from_json(entry[0])
+
+    def line_settings(self, line_id: str) -> dict[int, dict[str, float]]:
+        with self._lock:
+            return {k: dict(v) for k, v in self._lines.get(line_id, {}).items()}
+
+    def n_products(self) -> int:
+        now = time.monotonic()
+        with self._lock:
+            self._purge(now)
+            return len(self._products)
+
+    def ping(self) -> bool:
+        return True
+
+
+# KEYS: product hash, idempotency key, line-settings hash, products zset
+# ARGV: expected rev, state JSON, ttl ms, idempotency JSON or '', stage, stage inputs JSON,
+#       zset member, expiry score (ms since epoch)
+_COMMIT_LUA = """
+local cur = redis.call('HGET', KEYS[1], 'rev')
+if not cur then cur = '0' end
+if cur ~= ARGV[1] then return 0 end
+redis.call('HSET', KEYS[1], 'rev', tostring(tonumber(cur) + 1), 'data', ARGV[2])
+redis.call('PEXPIRE', KEYS[1], ARGV[3])
+if ARGV[4] ~= '' then redis.call('SET', KEYS[2], ARGV[4], 'PX', ARGV[3]) end
+redis.call('HSET', KEYS[3], ARGV[5], ARGV[6])
+redis.call('PEXPIRE', KEYS[3], ARGV[3])
+redis.call('ZADD', KEYS[4], ARGV[8], ARGV[7])
+return 1
+"""
+
+
+class RedisStateStore(StateStore):
+    """Redis-backed store shared by replicas.
+
+    Keys (all under one hash tag ``{namespace}``, so they share a cluster slot)::
+
+        {ns}:product:<line>|<product>   hash {rev, data}            PEXPIRE ttl
+        {ns}:idem:<line>|<key>          JSON idempotency record     PX ttl
+        {ns}:line:<line>                hash stage -> inputs JSON   PEXPIRE ttl
+        {ns}:products                   zset <line>|<product> -> expiry (ms), for counting
+
+    Line and product ids cannot contain ``|`` (see ``contracts.ID_PATTERN``), so the keys
+    are unambiguous.  A commit is one Lua script: compare the revision, write state,
+    idempotency record, line settings and expiry together, or nothing.
+    """
+
+    def __init__(self, url: str, ttl_s: float, namespace: str = "koopline") -> None:
+        super().__init__(ttl_s)
+        import redis
+
+        self._redis_mod = redis
+        self._r = redis.Redis.from_url(url, socket_timeout=2.0, socket_connect_timeout=2.0,
+                                       health_check_interval=30)
+        self._ns = "{" + namespace + "}"
+        self._commit = self._r.register_script(_COMMIT_LUA)
+        self.url = url
+
+    def _key(self, kind: str, line_id: str, rest: str | None = None) -> str:
+        return f"{self._ns}:{kind}:{line_id}" + (f"|{rest}" if rest is not None else "")
+
+    def _call(self, fn, *a, **kw):
+        try:
+            return fn(*a, **kw)
+        except self._redis_mod.RedisError as e:
+            raise StateStoreError(f"state store (Redis) unavailable: {e}") from None
+
+    def load(self, line_id: str, product_id: str) -> tuple[ProductState | None, int]:
+        rev, data = self._call(self._r.hmget, self._key("product", line_id, product_id),
+                               ["rev", "data"])
+        if rev is None or data is None:
+            return None, 0
+        return ProductState.from_json(data), int(rev)
+
+    def commit(self, c: Commit) -> bool:
+        line, pid = c.state.line_id, c.state.product_id
+        ttl_ms = max(1, int(self.ttl_s * 1000))
+        idem_key = (self._key("idem", line, c.idempotency_key)
+                    if c.idempotency_key is not None else self._key("idem", line, "-"))
+        idem = c.idempotency.to_json() if (c.idempotency and c.idempotency_key) else ""
+        ok = self._call(
+            self._commit,
+            keys=[self._key("product", line, pid), idem_key, self._key("line", line),
+                  f"{self._ns}:products"],
+            args=[str(c.expected_rev), c.state.to_json(), ttl_ms, idem, str(c.stage),
+                  json.dumps(c.stage_inputs), f"{line}|{pid}", int(time.time() * 1000) + ttl_ms],
+        )
+        return bool(ok)
+
+    def idempotent(self, line_id: str, key: str) -> IdempotencyRecord | None:
+        raw = self._call(self._r.get, self._key("idem", line_id, key))
+        return IdempotencyRecord.from_json(raw) if raw is not None else None
+
+    def line_settings(self, line_id: str) -> dict[int, dict[str, float]]:
+        raw = self._call(self._r.hgetall, self._key("line", line_id))
+        return {int(k): json.loads(v) for k, v in raw.items()}
+
+    def n_products(self) -> int:
+        z = f"{self._ns}:products"
+        pipe = self._r.pipeline(transaction=True)
+        pipe.zremrangebyscore(z, "-inf", int(time.time() * 1000))
+        pipe.zcard(z)
+        return int(self._call(pipe.execute)[1])
+
+    def ping(self) -> bool:
+        try:
+            return bool(self._r.ping())
+        except self._redis_mod.RedisError:
+            return False
+
+    def close(self) -> None:
+        self._r.close()
+
+
+def make_store(backend: str, *, ttl_s: float, redis_url: str = "", namespace: str = "koopline"
+               ) -> StateStore:
+    """The store a service's settings ask for."""
+    if backend == "memory":
+        return MemoryStateStore(ttl_s)
+    if backend == "redis":
+        store = RedisStateStore(redis_url, ttl_s, namespace)
+        if not store.ping():
+            raise StateStoreError(f"KOOPLINE_STATE_BACKEND=redis but {redis_url} does not answer")
+        return store
+    raise ValueError(f"unknown state backend {backend!r}; use 'memory' or 'redis'")
