@@ -1,9 +1,222 @@
-"""`koopline` sub-commands of the model_store area (heavy imports stay inside the handlers)."""
+"""`koopline model ...`: train, evaluate, and manage the bundle registry.
+
+Heavy imports (torch, scikit-learn, matplotlib) stay inside the handlers; the registry
+commands never load torch.
+"""
 
 from __future__ import annotations
 
 import argparse
+import json
+from pathlib import Path
+
+__all__ = ["register"]
+
+
+def _registry(args):
+    from model_store.registry import Registry
+
+    return Registry(args.registry)
+
+
+def _overrides(args) -> dict:
+    """SDK settings from --config FILE and --set key=value (values parsed as JSON)."""
+    out: dict = {}
+    if getattr(args, "config", None):
+        p = Path(args.config)
+        if not p.is_file():
+            raise FileNotFoundError(f"config file {p} does not exist")
+        try:
+            out.update(json.loads(p.read_text()))
+        except json.JSONDecodeError as e:
+            raise ValueError(f"{p}: not valid JSON ({e})") from None
+    for item in getattr(args, "set", None) or []:
+        if "=" not in item:
+            raise ValueError(f"--set {item!r}: expected KEY=VALUE, e.g. --set max_epochs=50")
+        k, v = item.split("=", 1)
+        try:
+            out[k] = json.loads(v)
+        except json.JSONDecodeError:
+            out[k] = v
+    if getattr(args, "epochs", None):
+        out["max_epochs"] = args.epochs
+    if out:
+        from pydantic import ValidationError
+
+        from model_store.sdk import SDKConfig
+
+        try:
+            SDKConfig.model_validate(out)
+        except ValidationError as e:
+            raise ValueError(f"invalid SDK settings: {e}") from None
+    return out
+
+
+def _cmd_train(args) -> int:
+    from model_store.dataset import load_dataset
+    from model_store.training import train_bundle
+
+    overrides = _overrides(args) if args.kind == "sdk" else {}
+    train = load_dataset(args.data, args.schema, check_ranges=not args.no_range_check)
+    test = load_dataset(args.test, train.schema) if args.test else None
+    res = train_bundle(train, args.out, kind=args.kind, seed=args.seed, overrides=overrides,
+                       test=test, version=args.version)
+    print(f"bundle written to {res.bundle_path} ({res.fit_seconds:.1f} s, {res.epochs} epochs)")
+    if args.publish:
+        reg = _registry(args)
+        v = reg.publish(res.bundle_path)
+        print(f"published {v} to {reg.root}")
+        if args.activate:
+            reg.activate(v)
+            print(f"active: {v}")
+    return 0
+
+
+def _cmd_train_reference(args) -> int:
+    from model_store.training import train_reference
+
+    versions = train_reference(args.train, args.test, _registry(args), args.results,
+                               _overrides(args))
+    for kind, v in versions.items():
+        print(f"{kind}: {v}")
+    print(f"active: {versions['sdk']}")
+    return 0
+
+
+def _cmd_evaluate(args) -> int:
+    from model_store.dataset import load_dataset
+    from model_store.evaluate import MODELS, evaluate, plot_predictions, write_report
+    from model_store.training import R2R_SDK_DEFAULTS
+
+    models = [m.strip() for m in args.models.split(",") if m.strip()]
+    unknown = [m for m in models if m not in MODELS]
+    if unknown:
+        raise ValueError(f"unknown models {unknown}; choose from {', '.join(MODELS)}")
+    if args.seeds < 1:
+        raise ValueError("--seeds must be ≥ 1")
+    train = load_dataset(args.train, args.schema)
+    test = load_dataset(args.test, train.schema)
+    overrides = {**R2R_SDK_DEFAULTS, **_overrides(args)}
+    keep: dict = {}
+    report = evaluate(train, test, models, range(args.seeds), overrides, keep=keep)
+    extra = {"train": str(args.train), "test": str(args.test), "n_train": len(train),
+             "n_test": len(test), "sdk_config": overrides}
+    jpath, mpath = write_report(report, args.out, extra=extra, name=args.name)
+    png = plot_predictions(test, keep, Path(args.out) / f"{args.name}_fig4.png")
+    print(mpath.read_text())
+    print(f"wrote {jpath}, {mpath}, {png}")
+    return 0
+
+
+def _cmd_list(args) -> int:
+    rows = _registry(args).list()
+    if not rows:
+        print(f"no bundles in {_registry(args).root}")
+    for s in rows:
+        flag = "*" if s.active else " "
+        if s.problem:
+            print(f"{flag} {s.version}  BROKEN: {s.problem}")
+        else:
+            print(f"{flag} {s.version}  {s.kind:<7} {s.line}  {s.created}")
+    return 0
+
+
+def _cmd_show(args) -> int:
+    from model_store.training import describe
+
+    reg = _registry(args)
+    version = args.version or reg.active_version()
+    if version is None:
+        raise ValueError(f"no active bundle in {reg.root}; name a version")
+    b = reg.open(version, verify=False)
+    print(json.dumps(json.loads(b.manifest.model_dump_json()), indent=2) if args.json else describe(b))
+    return 0
+
+
+def _cmd_verify(args) -> int:
+    b = _registry(args).verify(args.version)
+    print(f"{b.version}: OK ({len(b.manifest.files)} files, content {b.content_hash[:16]})")
+    return 0
+
+
+def _cmd_activate(args) -> int:
+    _registry(args).activate(args.version)
+    print(f"active: {args.version}")
+    return 0
+
+
+def _cmd_publish(args) -> int:
+    reg = _registry(args)
+    v = reg.publish(Path(args.bundle))
+    print(f"published {v} to {reg.root}")
+    if args.activate:
+        reg.activate(v)
+        print(f"active: {v}")
+    return 0
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    """Add this area's sub-commands to the top-level parser."""
+    """Add `koopline model ...` to the top-level parser."""
+    p = sub.add_parser("model", help="train, evaluate and manage model bundles")
+    msub = p.add_subparsers(dest="model_command", metavar="ACTION", required=True)
+
+    def with_registry(q):
+        q.add_argument("--registry", type=Path, default=None,
+                       help="bundle store directory (default: $KOOPLINE_MODEL_STORE or model_store/bundles)")
+        return q
+
+    def with_sdk_settings(q):
+        q.add_argument("--config", help="JSON file of SDK settings (see model_store.sdk.SDKConfig)")
+        q.add_argument("--set", action="append", metavar="KEY=VALUE",
+                       help="one SDK setting, e.g. --set latent_dim=20 (repeatable)")
+        q.add_argument("--epochs", type=int, help="maximum epochs (early stopping may end sooner)")
+
+    q = with_registry(msub.add_parser("train", help="train a model on a dataset and write a bundle"))
+    q.add_argument("--data", required=True, type=Path, help="dataset directory or .parquet/.csv file")
+    q.add_argument("--schema", type=Path, help="stage schema JSON (default: schema.json beside the data)")
+    q.add_argument("--out", required=True, type=Path, help="bundle directory to create")
+    q.add_argument("--kind", choices=["sdk", "linear"], default="sdk")
+    q.add_argument("--test", type=Path, help="held-out dataset: its scores go into the manifest")
+    q.add_argument("--seed", type=int, default=0)
+    q.add_argument("--version", help="bundle version (default: <kind>-<time>-<hash>)")
+    q.add_argument("--publish", action="store_true", help="publish to the registry afterwards")
+    q.add_argument("--activate", action="store_true", help="with --publish: make it active")
+    q.add_argument("--no-range-check", action="store_true", help="accept values outside physical ranges")
+    with_sdk_settings(q)
+    q.set_defaults(func=_cmd_train)
+
+    q = with_registry(msub.add_parser(
+        "train-reference", help="train, publish and activate the reference R2R bundles (sdk, linear)"))
+    q.add_argument("--train", type=Path, default=Path("data/r2r/train"))
+    q.add_argument("--test", type=Path, default=Path("data/r2r/test"))
+    q.add_argument("--results", type=Path, default=Path("bench/results"), help="where training.json goes")
+    with_sdk_settings(q)
+    q.set_defaults(func=_cmd_train_reference)
+
+    q = msub.add_parser("evaluate", help="Table-1 comparison of all models over several seeds")
+    q.add_argument("--train", type=Path, default=Path("data/r2r/train"))
+    q.add_argument("--test", type=Path, default=Path("data/r2r/test"))
+    q.add_argument("--schema", type=Path)
+    q.add_argument("--models", default="sdk,ann,rf,linear,hybrid")
+    q.add_argument("--seeds", type=int, default=10)
+    q.add_argument("--out", type=Path, default=Path("bench/results"))
+    q.add_argument("--name", default="prediction", help="report file stem")
+    with_sdk_settings(q)
+    q.set_defaults(func=_cmd_evaluate)
+
+    q = with_registry(msub.add_parser("list", help="list published bundles (* = active)"))
+    q.set_defaults(func=_cmd_list)
+    q = with_registry(msub.add_parser("show", help="describe a bundle (default: the active one)"))
+    q.add_argument("version", nargs="?")
+    q.add_argument("--json", action="store_true", help="print the manifest")
+    q.set_defaults(func=_cmd_show)
+    q = with_registry(msub.add_parser("verify", help="check every hash and the weights of a bundle"))
+    q.add_argument("version")
+    q.set_defaults(func=_cmd_verify)
+    q = with_registry(msub.add_parser("activate", help="make a published bundle the active one"))
+    q.add_argument("version")
+    q.set_defaults(func=_cmd_activate)
+    q = with_registry(msub.add_parser("publish", help="publish a bundle directory to the registry"))
+    q.add_argument("bundle", type=Path)
+    q.add_argument("--activate", action="store_true")
+    q.set_defaults(func=_cmd_publish)

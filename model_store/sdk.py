@@ -67,7 +67,9 @@ class SDKConfig(BaseModel):
     val_fraction: float = Field(default=0.1, gt=0, lt=0.5, description="shuffled validation split")
     lr_decay: float = Field(default=0.5, gt=0, le=1, description="LR factor on a validation plateau")
     seed: int = 0
-    threads: int | None = Field(default=None, ge=1, description="torch CPU threads (None: torch's)")
+    threads: int | None = Field(
+        default=1, ge=1, description="torch CPU threads; 1 is fastest for these small networks "
+        "(more threads only add contention); None: torch's default")
     progress: bool = True
 
     @model_validator(mode="after")

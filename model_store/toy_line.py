@@ -7,12 +7,14 @@ so code that must work for any line can be checked on it.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 from model_store.dataset import LineDataset
 from model_store.schema import StageSchema
 
-__all__ = ["press_bake_data", "press_bake_schema"]
+__all__ = ["press_bake_data", "press_bake_schema", "write_press_bake_dataset"]
 
 
 def press_bake_schema() -> StageSchema:
@@ -71,3 +73,29 @@ def press_bake_data(n_batches: int = 20, per_batch: int = 50, seed: int = 0) -> 
             "force": force, "dwell": dwell, "die_temp": die, "thickness": thick,
             "oven_temp": oven, "belt_speed": belt, "hardness": hard, "final_thickness": final}
     return LineDataset.from_columns(press_bake_schema(), cols, source=f"press-bake(seed={seed})")
+
+
+def write_press_bake_dataset(dest, *, fmt: str = "csv", **kw) -> Path:
+    """Write press_bake_data(**kw) as a dataset directory (dataset.<fmt> + schema.json)."""
+    import pyarrow as pa
+
+    data = press_bake_data(**kw)
+    schema = data.schema
+    cols = {schema.id_column: data.ids, schema.group_column: data.groups}
+    for name in [*schema.input_names, *schema.quality_names]:
+        cols[name] = data.column(name)
+    table = pa.table(cols)
+    dest = Path(dest)
+    dest.mkdir(parents=True, exist_ok=True)
+    if fmt == "csv":
+        import pyarrow.csv as pacsv
+
+        pacsv.write_csv(table, dest / "dataset.csv")
+    elif fmt == "parquet":
+        import pyarrow.parquet as pq
+
+        pq.write_table(table, dest / "dataset.parquet")
+    else:
+        raise ValueError(f"unknown format {fmt!r} (csv or parquet)")
+    schema.save(dest / "schema.json")
+    return dest

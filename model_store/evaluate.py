@@ -1,0 +1,260 @@
+"""The Table-1 comparison: every model trained over several seeds, scored on held-out data.
+
+Scores are RMSE per ``"<stage name>.<quality>"`` on normalised data (each quality divided
+by its training-set standard deviation), mean ± std over seeds, as in the paper's Table 1.
+For qualities whose controller target tracks an upstream quality (R2R: l2, l3 track l1),
+the error of the predicted deviation (e.g. l2 − l1) is also reported in physical units,
+because that is what the feed-forward controller acts on.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import logging
+import os
+import platform
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from model_store.dataset import LineDataset
+from model_store.schema import StageSchema
+
+__all__ = ["MODELS", "EvaluationReport", "deviation_keys", "evaluate", "machine_info", "make_model",
+           "normalised_rmse", "write_report"]
+
+log = logging.getLogger(__name__)
+
+MODELS = ("sdk", "ann", "rf", "linear", "hybrid")
+
+
+def machine_info() -> dict:
+    """Cores and CPU model of this machine (for results files)."""
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return {"cores": cores, "cpu": cpu, "platform": platform.platform()}
+
+
+def timestamp() -> str:
+    return _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
+
+
+def make_model(name: str, schema: StageSchema, seed: int, sdk_overrides: dict | None = None):
+    """A fresh, unfitted model by name (one of :data:`MODELS`)."""
+    from model_store import baselines
+
+    if name == "sdk":
+        from model_store.sdk import SDKRegressor
+
+        return SDKRegressor(schema, **{"progress": False, **(sdk_overrides or {}), "seed": seed})
+    factories: dict[str, Callable] = {"ann": baselines.StagewiseANN, "rf": baselines.StagewiseRF,
+                                      "linear": baselines.LinearSoV, "hybrid": baselines.R2RHybrid}
+    if name not in factories:
+        raise ValueError(f"unknown model {name!r}; known: {', '.join(MODELS)}")
+    return factories[name](schema, seed=seed)
+
+
+def normalised_rmse(pred: list[np.ndarray], truth: LineDataset, scale: list[np.ndarray]) -> dict[str, float]:
+    """RMSE per "<stage>.<quality>" of `pred` against `truth`, divided by `scale` (per quality)."""
+    out = {}
+    for k, st in enumerate(truth.schema.stages):
+        err = np.sqrt(((pred[k] - truth.Y[k]) ** 2).mean(axis=0)) / scale[k]
+        for j, q in enumerate(st.quality_names):
+            out[truth.schema.quality_key(k + 1, q)] = float(err[j])
+    return out
+
+
+def deviation_keys(schema: StageSchema) -> list[tuple[str, int, int, int, int]]:
+    """(label, stage, index, source stage, source index) of every 'track' quality target."""
+    out = []
+    for k, st in enumerate(schema.stages):
+        for j, q in enumerate(st.qualities):
+            if q.target.kind == "track":
+                sk = schema.stage_of(q.target.quality) - 1
+                sj = schema.stages[sk].quality_names.index(q.target.quality)
+                out.append((f"{q.name}-{q.target.quality}", k, j, sk, sj))
+    return out
+
+
+def deviation_errors(pred: list[np.ndarray], truth: LineDataset) -> dict[str, dict[str, float]]:
+    """Errors of predicted tracked deviations (e.g. l2 − l1), physical units."""
+    out = {}
+    for label, k, j, sk, sj in deviation_keys(truth.schema):
+        e = (pred[k][:, j] - pred[sk][:, sj]) - (truth.Y[k][:, j] - truth.Y[sk][:, sj])
+        true_dev = truth.Y[k][:, j] - truth.Y[sk][:, sj]
+        out[label] = {"rmse": float(np.sqrt(np.mean(e**2))), "max_abs": float(np.max(np.abs(e))),
+                      "true_std": float(np.std(true_dev)),
+                      "unit": truth.schema.stages[k].qualities[j].unit}
+    return out
+
+
+@dataclass
+class EvaluationReport:
+    """Scores of each model: per key a list over seeds."""
+
+    keys: list[str]
+    seeds: list[int]
+    rmse: dict[str, dict[str, list[float]]] = field(default_factory=dict)
+    deviation: dict[str, dict[str, list[dict]]] = field(default_factory=dict)
+    fit_seconds: dict[str, list[float]] = field(default_factory=dict)
+    skipped: dict[str, str] = field(default_factory=dict)
+
+    def summary(self) -> dict:
+        models = {
+            m: {k: {"rmse_mean": float(np.mean(v)), "rmse_std": float(np.std(v))} for k, v in per.items()}
+            for m, per in self.rmse.items()
+        }
+        dev = {
+            m: {lab: {"rmse_mean": float(np.mean([r["rmse"] for r in rows])),
+                      "rmse_std": float(np.std([r["rmse"] for r in rows])),
+                      "max_abs_mean": float(np.mean([r["max_abs"] for r in rows])),
+                      "true_std": rows[0]["true_std"], "unit": rows[0]["unit"]}
+                for lab, rows in per.items()}
+            for m, per in self.deviation.items()
+        }
+        return {"models": models, "deviation_error": dev,
+                "fit_s_mean": {m: float(np.mean(v)) for m, v in self.fit_seconds.items()},
+                "seeds": self.seeds, "skipped": self.skipped}
+
+
+def evaluate(train: LineDataset, test: LineDataset, models: tuple[str, ...] | list[str] = MODELS,
+             seeds: list[int] | range = range(10), sdk_overrides: dict | None = None,
+             progress: bool = True, keep: dict | None = None) -> EvaluationReport:
+    """Fit every model once per seed on `train`, score it on `test`.
+
+    Deterministic models (``linear``) are fitted once.  A model that does not apply to the
+    line (the R2R hybrid on another line) is skipped with the reason.  `keep`, if a dict,
+    receives the seed-0 (first seed) predictions per model for plotting.
+    """
+    from tqdm.auto import tqdm
+
+    from model_store.sdk import Normaliser
+
+    scale = Normaliser.fit(train.X, train.Y).y_std
+    report = EvaluationReport(list(normalised_rmse(train.Y, train, scale)), list(seeds))
+    jobs = [(m, s) for m in models for s in (list(seeds)[:1] if m == "linear" else seeds)]
+    for name, seed in tqdm(jobs, desc="evaluate", disable=not progress):
+        try:
+            model = make_model(name, train.schema, seed, sdk_overrides)
+        except ValueError as e:
+            report.skipped[name] = str(e)
+            continue
+        t0 = time.perf_counter()
+        model.fit(train)
+        report.fit_seconds.setdefault(name, []).append(time.perf_counter() - t0)
+        pred = model.predict(test)
+        for key, v in normalised_rmse(pred, test, scale).items():
+            report.rmse.setdefault(name, {}).setdefault(key, []).append(v)
+        for lab, v in deviation_errors(pred, test).items():
+            report.deviation.setdefault(name, {}).setdefault(lab, []).append(v)
+        if keep is not None and name not in keep:
+            keep[name] = pred
+        log.info("%s seed %d: %s", name, seed, {k: round(v[-1], 4) for k, v in report.rmse[name].items()})
+    return report
+
+
+def write_report(report: EvaluationReport, out_dir: str | Path, *, extra: dict | None = None,
+                 name: str = "prediction") -> tuple[Path, Path]:
+    """Write ``<name>.json`` and ``<name>.md`` (Table-1 style) to `out_dir`."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    s = report.summary()
+    doc = {**s, **(extra or {}), "machine": machine_info(), "timestamp": timestamp()}
+    jpath = out_dir / f"{name}.json"
+    jpath.write_text(json.dumps(doc, indent=2) + "\n")
+
+    keys = report.keys
+    data_models = [m for m in s["models"] if m != "hybrid"]
+    best = {k: min(data_models, key=lambda m: s["models"][m][k]["rmse_mean"]) for k in keys} if data_models else {}
+    lines = [
+        "# Prediction accuracy (Table-1 style)",
+        "",
+        f"Normalised test RMSE (divided by the training std of each quality), mean ± std over "
+        f"{len(report.seeds)} seeds; **bold**: best data-driven model. {doc['timestamp']}, "
+        f"{doc['machine']['cores']} cores, {doc['machine']['cpu']}.",
+        "",
+        "| model | " + " | ".join(keys) + " | fit s |",
+        "|---|" + "---|" * (len(keys) + 1),
+    ]
+    for m, per in s["models"].items():
+        cells = []
+        for k in keys:
+            c = f"{per[k]['rmse_mean']:.4f} ± {per[k]['rmse_std']:.4f}"
+            cells.append(f"**{c}**" if best.get(k) == m else c)
+        lines.append(f"| {m} | " + " | ".join(cells) + f" | {s['fit_s_mean'][m]:.1f} |")
+    if s["deviation_error"]:
+        first = next(iter(s["deviation_error"].values()))
+        labs = list(first)
+        lines += ["", "Error of the predicted tracked deviations (what the controller cancels), "
+                  "physical units: RMSE mean ± std over seeds (in brackets: mean over seeds of "
+                  "the max |error|); the header gives the std of the true deviation.", "",
+                  "| model | " + " | ".join(
+                      f"{lab} [{first[lab]['unit']}] (std {first[lab]['true_std']:.1f})" for lab in labs)
+                  + " |",
+                  "|---|" + "---|" * len(labs)]
+        for m, per in s["deviation_error"].items():
+            lines.append(f"| {m} | " + " | ".join(
+                f"{per[lab]['rmse_mean']:.2f} ± {per[lab]['rmse_std']:.2f} ({per[lab]['max_abs_mean']:.1f})"
+                for lab in labs) + " |")
+    for m, why in s["skipped"].items():
+        lines += ["", f"Skipped {m}: {why}"]
+    for section, body in (extra or {}).get("markdown", {}).items():
+        lines += ["", f"## {section}", "", body]
+    mpath = out_dir / f"{name}.md"
+    mpath.write_text("\n".join(lines) + "\n")
+    return jpath, mpath
+
+
+def plot_predictions(test: LineDataset, preds: dict[str, list[np.ndarray]], path: str | Path,
+                     *, max_points: int = 1500) -> Path:
+    """Fig.-4 style: predictions vs ground truth over the test products, one panel per
+    quality (and per tracked deviation)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    schema = test.schema
+    panels = [(schema.quality_key(k + 1, q), k, j) for k, st in enumerate(schema.stages)
+              for j, q in enumerate(st.quality_names)]
+    devs = deviation_keys(schema)
+    n = len(panels) + len(devs)
+    ncol = 2
+    fig, axes = plt.subplots((n + 1) // ncol, ncol, figsize=(12, 2.4 * ((n + 1) // ncol)), squeeze=False)
+    idx = np.arange(min(len(test), max_points))
+    styles = {"sdk": ("tab:red", 1.2), "linear": ("tab:green", 0.8), "ann": ("tab:orange", 0.8),
+              "rf": ("tab:purple", 0.8), "hybrid": ("tab:blue", 0.8)}
+    for ax, (title, k, j) in zip(axes.flat, panels, strict=False):
+        ax.plot(idx, test.Y[k][idx, j], color="k", lw=1.5, label="ground truth")
+        for m, p in preds.items():
+            c, lw = styles.get(m, (None, 0.8))
+            ax.plot(idx, p[k][idx, j], color=c, lw=lw, label=m, alpha=0.85)
+        ax.set_title(f"{title} [{schema.stages[k].qualities[j].unit}]", fontsize=9)
+    for ax, (lab, k, j, sk, sj) in zip(list(axes.flat)[len(panels):], devs, strict=False):
+        ax.plot(idx, test.Y[k][idx, j] - test.Y[sk][idx, sj], color="k", lw=1.5, label="ground truth")
+        for m, p in preds.items():
+            c, lw = styles.get(m, (None, 0.8))
+            ax.plot(idx, p[k][idx, j] - p[sk][idx, sj], color=c, lw=lw, label=m, alpha=0.85)
+        ax.set_title(f"deviation {lab} [{schema.stages[k].qualities[j].unit}]", fontsize=9)
+    for ax in list(axes.flat)[n:]:
+        ax.set_visible(False)
+    axes.flat[0].legend(fontsize=7, ncol=3)
+    for ax in axes[-1]:
+        ax.set_xlabel("test product index")
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -1,0 +1,162 @@
+"""Training jobs: fit a model on a dataset, write it as a bundle, publish the reference set.
+
+The reference bundles shipped in ``model_store/bundles`` are reproduced by one command::
+
+    koopline model train-reference            # data/r2r/train and data/r2r/test
+
+which trains the SDK (seed 0, the R2R defaults) and the linear stream-of-variation model
+on the training campaign, scores both on the test trials (metrics go into the manifests),
+publishes them to the registry, makes the SDK bundle active and writes
+``bench/results/training.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import resource
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from model_store.bundle import Bundle
+from model_store.dataset import LineDataset, load_dataset
+from model_store.registry import Registry
+
+__all__ = ["R2R_SDK_DEFAULTS", "TrainResult", "describe", "train_bundle", "train_reference"]
+
+log = logging.getLogger(__name__)
+
+PROJECT = Path(__file__).resolve().parents[1]
+
+# The R2R reference settings: the paper's latent 40 and loss weights (SDKConfig defaults);
+# batch and epochs sized for the 5-minute / 2-core training budget.
+R2R_SDK_DEFAULTS: dict = {"batch_size": 512, "max_epochs": 300, "patience": 30}
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    bundle_path: Path
+    fit_seconds: float
+    epochs: int
+    metrics: dict
+
+
+def peak_rss_mb() -> float:
+    """Peak resident memory of this process so far [MB]."""
+    kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return kb / 1024 if sys.platform != "darwin" else kb / 2**20
+
+
+def _fit(kind: str, train: LineDataset, overrides: dict, seed: int):
+    from model_store.evaluate import make_model
+
+    model = make_model(kind, train.schema, seed, {"progress": True, **overrides})
+    t0 = time.perf_counter()
+    model.fit(train)
+    return model, time.perf_counter() - t0
+
+
+def _test_metrics(model, train: LineDataset, test: LineDataset | None) -> dict:
+    if test is None:
+        return {}
+    from model_store.evaluate import deviation_errors, normalised_rmse
+    from model_store.sdk import Normaliser
+
+    pred = model.predict(test)
+    return {"test_nrmse": normalised_rmse(pred, test, Normaliser.fit(train.X, train.Y).y_std),
+            "test_deviation_error": deviation_errors(pred, test),
+            "test_data_fingerprint": test.fingerprint}
+
+
+def train_bundle(train: LineDataset, out: str | Path, *, kind: str = "sdk", seed: int = 0,
+                 overrides: dict | None = None, test: LineDataset | None = None,
+                 version: str | None = None) -> TrainResult:
+    """Fit a model of `kind` ('sdk' or 'linear') on `train` and write it as a bundle at `out`."""
+    from model_store.baselines import export_linear_bundle
+    from model_store.sdk import export_bundle
+
+    if kind not in ("sdk", "linear"):
+        raise ValueError(f"bundles can be made of kind 'sdk' or 'linear', not {kind!r}")
+    model, secs = _fit(kind, train, overrides or {}, seed)
+    metrics = _test_metrics(model, train, test)
+    if kind == "sdk":
+        path = export_bundle(model, out, data_fingerprint=train.fingerprint, metrics=metrics,
+                             version=version)
+        epochs = len(model.history_)
+    else:
+        path = export_linear_bundle(model, out, data_fingerprint=train.fingerprint,
+                                    metrics=metrics, version=version)
+        epochs = 0
+    log.info("trained %s in %.1f s; bundle %s", kind, secs, path)
+    return TrainResult(Path(path), secs, epochs, metrics)
+
+
+def train_reference(train_dir: str | Path = PROJECT / "data/r2r/train",
+                    test_dir: str | Path | None = PROJECT / "data/r2r/test",
+                    registry: Registry | None = None, results_dir: str | Path | None = PROJECT / "bench/results",
+                    overrides: dict | None = None) -> dict[str, str]:
+    """Train, publish and activate the reference bundles; returns kind -> version."""
+    from model_store.evaluate import machine_info, timestamp
+
+    registry = registry or Registry()
+    train = load_dataset(train_dir)
+    test = load_dataset(test_dir) if test_dir is not None else None
+    line = train.schema.line
+    overrides = {**R2R_SDK_DEFAULTS, **(overrides or {})}
+    versions: dict[str, str] = {}
+    timings: dict[str, TrainResult] = {}
+    with tempfile.TemporaryDirectory(prefix="koopline-staging-") as tmp:
+        for kind in ("sdk", "linear"):
+            version = f"{line}-{kind}-{train.fingerprint[:10]}"
+            res = train_bundle(train, Path(tmp) / kind, kind=kind, seed=0,
+                               overrides=overrides if kind == "sdk" else {}, test=test, version=version)
+            size = sum(p.stat().st_size for p in res.bundle_path.rglob("*") if p.is_file())
+            log.info("%s bundle: %.2f MB", kind, size / 1e6)
+            versions[kind] = registry.publish(res.bundle_path)
+            timings[kind] = res
+    registry.activate(versions["sdk"])
+    if results_dir is not None:
+        sdk = timings["sdk"]
+        doc = {"train_s": round(sdk.fit_seconds, 2), "peak_rss_mb": round(peak_rss_mb(), 1),
+               "epochs": sdk.epochs, "n_products": len(train), "dataset": str(train_dir),
+               "data_fingerprint": train.fingerprint, "sdk_config": overrides,
+               "linear_train_s": round(timings["linear"].fit_seconds, 3),
+               "bundles": versions, "machine": machine_info(), "timestamp": timestamp()}
+        out = Path(results_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "training.json").write_text(json.dumps(doc, indent=2) + "\n")
+        (out / "training.md").write_text(
+            "# SDK training cost\n\n"
+            f"`koopline model train-reference` on {len(train)} products ({train_dir}): "
+            f"{doc['train_s']} s wall for {doc['epochs']} epochs (early stopping), peak RSS "
+            f"{doc['peak_rss_mb']} MB, {doc['machine']['cores']} cores "
+            f"({doc['machine']['cpu']}), {doc['timestamp']}. Target: ≤ 300 s, ≤ 4 GB.\n\n"
+            f"Published bundles: {', '.join(versions.values())} (active: {versions['sdk']}).\n")
+    return versions
+
+
+def describe(bundle: Bundle) -> str:
+    """Human-readable summary of a bundle (for `koopline model show`)."""
+    m = bundle.manifest
+    lines = [f"version:      {m.version}", f"kind:         {m.kind}", f"line:         {m.schema.line}",
+             f"created:      {m.created}", f"content hash: {bundle.content_hash}",
+             f"latent dims:  {m.latent_dims}", f"data:         {m.data_fingerprint or '-'}",
+             "stages:"]
+    for k, (st, nom) in enumerate(zip(m.schema.stages, m.nominal_inputs, strict=True), start=1):
+        ins = ", ".join(f"{n}={nom[n]:.4g}" + ("*" if i.controllable else "")
+                        for n, i in zip(st.input_names, st.inputs, strict=True))
+        lines.append(f"  {k} {st.name}: X_nom [{ins}] -> {st.quality_names}")
+    lines.append("  (* controllable)")
+    nr = m.metrics.get("test_nrmse")
+    if nr:
+        lines.append("test normalised RMSE: " + ", ".join(f"{k}={v:.4f}" for k, v in nr.items()))
+    dv = m.metrics.get("test_deviation_error")
+    if dv:
+        lines.append("test deviation error: " + ", ".join(
+            f"{k} rmse={v['rmse']:.2f} {v['unit']}" for k, v in dv.items()))
+    lines.append("files: " + ", ".join(f"{p} ({(bundle.path / p).stat().st_size // 1024} KiB)"
+                                      for p in sorted(m.files)))
+    return "\n".join(lines)
