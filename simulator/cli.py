@@ -1,9 +1,166 @@
-"""`koopline` sub-commands of the simulator area (heavy imports stay inside the handlers)."""
+"""`koopline sim ...`: the simulator's sub-commands (heavy imports stay inside the handlers).
+
+- ``sim generate``: the training campaign as a dataset folder;
+- ``sim scenarios``: the three calibrated Γ1-disturbance test trials (uncontrolled);
+- ``sim schema``: the R2R stage schema as JSON;
+- ``sim plot``: a Fig.-6 style PNG of one trial of a dataset;
+- ``sim bench``: time the campaign and write ``bench/results/simulator.{json,md}``.
+"""
 
 from __future__ import annotations
 
 import argparse
+import logging
+
+log = logging.getLogger(__name__)
+
+
+def _positive_int(s: str) -> int:
+    try:
+        v = int(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {s!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {v}")
+    return v
+
+
+def _seed(s: str) -> int:
+    try:
+        v = int(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {s!r}") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {v}")
+    return v
+
+
+def _duration(s: str) -> float:
+    try:
+        v = float(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected seconds, got {s!r}") from None
+    if not (10.0 <= v <= 3600.0):
+        raise argparse.ArgumentTypeError(f"must be between 10 and 3600 s, got {s}")
+    return v
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add this area's sub-commands to the top-level parser."""
+    sim = sub.add_parser("sim", help="R2R plant simulator: datasets, scenarios, plots")
+    ss = sim.add_subparsers(dest="sim_command", metavar="SIM_COMMAND", required=True)
+
+    g = ss.add_parser("generate", help="simulate the training campaign into a dataset folder")
+    g.add_argument("--out", default="data/r2r/train", help="dataset folder (created)")
+    g.add_argument("--trials", type=_positive_int, default=200)
+    g.add_argument("--duration", type=_duration, default=100.0, help="seconds per trial")
+    g.add_argument("--seed", type=_seed, default=0)
+    g.add_argument("--workers", type=_positive_int, default=None,
+                   help="parallel processes (default: available cores)")
+    g.set_defaults(func=_generate)
+
+    s = ss.add_parser("scenarios", help="the three 300 s Gamma1-disturbance test trials")
+    s.add_argument("--out", default="data/r2r/test", help="dataset folder (created)")
+    s.add_argument("--seed", type=_seed, default=1)
+    s.add_argument("--workers", type=_positive_int, default=None)
+    s.set_defaults(func=_scenarios)
+
+    sc = ss.add_parser("schema", help="write the R2R stage schema (JSON)")
+    sc.add_argument("--out", required=True, help="output file")
+    sc.set_defaults(func=_schema)
+
+    p = ss.add_parser("plot", help="plot tensions, pitches and l3-l1 of one trial (PNG)")
+    p.add_argument("dataset", help="dataset folder")
+    p.add_argument("--trial", type=_seed, default=0)
+    p.add_argument("--out", required=True, help="PNG file")
+    p.set_defaults(func=_plot)
+
+    b = ss.add_parser("bench", help="time the training campaign, write bench/results")
+    b.add_argument("--trials", type=_positive_int, default=200)
+    b.add_argument("--duration", type=_duration, default=100.0)
+    b.add_argument("--workers", type=_positive_int, default=None)
+    b.add_argument("--out", default="bench/results", help="results folder")
+    b.set_defaults(func=_bench)
+
+
+def _check_out_dir(path: str):
+    from pathlib import Path
+
+    out = Path(path)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} exists and is not a folder")
+    return out
+
+
+def _generate(args) -> int:
+    import time
+
+    from simulator.campaign import run_scenarios
+    from simulator.dataset import write_dataset
+    from simulator.params import R2RParams
+    from simulator.scenarios import training_campaign
+
+    out = _check_out_dir(args.out)
+    p = R2RParams()
+    scenarios = training_campaign(p, args.trials, args.duration, args.seed)
+    t0 = time.perf_counter()
+    res = run_scenarios(p, scenarios, args.seed, workers=args.workers, progress=True)
+    wall = time.perf_counter() - t0
+    write_dataset(out, res, p, args.seed, "training", {"simulate_s": round(wall, 2)})
+    log.info("wrote %s: %d trials in %.1f s", out, len(res), wall)
+    print(f"{out}: {len(res)} trials x {args.duration:g} s simulated in {wall:.1f} s")
+    return 0
+
+
+def _scenarios(args) -> int:
+    from dataclasses import asdict
+
+    from simulator.campaign import disturbance_test_trials, run_scenarios
+    from simulator.dataset import write_dataset
+    from simulator.params import R2RParams
+
+    out = _check_out_dir(args.out)
+    p = R2RParams()
+    scenarios, cal = disturbance_test_trials(p, workers=args.workers)
+    res = run_scenarios(p, scenarios, args.seed, workers=args.workers, progress=True)
+    write_dataset(out, res, p, args.seed, "test", {"calibration": asdict(cal)})
+    from simulator.dataset import load_dataset
+
+    devs = load_dataset(out).manifest["max_pitch_deviation_um"]
+    print(f"{out}: 3 test trials, uncontrolled max |l_k - l1| = "
+          + ", ".join(f"{d:.1f}" for d in devs) + " um "
+          + f"(Gamma1 amplitudes {', '.join(f'{a:.2f}' for a in cal.amplitude_k)} K)")
+    return 0
+
+
+def _schema(args) -> int:
+    from pathlib import Path
+
+    from simulator.r2r_schema import r2r_schema
+
+    out = Path(args.out)
+    if out.is_dir():
+        raise ValueError(f"--out {out} is a folder; give a file name")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    r2r_schema().save(out)
+    print(out)
+    return 0
+
+
+def _plot(args) -> int:
+    from simulator.dataset import load_dataset
+    from simulator.plots import plot_trial
+
+    ds = load_dataset(args.dataset)
+    out = plot_trial(ds, args.trial, args.out)
+    print(out)
+    return 0
+
+
+def _bench(args) -> int:
+    from simulator.bench import run_benchmark
+
+    res = run_benchmark(args.trials, args.duration, args.workers, args.out)
+    print(f"generate {res['generate_trials']} trials in {res['generate_s']:.1f} s; "
+          f"uncontrolled max deviation {res['uncontrolled_max_dev_um']} um")
+    return 0

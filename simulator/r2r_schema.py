@@ -1,0 +1,107 @@
+"""The R2R line's stage schema, built in code from the simulator's own variable lists.
+
+Stage k is span k.  Inputs X_k are the paper's Table 2 plus each span's tension set point;
+qualities Y_k are the span tension t_k [N] and the pitch l_k [um].  Controllable inputs
+(decision variables of the feed-forward controller) and how a command reaches the plant:
+
+- ``t2_sp``, ``t3_sp`` [N]: the tension set points of spans 2 and 3.  The tension PI of the
+  span's downstream roller honours them in steady state (a lasting torque trim
+  Δu ≈ R·Δt on that roller).  A command sets the set point.
+- ``Gamma2``, ``Gamma3`` [degC]: chamber temperatures.  A command ΔΓ_k is applied to the
+  chamber's **set point** ``Gamma{k}_sp``, which the chamber follows with lag τ_c; the
+  measured Γ_k reaches it in steady state.
+
+:data:`COMMAND_CHANNEL` maps each controllable input to the plant channel it moves.
+"""
+
+from __future__ import annotations
+
+from model_store.schema import Input, Quality, QualityTarget, Stage, StageSchema
+from simulator.products import STAGE_INPUTS, STAGE_QUALITIES
+
+__all__ = ["COMMAND_CHANNEL", "r2r_schema"]
+
+COMMAND_CHANNEL: dict[str, str] = {
+    "t2_sp": "t2_sp",
+    "t3_sp": "t3_sp",
+    "Gamma2": "Gamma2_sp",
+    "Gamma3": "Gamma3_sp",
+}
+"""controllable input name -> the set-point channel of :class:`simulator.R2RPlant` it sets"""
+
+_ROLLER = {0: "unwind roller 0", 1: "master roller 1", 2: "roller 2", 3: "rewind/pull roller 3"}
+
+_TENSION_BOUNDS = (10.0, 90.0)
+_CHAMBER_BOUNDS = (25.0, 70.0)
+
+
+def _input(name: str) -> Input:
+    if name.startswith("dv"):
+        i = int(name[2])
+        return Input(name=name, unit="m/s", physical_range=(-0.5, 0.5),
+                     description=f"{_ROLLER[i]} speed minus the line-speed reference")
+    if name.startswith("v"):
+        i = int(name[1])
+        return Input(name=name, unit="m/s", physical_range=(-0.1, 1.0),
+                     description=f"{_ROLLER[i]} surface speed")
+    if name.startswith("u"):
+        i = int(name[1])
+        return Input(name=name, unit="N*m", physical_range=(-20.0, 20.0),
+                     description=f"{_ROLLER[i]} motor torque (limits ±10 N*m)")
+    if name.startswith("Gamma"):
+        k = int(name[5])
+        ctrl = k >= 2
+        return Input(
+            name=name, unit="degC", physical_range=(0.0, 150.0),
+            description=f"chamber {k} temperature"
+            + ("; a command moves the chamber set point (lag tau_c)" if ctrl else ""),
+            controllable=ctrl,
+            bounds=_CHAMBER_BOUNDS if ctrl else None,
+            max_delta=25.0 if ctrl else None,
+        )
+    if name.endswith("_sp"):
+        k = int(name[1])
+        ctrl = k >= 2
+        return Input(
+            name=name, unit="N", physical_range=(0.0, 200.0),
+            description=f"span {k} tension set point (tension PI of roller "
+            f"{[0, 2, 3][k - 1]})",
+            controllable=ctrl,
+            bounds=_TENSION_BOUNDS if ctrl else None,
+            max_delta=60.0 if ctrl else None,
+        )
+    raise ValueError(f"no schema entry for input {name!r}")
+
+
+def _quality(name: str) -> Quality:
+    k = int(name[1])
+    if name.startswith("t"):
+        return Quality(name=name, unit="N", physical_range=(-5.0, 300.0),
+                       description=f"span {k} web tension", weight=0.0)
+    tracks = k >= 2
+    return Quality(
+        name=name, unit="um", physical_range=(9.0e4, 1.1e5),
+        description=f"pitch of a printed repeat in span {k} (l0 = 1e5 um unstretched)",
+        target=QualityTarget(kind="track", quality="l1") if tracks else QualityTarget(),
+        weight=1.0 if tracks else 0.0,
+    )
+
+
+def r2r_schema() -> StageSchema:
+    """The stage schema of the three-stage R2R printing line."""
+    stages = [
+        Stage(
+            name=name,
+            inputs=[_input(n) for n in STAGE_INPUTS[k]],
+            qualities=[_quality(n) for n in STAGE_QUALITIES[k]],
+        )
+        for k, name in enumerate(("I", "II", "III"))
+    ]
+    return StageSchema(
+        line="r2r-3stage",
+        description=(
+            "Simulated roll-to-roll printing line (koopline simulator): four rollers, three "
+            "spans with chambers; stage k is span k.  l2 and l3 track the same product's l1."
+        ),
+        stages=stages,
+    )
