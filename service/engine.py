@@ -64,7 +64,7 @@ _MAX_COMMIT_TRIES = 5
 class ServiceError(Exception):
     """An error answer: HTTP `status`, a machine `code`, a message naming the field/stage."""
 
-    def __init__(self, status: int, code: str, message: str, *, field: str | None = None,
+    def __init__(self, status: int, code: str, message: str, field: str | None = None, *,
                  stage: int | None = None, expected_stage: int | None = None) -> None:
         super().__init__(message)
         self.status = status
@@ -334,7 +334,7 @@ class ControlEngine:
                                field="k", stage=k)
         if req.line_id not in self.accepted_lines(schema):
             raise ServiceError(404, "unknown_line",
-                               f"line {req.line_id!r} is not served here; lines: "
+                               f"line_id {req.line_id!r} is not a line served here; lines: "
                                f"{sorted(self.accepted_lines(schema))}", field="line_id")
         idem_key = check_idempotency_key(idem_key)
         fp = _fingerprint(k, req)

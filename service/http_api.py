@@ -18,6 +18,8 @@ from typing import Annotated
 from fastapi import APIRouter, Depends, FastAPI, Header, Path, Query, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
+from pydantic import ValidationError
+from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from service.contracts import (
@@ -139,7 +141,7 @@ class _BodyTooLarge(Exception):
 # dependencies
 # --------------------------------------------------------------------------------------
 
-def _runtime(request: Request) -> ServiceRuntime:
+async def _runtime(request: Request) -> ServiceRuntime:
     return request.app.state.runtime
 
 
@@ -165,7 +167,7 @@ def _matches(token: str, allowed: list[str]) -> bool:
     return ok
 
 
-def require_api_token(rt: Runtime, authorization: Annotated[str | None, Header()] = None) -> None:
+async def require_api_token(rt: Runtime, authorization: Annotated[str | None, Header()] = None) -> None:
     if rt.settings.auth == "off":
         return
     token = _bearer(authorization)
@@ -174,7 +176,7 @@ def require_api_token(rt: Runtime, authorization: Annotated[str | None, Header()
                            field="Authorization")
 
 
-def require_admin_token(rt: Runtime,
+async def require_admin_token(rt: Runtime,
                         authorization: Annotated[str | None, Header()] = None) -> None:
     if rt.settings.auth == "off":
         return
@@ -201,15 +203,31 @@ StageNo = Annotated[int, Path(description="1-based stage number", ge=-(2**31), l
 measurements = APIRouter(tags=["measurements"], dependencies=[ApiToken])
 
 
+_REQUEST_SCHEMA = MeasurementRequest.model_json_schema()
+
+
 @measurements.post(
     "/stages/{k}/measurements", operation_id="post_stage_measurements",
     response_model=MeasurementResponse, responses=_ERRORS,
+    openapi_extra={"requestBody": {"required": True, "content": {
+        "application/json": {"schema": _REQUEST_SCHEMA}}}},
     summary="Post a product's stage-k measurements; get the downstream commands")
-def post_stage_measurements(
-    k: StageNo, body: MeasurementRequest, rt: Runtime,
+async def post_stage_measurements(
+    k: StageNo, request: Request, rt: Runtime,
     idempotency_key: Annotated[str | None, Header(alias="Idempotency-Key")] = None,
 ) -> Response:
-    out = rt.engine.post(k, body, idempotency_key=idempotency_key, api="http")
+    # the body is parsed and validated in one pass by pydantic's JSON parser, which also
+    # reads the non-standard NaN/Infinity tokens so that they are refused naming the field
+    raw = await request.body()
+    try:
+        body = MeasurementRequest.model_validate_json(raw)
+    except ValidationError as e:
+        raise ServiceError(422, **_pydantic_error(e.errors(), where="body")) from None
+    if rt.offload_http:  # the store does blocking network I/O: keep it off the event loop
+        out = await run_in_threadpool(rt.engine.post, k, body,
+                                      idempotency_key=idempotency_key, api="http")
+    else:  # in-process store: the sub-millisecond CPU work is cheaper than a thread hop
+        out = rt.engine.post(k, body, idempotency_key=idempotency_key, api="http")
     headers = {"Idempotent-Replayed": "true"} if out.replayed else None
     return Response(out.body, media_type="application/json", headers=headers)
 
@@ -301,26 +319,35 @@ _TYPE_CODES = {
 }
 
 
-def _validation_body(exc: RequestValidationError) -> ErrorBody:
-    err = exc.errors()[0]
+def _pydantic_error(errors: list[dict], *, where: str) -> dict:
+    """``ServiceError`` keyword arguments (code, message, field) for pydantic's first error."""
+    err = errors[0]
     loc = [str(p) for p in err.get("loc", ())]
-    if loc and loc[0] in ("body", "path", "query", "header"):
-        where, loc = loc[0], loc[1:]
-    else:
-        where = "body"
     if err.get("type") == "json_invalid":
         loc = []
     field = ".".join(p for p in loc if p != "[key]") or None
     code = _TYPE_CODES.get(err.get("type", ""), "invalid_request")
     msg = err.get("msg", "invalid request")
-    if field is None and where == "body" and err.get("type") == "missing":
-        msg, code = "the request body is missing (send a JSON object)", "missing_body"
+    if field is None and where == "body" and err.get("type") in ("missing", "json_invalid") \
+            and not err.get("input"):
+        msg, code = "the request body is missing or empty (send a JSON object)", "missing_body"
     text = f"{field}: {msg}" if field else msg
     if code == "not_finite":
         text += " (NaN and ±Infinity are not measurements)"
     if field == "k" and where == "path":
         code = "unknown_stage"
-    return ErrorBody(error=code, message=text, field=field)
+    return {"code": code, "message": text, "field": field}
+
+
+def _validation_body(exc: RequestValidationError) -> ErrorBody:
+    errors = list(exc.errors())
+    loc = list(errors[0].get("loc", ()))
+    where = "body"
+    if loc and loc[0] in ("body", "path", "query", "header"):
+        where = str(loc[0])
+        errors[0] = {**errors[0], "loc": tuple(loc[1:])}
+    kw = _pydantic_error(errors, where=where)
+    return ErrorBody(error=kw["code"], message=kw["message"], field=kw["field"])
 
 
 def create_app(runtime: ServiceRuntime) -> FastAPI:

@@ -1,0 +1,582 @@
+"""``koopline loadtest``: drive a running service at a fixed rate, measure latency.
+
+Open-loop load: request i is due at ``t0 + i / rate`` whatever the previous answers did.
+Each request is one stage post of a realistic product sequence: products enter at stage 1
+and move on to stage k+1 once their stage-k answer came back and a transit time has
+passed, so at steady state every stage is posted at the same rate and the service keeps
+thousands of products in state.  Measurements are the bundle's nominal operating point
+(from ``GET /schema``) plus Gaussian noise, clipped to the physical ranges, or rows of a
+dataset with the schema's columns.
+
+Latency is measured by the client from writing the request to reading the whole answer
+(end to end over loopback).  HTTP uses a small keep-alive HTTP/1.1 client on asyncio
+streams, gRPC the sync stub's futures.  Each protocol runs separately for the duration.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import datetime as _dt
+import json
+import logging
+import math
+import os
+import platform
+import re
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from urllib.parse import urlsplit
+
+import numpy as np
+
+from service.contracts import SchemaResponse
+
+__all__ = ["LoadtestConfig", "LoadtestReport", "ProtocolResult", "machine_info", "run_loadtest"]
+
+log = logging.getLogger("koopline.loadtest")
+
+_TRANSIT_S = 0.2  # a product's time between the answer of stage k and its stage-k+1 post
+
+
+@dataclass(frozen=True)
+class LoadtestConfig:
+    url: str = "http://127.0.0.1:8000"
+    grpc: str = "127.0.0.1:50051"
+    protocols: list[str] = field(default_factory=lambda: ["http", "grpc"])
+    rate_rps: float = 300.0
+    duration_s: float = 60.0
+    warmup_s: float = 2.0
+    connections: int = 16
+    dataset: str | None = None
+    noise: float = 0.01
+    seed: int = 0
+    line_id: str = "default"
+    token: str | None = None
+    spawn: bool = False
+    serve_pid: int | None = None
+    out: str | None = None
+
+
+@dataclass
+class ProtocolResult:
+    """One protocol's run: latencies in ms (client side, end to end)."""
+
+    protocol: str
+    rate_rps: float
+    duration_s: float
+    sent: int
+    latencies_ms: list[float]
+    solve_ms: list[float]
+    errors: int
+    error_samples: list[str]
+    max_lag_ms: float
+    fallbacks: int
+
+    def summary(self) -> dict:
+        lat = np.asarray(self.latencies_ms) if self.latencies_ms else np.array([math.nan])
+        sol = np.asarray(self.solve_ms) if self.solve_ms else np.array([math.nan])
+        return {
+            "rate_rps": round(self.rate_rps, 1),
+            "target_rate_rps": None,
+            "duration_s": round(self.duration_s, 2),
+            "requests": self.sent,
+            "p50_ms": _r(np.percentile(lat, 50)),
+            "p99_ms": _r(np.percentile(lat, 99)),
+            "max_ms": _r(lat.max()),
+            "errors": self.errors,
+            "solve_p50_ms": _r(np.percentile(sol, 50)),
+            "solve_p99_ms": _r(np.percentile(sol, 99)),
+            "solve_max_ms": _r(sol.max()),
+            "fallbacks": self.fallbacks,
+            "max_schedule_lag_ms": _r(self.max_lag_ms),
+            "error_samples": self.error_samples[:5],
+        }
+
+
+def _r(v: float) -> float | None:
+    return round(float(v), 3) if math.isfinite(v) else None
+
+
+@dataclass
+class LoadtestReport:
+    results: dict[str, ProtocolResult]
+    config: LoadtestConfig
+    rss_mb: float | None = None
+    ready_s: float | None = None
+    model_version: str | None = None
+
+    @property
+    def total_errors(self) -> int:
+        return sum(r.errors for r in self.results.values())
+
+    @property
+    def max_solve_p99_ms(self) -> float:
+        vals = [r.summary()["solve_p99_ms"] for r in self.results.values()]
+        vals = [v for v in vals if v is not None]
+        return max(vals) if vals else math.inf
+
+    def to_json(self) -> dict:
+        doc: dict = {}
+        for name, r in self.results.items():
+            s = r.summary()
+            s["target_rate_rps"] = self.config.rate_rps
+            doc[name] = s
+        doc.update({
+            "rss_mb": self.rss_mb, "ready_s": self.ready_s, "model_version": self.model_version,
+            "targets": {"rate_rps": 300, "duration_s": 60, "http_p99_ms": 5.0,
+                        "grpc_p99_ms": 3.0, "errors": 0, "rss_mb": 300, "ready_s": 10.0},
+            "machine": machine_info(),
+            "timestamp": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+        })
+        return doc
+
+    def summary(self) -> str:
+        lines = []
+        for name, r in self.results.items():
+            s = r.summary()
+            lines.append(f"{name:5s} {s['rate_rps']:7.1f} req/s for {s['duration_s']:.1f} s: "
+                         f"p50 {s['p50_ms']} ms, p99 {s['p99_ms']} ms, max {s['max_ms']} ms, "
+                         f"errors {s['errors']}, solve p99 {s['solve_p99_ms']} ms")
+            for e in s["error_samples"]:
+                lines.append(f"      error: {e}")
+        if self.rss_mb is not None:
+            lines.append(f"serve rss {self.rss_mb:.1f} MB")
+        if self.ready_s is not None:
+            lines.append(f"start-up to ready (cached solver) {self.ready_s:.2f} s")
+        return "\n".join(lines)
+
+    def markdown(self) -> str:
+        doc = self.to_json()
+        m = doc["machine"]
+        out = ["# Service latency and footprint", "",
+               f"`koopline loadtest` against `koopline serve` over loopback, model "
+               f"`{self.model_version}`, {m['cores']} cores ({m['cpu_model']}), {doc['timestamp']}.",
+               "", "| protocol | rate (req/s) | duration (s) | p50 (ms) | p99 (ms) | max (ms) | "
+               "errors | solve p99 (ms) |", "|---|---|---|---|---|---|---|---|"]
+        for name in self.results:
+            s = doc[name]
+            out.append(f"| {name} | {s['rate_rps']} | {s['duration_s']} | {s['p50_ms']} | "
+                       f"{s['p99_ms']} | {s['max_ms']} | {s['errors']} | {s['solve_p99_ms']} |")
+        out += ["", f"RSS of the serve process after the load: {self.rss_mb} MB; start-up to "
+                f"ready with a cached compiled solver: {self.ready_s} s.", "",
+                "Targets: ≥ 300 req/s for ≥ 60 s, p99 ≤ 5 ms (HTTP) and ≤ 3 ms (gRPC), 0 errors, "
+                "RSS ≤ 300 MB, ready ≤ 10 s.  Shared 2-core machines are noisy: rerun on a quiet "
+                "one before quoting.", ""]
+        return "\n".join(out)
+
+
+def machine_info() -> dict:
+    model = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {"cores": os.cpu_count(), "cpu_model": model, "python": platform.python_version(),
+            "platform": platform.platform()}
+
+
+# --------------------------------------------------------------------------------------
+# product sequences
+# --------------------------------------------------------------------------------------
+
+class ProductSource:
+    """Stage inputs (and stage qualities, from a dataset) of product j."""
+
+    def __init__(self, schema_resp: SchemaResponse, cfg: LoadtestConfig) -> None:
+        from model_store.schema import StageSchema
+
+        self.schema = StageSchema.model_validate(schema_resp.schema_)
+        self.nominal = schema_resp.nominal_inputs
+        self.noise = cfg.noise
+        self.rng = np.random.default_rng(cfg.seed)
+        self.rows: list[dict] | None = None
+        if cfg.dataset:
+            self.rows = _read_rows(cfg.dataset, self.schema)
+
+    @property
+    def n_stages(self) -> int:
+        return self.schema.n_stages
+
+    def product(self, j: int) -> dict[int, tuple[dict, dict]]:
+        """stage -> (measurements, quality) for product j."""
+        out = {}
+        row = self.rows[j % len(self.rows)] if self.rows else None
+        for k, st in enumerate(self.schema.stages, start=1):
+            if row is not None:
+                x = {v.name: float(row[v.name]) for v in st.inputs}
+                y = {q.name: float(row[q.name]) for q in st.qualities
+                     if q.name in row and row[q.name] is not None and math.isfinite(row[q.name])}
+            else:
+                x = {}
+                for v in st.inputs:
+                    lo, hi = v.physical_range
+                    val = self.nominal[k][v.name] + self.rng.normal(0, self.noise * (hi - lo))
+                    x[v.name] = float(min(max(val, lo), hi))
+                y = {}
+            out[k] = (x, y)
+        return out
+
+
+def _read_rows(path: str, schema) -> list[dict]:
+    import pyarrow.csv as pcsv
+    import pyarrow.parquet as pq
+
+    p = Path(path)
+    if not p.is_file():
+        raise ValueError(f"dataset {p} does not exist")
+    table = pq.read_table(p) if p.suffix in (".parquet", ".pq") else pcsv.read_csv(p)
+    need = schema.input_names
+    missing = [n for n in need if n not in table.column_names]
+    if missing:
+        raise ValueError(f"dataset {p} lacks the schema's input columns {missing}")
+    cols = [c for c in need + schema.quality_names if c in table.column_names]
+    rows = table.select(cols).to_pylist()
+    if not rows:
+        raise ValueError(f"dataset {p} has no rows")
+    return rows
+
+
+class Sequencer:
+    """Which stage post comes next: a due later stage of a product in the line, else a new
+    product at stage 1 (thread-safe)."""
+
+    def __init__(self, source: ProductSource, prefix: str) -> None:
+        self.source = source
+        self.prefix = prefix
+        self._lock = threading.Lock()
+        self._due: deque[tuple[float, str, int, dict]] = deque()
+        self._next = 0
+
+    def next(self, now: float) -> tuple[str, int, dict, dict]:
+        with self._lock:
+            if self._due and self._due[0][0] <= now:
+                _, pid, k, prod = self._due.popleft()
+            else:
+                j = self._next
+                self._next += 1
+                pid, k, prod = f"{self.prefix}-{j}", 1, self.source.product(j)
+        x, y = prod[k]
+        return pid, k, {"x": x, "y": y, "product": prod}, prod
+
+    def done(self, pid: str, k: int, prod: dict, now: float) -> None:
+        if k < self.source.n_stages:
+            with self._lock:
+                self._due.append((now + _TRANSIT_S, pid, k + 1, prod))
+
+
+def _body(pid: str, k: int, item: dict, line_id: str) -> dict:
+    b = {"product_id": pid, "line_id": line_id, "measurements": item["x"]}
+    if item["y"]:
+        b["quality"] = item["y"]
+    return b
+
+
+# --------------------------------------------------------------------------------------
+# HTTP: a minimal keep-alive HTTP/1.1 client (low client overhead on a 2-core machine)
+# --------------------------------------------------------------------------------------
+
+class _HttpConn:
+    def __init__(self, host: str, port: int, headers: bytes) -> None:
+        self.host, self.port, self.headers = host, port, headers
+        self.reader: asyncio.StreamReader | None = None
+        self.writer: asyncio.StreamWriter | None = None
+
+    async def request(self, path: str, body: bytes) -> tuple[int, bytes]:
+        if self.writer is None:
+            self.reader, self.writer = await asyncio.open_connection(self.host, self.port)
+            sock = self.writer.get_extra_info("socket")
+            if sock is not None:
+                sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        head = (f"POST {path} HTTP/1.1\r\nHost: {self.host}\r\n".encode() + self.headers
+                + f"Content-Length: {len(body)}\r\n\r\n".encode())
+        self.writer.write(head + body)
+        try:
+            raw = await self.reader.readuntil(b"\r\n\r\n")
+            status = int(raw[9:12])
+            m = re.search(rb"(?i)\r\ncontent-length:\s*(\d+)", raw)
+            if m is None:
+                raise ValueError("answer without Content-Length")
+            data = await self.reader.readexactly(int(m.group(1)))
+            if re.search(rb"(?i)\r\nconnection:\s*close", raw):
+                self.close()
+            return status, data
+        except Exception:
+            self.close()
+            raise
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+        self.reader = self.writer = None
+
+
+def _run_http(cfg: LoadtestConfig, seq: Sequencer, duration: float) -> ProtocolResult:
+    import orjson
+
+    u = urlsplit(cfg.url)
+    host, port = u.hostname or "127.0.0.1", u.port or 80
+    hdr = b"Content-Type: application/json\r\n"
+    if cfg.token:
+        hdr += f"Authorization: Bearer {cfg.token}\r\n".encode()
+    res = ProtocolResult("http", 0, 0, 0, [], [], 0, [], 0.0, 0)
+
+    async def main() -> None:
+        pool: asyncio.Queue[_HttpConn] = asyncio.Queue()
+        for _ in range(cfg.connections):
+            pool.put_nowait(_HttpConn(host, port, hdr))
+        tasks: set[asyncio.Task] = set()
+
+        async def one(pid, k, item, prod):
+            conn = await pool.get()
+            t_send = time.perf_counter()
+            try:
+                status, data = await conn.request(
+                    f"/stages/{k}/measurements", orjson.dumps(_body(pid, k, item, cfg.line_id)))
+                dt = (time.perf_counter() - t_send) * 1e3
+                if status != 200:
+                    res.errors += 1
+                    res.error_samples.append(f"HTTP {status} {data[:200]!r}")
+                    return
+                doc = orjson.loads(data)
+                res.latencies_ms.append(dt)
+                if doc["solver"]["status"] != "none":
+                    res.solve_ms.append(doc["solver"]["solve_ms"])
+                res.fallbacks += bool(doc["fallback"])
+                seq.done(pid, k, prod, time.perf_counter())
+            except Exception as e:  # noqa: BLE001 - every failure is an error of the run
+                res.errors += 1
+                res.error_samples.append(f"{type(e).__name__}: {e}")
+            finally:
+                pool.put_nowait(conn)
+
+        t0 = time.perf_counter()
+        i = 0
+        n = int(duration * cfg.rate_rps)
+        while i < n:
+            due = t0 + i / cfg.rate_rps
+            now = time.perf_counter()
+            if due > now:
+                await asyncio.sleep(due - now)
+                now = time.perf_counter()
+            res.max_lag_ms = max(res.max_lag_ms, (now - due) * 1e3)
+            pid, k, item, prod = seq.next(now)
+            t = asyncio.ensure_future(one(pid, k, item, prod))
+            tasks.add(t)
+            t.add_done_callback(tasks.discard)
+            i += 1
+        res.sent = i
+        if tasks:
+            await asyncio.wait(tasks, timeout=30)
+        res.duration_s = time.perf_counter() - t0
+        while not pool.empty():
+            pool.get_nowait().close()
+
+    asyncio.run(main())
+    res.rate_rps = len(res.latencies_ms) / res.duration_s if res.duration_s else 0.0
+    return res
+
+
+# --------------------------------------------------------------------------------------
+# gRPC
+# --------------------------------------------------------------------------------------
+
+def _run_grpc(cfg: LoadtestConfig, seq: Sequencer, duration: float) -> ProtocolResult:
+    import grpc
+
+    from service.grpc_api.codegen import stubs
+
+    pb2, pb2_grpc = stubs()
+    channel = grpc.insecure_channel(cfg.grpc)
+    grpc.channel_ready_future(channel).result(timeout=10)
+    stub = pb2_grpc.QualityControlStub(channel)
+    md = (("authorization", f"Bearer {cfg.token}"),) if cfg.token else ()
+    res = ProtocolResult("grpc", 0, 0, 0, [], [], 0, [], 0.0, 0)
+    lock = threading.Lock()
+    pending = threading.Semaphore(0)
+    outstanding = [0]
+
+    def callback(fut, t_send, pid, k, prod):
+        dt = (time.perf_counter() - t_send) * 1e3
+        try:
+            r = fut.result()
+            with lock:
+                res.latencies_ms.append(dt)
+                if r.solver.status != "none":
+                    res.solve_ms.append(r.solver.solve_ms)
+                res.fallbacks += bool(r.fallback)
+            seq.done(pid, k, prod, time.perf_counter())
+        except grpc.RpcError as e:
+            with lock:
+                res.errors += 1
+                res.error_samples.append(f"{e.code().name}: {e.details()}")
+        finally:
+            with lock:
+                outstanding[0] -= 1
+            pending.release()
+
+    t0 = time.perf_counter()
+    n = int(duration * cfg.rate_rps)
+    for i in range(n):
+        due = t0 + i / cfg.rate_rps
+        now = time.perf_counter()
+        if due > now:
+            time.sleep(due - now)
+            now = time.perf_counter()
+        res.max_lag_ms = max(res.max_lag_ms, (now - due) * 1e3)
+        pid, k, item, prod = seq.next(now)
+        msg = pb2.MeasurementRequest(stage=k, product_id=pid, line_id=cfg.line_id,
+                                     measurements=item["x"], quality=item["y"])
+        with lock:
+            outstanding[0] += 1
+        t_send = time.perf_counter()
+        fut = stub.PostMeasurements.future(msg, metadata=md, timeout=10.0)
+        fut.add_done_callback(lambda f, t=t_send, p=pid, kk=k, pr=prod: callback(f, t, p, kk, pr))
+    res.sent = n
+    deadline = time.perf_counter() + 30
+    while True:
+        with lock:
+            if outstanding[0] <= 0:
+                break
+        if time.perf_counter() > deadline:
+            break
+        pending.acquire(timeout=0.5)
+    res.duration_s = time.perf_counter() - t0
+    channel.close()
+    res.rate_rps = len(res.latencies_ms) / res.duration_s if res.duration_s else 0.0
+    return res
+
+
+# --------------------------------------------------------------------------------------
+# orchestration
+# --------------------------------------------------------------------------------------
+
+def _get(url: str, token: str | None, timeout: float = 5.0):
+    import httpx
+
+    headers = {"Authorization": f"Bearer {token}"} if token else {}
+    return httpx.get(url, headers=headers, timeout=timeout)
+
+
+def _wait_ready(url: str, spawned: _Spawned | None, timeout: float = 120.0) -> float:
+    import httpx
+
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        if spawned is not None and spawned.proc.poll() is not None:
+            spawned.log.flush()
+            tail = Path(spawned.log_path).read_text()[-2000:]
+            raise RuntimeError(f"koopline serve exited with status {spawned.proc.returncode}; "
+                               f"its log ({spawned.log_path}) ends:\n{tail}")
+        try:
+            if httpx.get(f"{url}/readyz", timeout=1.0).status_code == 200:
+                return time.monotonic() - t0
+        except httpx.TransportError:
+            pass
+        time.sleep(0.02)
+    raise TimeoutError(f"{url} not ready after {timeout} s")
+
+
+def _rss_mb(pid: int) -> float | None:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return round(int(line.split()[1]) / 1024, 1)
+    except OSError:
+        return None
+    return None
+
+
+def _rss_from_metrics(url: str) -> float | None:
+    try:
+        text = _get(f"{url}/metrics", None).text
+    except Exception:  # noqa: BLE001 - best effort
+        return None
+    m = re.search(r"^process_resident_memory_bytes (\S+)$", text, re.M)
+    return round(float(m.group(1)) / 2**20, 1) if m else None
+
+
+class _Spawned:
+    """`koopline serve` started by the load test, on the ports of its URLs."""
+
+    def __init__(self, cfg: LoadtestConfig) -> None:
+        u = urlsplit(cfg.url)
+        env = {**os.environ, "KOOPLINE_HTTP_PORT": str(u.port or 8000),
+               "KOOPLINE_GRPC_PORT": cfg.grpc.rsplit(":", 1)[1], "KOOPLINE_HOST": u.hostname}
+        env.setdefault("KOOPLINE_ACCESS_LOG", "false")
+        self.log_path = os.environ.get("KOOPLINE_LOADTEST_SERVE_LOG") or os.path.join(
+            tempfile.gettempdir(), f"koopline-loadtest-serve-{os.getpid()}.log")
+        self.log = open(self.log_path, "a")
+        self.proc = subprocess.Popen([sys.executable, "-m", "koopline_cli", "serve"], env=env,
+                                     stdout=self.log, stderr=subprocess.STDOUT)
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(30)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5)
+        self.log.close()
+
+
+def run_loadtest(cfg: LoadtestConfig) -> LoadtestReport:
+    """Run the configured load (spawning the service if asked) and write the results."""
+    for p in cfg.protocols:
+        if p not in ("http", "grpc"):
+            raise ValueError(f"unknown protocol {p!r}; use http and/or grpc")
+    if not cfg.rate_rps > 0 or not cfg.duration_s > 0:
+        raise ValueError("--rate and --duration must be > 0")
+    spawned = None
+    ready_s = None
+    pid = cfg.serve_pid
+    try:
+        if cfg.spawn:
+            # first start compiles (or loads) the solver; the second measures start-up to
+            # ready with the cached compiled solver, as a restart in production would
+            first = _Spawned(cfg)
+            try:
+                _wait_ready(cfg.url, first)
+            finally:
+                first.stop()
+            spawned = _Spawned(cfg)
+            ready_s = round(_wait_ready(cfg.url, spawned), 3)
+            pid = spawned.proc.pid
+        r = _get(f"{cfg.url}/schema", cfg.token)
+        if r.status_code != 200:
+            raise RuntimeError(f"GET /schema answered {r.status_code}: {r.text[:300]}")
+        schema_resp = SchemaResponse.model_validate_json(r.text)
+        source = ProductSource(schema_resp, cfg)
+        results = {}
+        run_id = f"lt{int(time.time())}"
+        for proto in cfg.protocols:
+            runner = _run_http if proto == "http" else _run_grpc
+            seq = Sequencer(source, f"{run_id}-{proto}")
+            if cfg.warmup_s > 0:
+                runner(cfg, seq, cfg.warmup_s)
+            log.info("loadtest %s: %.0f req/s for %.0f s", proto, cfg.rate_rps, cfg.duration_s)
+            results[proto] = runner(cfg, seq, cfg.duration_s)
+        rss = _rss_mb(pid) if pid else _rss_from_metrics(cfg.url)
+        report = LoadtestReport(results, cfg, rss_mb=rss, ready_s=ready_s,
+                                model_version=schema_resp.model_version)
+    finally:
+        if spawned is not None:
+            spawned.stop()
+    if cfg.out:
+        out = Path(cfg.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(report.to_json(), indent=2) + "\n")
+        out.with_suffix(".md").write_text(report.markdown())
+    return report
+

@@ -1,0 +1,130 @@
+"""Product state stores: compare-and-set, TTL, idempotency records, line settings; the
+Redis store against the real server at 127.0.0.1:6379."""
+
+from __future__ import annotations
+
+import threading
+import time
+import uuid
+
+import pytest
+
+from service.contracts import SolverReport, StageRecord
+from service.state import (
+    Commit,
+    IdempotencyRecord,
+    MemoryStateStore,
+    ProductState,
+    RedisStateStore,
+    StateStoreError,
+    make_store,
+)
+
+REDIS = "redis://127.0.0.1:6379/0"
+
+
+def _state(pid: str, stage: int) -> ProductState:
+    rec = StageRecord(stage=stage, timestamp="2026-01-01T00:00:00Z", model_version="v1",
+                      measurements={"a": 1.0}, solver=SolverReport(status="none", iterations=0,
+                                                                   solve_ms=0.0))
+    return ProductState(line_id="L", product_id=pid, model_version="v1", last_stage=stage,
+                        latent=[0.5, -1.0], stages=[rec])
+
+
+@pytest.fixture(params=["memory", "redis"])
+def make(request):
+    stores = []
+
+    def factory(ttl_s: float = 60.0):
+        if request.param == "memory":
+            s = MemoryStateStore(ttl_s)
+        else:
+            s = RedisStateStore(REDIS, ttl_s, namespace=f"test-{uuid.uuid4().hex[:8]}")
+            if not s.ping():
+                pytest.fail("Redis at 127.0.0.1:6379 does not answer (make services)")
+        stores.append(s)
+        return s
+
+    yield factory
+    for s in stores:
+        if isinstance(s, RedisStateStore):
+            keys = s._r.keys(s._ns + "*")
+            if keys:
+                s._r.delete(*keys)
+        s.close()
+
+
+def test_commit_is_compare_and_set(make):
+    s = make()
+    assert s.load("L", "p") == (None, 0)
+    assert s.commit(Commit(_state("p", 1), 0, 1, {"a": 1.0}))
+    st, rev = s.load("L", "p")
+    assert rev == 1 and st == _state("p", 1)
+    # a second writer that read revision 0 loses
+    assert not s.commit(Commit(_state("p", 1), 0, 1, {"a": 2.0}))
+    assert s.load("L", "p")[0].latent == [0.5, -1.0]
+    assert s.commit(Commit(_state("p", 2), 1, 2, {"b": 3.0}))
+    assert s.load("L", "p")[1] == 2
+    assert s.line_settings("L") == {1: {"a": 1.0}, 2: {"b": 3.0}}
+    assert s.n_products() == 1
+
+
+def test_idempotency_record_is_written_with_the_state(make):
+    s = make()
+    rec = IdempotencyRecord("fp", '{"answer": 1}')
+    assert s.idempotent("L", "k1") is None
+    # a losing commit writes no idempotency record either
+    s.commit(Commit(_state("p", 1), 0, 1, {}))
+    assert not s.commit(Commit(_state("p", 1), 0, 1, {}, "k1", rec))
+    assert s.idempotent("L", "k1") is None
+    assert s.commit(Commit(_state("q", 1), 0, 1, {}, "k1", rec))
+    assert s.idempotent("L", "k1") == rec
+    assert s.idempotent("other-line", "k1") is None
+
+
+def test_ttl_expires_state_and_records(make):
+    s = make(ttl_s=0.3)
+    s.commit(Commit(_state("p", 1), 0, 1, {}, "k", IdempotencyRecord("f", "{}")))
+    assert s.load("L", "p")[0] is not None
+    time.sleep(0.5)
+    assert s.load("L", "p") == (None, 0)
+    assert s.idempotent("L", "k") is None
+    assert s.n_products() == 0
+
+
+def test_racing_writers_exactly_one_wins(make):
+    s = make()
+    wins = []
+    barrier = threading.Barrier(8)
+
+    def writer(i):
+        barrier.wait()
+        wins.append(s.commit(Commit(_state("race", 1), 0, 1, {"a": float(i)})))
+
+    threads = [threading.Thread(target=writer, args=(i,)) for i in range(8)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert sorted(wins) == [False] * 7 + [True]
+
+
+def test_redis_keys_are_namespaced():
+    ns = f"test-{uuid.uuid4().hex[:8]}"
+    s = RedisStateStore(REDIS, 60, namespace=ns)
+    try:
+        s.commit(Commit(_state("p", 1), 0, 1, {}, "key", IdempotencyRecord("f", "{}")))
+        keys = sorted(k.decode() for k in s._r.keys("{" + ns + "}*"))
+        assert keys == [f"{{{ns}}}:idem:L|key", f"{{{ns}}}:line:L", f"{{{ns}}}:product:L|p",
+                        f"{{{ns}}}:products"]
+        assert 0 < s._r.pttl(f"{{{ns}}}:product:L|p") <= 60_000
+    finally:
+        s._r.delete(*s._r.keys("{" + ns + "}*"))
+        s.close()
+
+
+def test_unreachable_redis_is_a_clear_error():
+    with pytest.raises(StateStoreError, match="does not answer"):
+        make_store("redis", ttl_s=1, redis_url="redis://127.0.0.1:1/0")
+    with pytest.raises(ValueError, match="unknown state backend"):
+        make_store("sqlite", ttl_s=1)
