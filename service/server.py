@@ -12,6 +12,7 @@ Redis (``KOOPLINE_STATE_BACKEND=redis``).
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import threading
 
@@ -63,6 +64,14 @@ class _DrainingServer(uvicorn.Server):
     def __init__(self, config: uvicorn.Config, runtime: ServiceRuntime) -> None:
         super().__init__(config)
         self.runtime = runtime
+
+    @contextlib.contextmanager
+    def capture_signals(self):
+        with super().capture_signals():
+            yield
+            # uvicorn re-raises a captured signal after its shutdown, killing the process
+            # before the gRPC server stops; this process exits by itself, status 0
+            self._captured_signals.clear()
 
     def handle_exit(self, sig, frame) -> None:  # the signal handler, in the main thread
         drain = self.runtime.settings.drain_s

@@ -1,0 +1,154 @@
+"""Model lifecycle and deployment shapes of real `koopline serve` processes: readiness and
+health transitions, hot model switch under concurrent load, bad bundles refused, two
+replicas sharing one Redis."""
+
+from __future__ import annotations
+
+import shutil
+import signal
+import threading
+import time
+import uuid
+
+import grpc
+import httpx
+import pytest
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+from servicekit import ADMIN, AUTH, post, stage_inputs, write_toy_bundle
+
+from model_store.registry import Registry
+
+pytestmark = [pytest.mark.e2e, pytest.mark.slow]
+
+
+def _health(addr: str) -> int:
+    with grpc.insecure_channel(addr) as ch:
+        return health_pb2_grpc.HealthStub(ch).Check(
+            health_pb2.HealthCheckRequest(service="koopline.v1.QualityControl"), timeout=5).status
+
+
+@pytest.fixture
+def registry_copy(toy_registry, tmp_path):
+    """A private registry (activation changes its alias)."""
+    dest = tmp_path / "bundles"
+    shutil.copytree(toy_registry, dest)
+    return dest
+
+
+def test_readiness_and_health_transitions(spawn, tmp_path):
+    empty = tmp_path / "empty-registry"
+    empty.mkdir()
+    svc = spawn(registry=empty)
+    svc.wait_listening()
+    # live, not ready: no bundle yet
+    assert httpx.get(f"{svc.url}/healthz").status_code == 200
+    r = httpx.get(f"{svc.url}/readyz")
+    assert r.status_code == 503 and "no active bundle" in r.json()["reason"]
+    assert _health(svc.grpc) == health_pb2.HealthCheckResponse.NOT_SERVING
+    r = post(svc, 1, {"product_id": "r-1", "measurements": stage_inputs(1)})
+    assert r.status_code == 503 and r.json()["error"] == "not_ready"
+    # publish a bundle; an operator activates it
+    write_toy_bundle(empty, "v1", seed=1)
+    r = httpx.post(f"{svc.url}/models/v1/activate", headers=ADMIN, timeout=60)
+    assert r.status_code == 200, r.text
+    assert r.json()["serving"] == "v1" and r.json()["previous"] is None and r.json()["persisted"]
+    assert Registry(empty).active_version() == "v1"
+    assert httpx.get(f"{svc.url}/readyz").status_code == 200
+    assert _health(svc.grpc) == health_pb2.HealthCheckResponse.SERVING
+    assert post(svc, 1, {"product_id": "r-1", "measurements": stage_inputs(1)}).status_code == 200
+    # SIGTERM: not ready while draining (0.5 s), then a clean exit
+    svc.proc.send_signal(signal.SIGTERM)
+    time.sleep(0.15)
+    assert _health(svc.grpc) == health_pb2.HealthCheckResponse.NOT_SERVING
+    assert svc.proc.wait(20) == 0
+    assert any(rec.get("msg") == "stopped" for rec in svc.log_records())
+
+
+def test_hot_switch_under_load_fails_no_request(spawn, registry_copy):
+    svc = spawn(registry=registry_copy)
+    svc.wait_ready()
+    failures: list[str] = []
+    versions: list[str] = []
+    stop = threading.Event()
+
+    def client(worker: int) -> None:
+        j = 0
+        with httpx.Client(headers=AUTH, timeout=30) as c:
+            while not stop.is_set():
+                pid = f"hs-{worker}-{j}"
+                for k in (1, 2, 3):
+                    r = c.post(f"{svc.url}/stages/{k}/measurements",
+                               json={"product_id": pid, "measurements": stage_inputs(k)})
+                    if r.status_code != 200:
+                        failures.append(f"{pid} stage {k}: {r.status_code} {r.text[:200]}")
+                    else:
+                        versions.append(r.json()["model_version"])
+                j += 1
+
+    threads = [threading.Thread(target=client, args=(w,)) for w in range(4)]
+    for t in threads:
+        t.start()
+    try:
+        time.sleep(0.5)
+        r = httpx.post(f"{svc.url}/models/v2/activate", headers=ADMIN, timeout=60)
+        assert r.status_code == 200, r.text
+        assert r.json() | {"warm_s": 0} == {"serving": "v2", "previous": "v1", "persisted": True,
+                                             "warm_s": 0}
+        time.sleep(0.5)
+        # a corrupt bundle is refused and v2 keeps serving; so is an unknown version
+        r = httpx.post(f"{svc.url}/models/v-bad/activate", headers=ADMIN, timeout=60)
+        assert r.status_code == 409 and r.json()["error"] == "bundle_refused"
+        assert "corrupt" in r.json()["message"]
+        r = httpx.post(f"{svc.url}/models/v9/activate", headers=ADMIN, timeout=60)
+        assert r.status_code == 404 and r.json()["error"] == "unknown_model"
+        time.sleep(0.3)
+        assert httpx.post(f"{svc.url}/models/v1/activate", headers=ADMIN, timeout=60).status_code == 200
+        time.sleep(0.5)
+    finally:
+        stop.set()
+        for t in threads:
+            t.join(30)
+    assert not failures, failures[:5]
+    assert len(versions) > 50
+    assert "v2" in versions and versions[-1] == "v1"
+    assert Registry(registry_copy).active_version() == "v1"
+    m = httpx.get(f"{svc.url}/metrics").text
+    assert 'koopline_model_activations_total{result="refused"} 2.0' in m
+
+
+def test_two_replicas_share_product_state_through_redis(spawn):
+    ns = f"test-{uuid.uuid4().hex[:8]}"
+    env = {"KOOPLINE_STATE_BACKEND": "redis", "KOOPLINE_STATE_NAMESPACE": ns}
+    a, b = spawn(**env), spawn(**env)
+    a.wait_ready()
+    b.wait_ready()
+    try:
+        pid = "rep-1"
+        r1 = post(a, 1, {"product_id": pid, "measurements": stage_inputs(1)},
+                  {"Idempotency-Key": "rep-1-s1"})
+        assert r1.status_code == 200, r1.text
+        # stage 2 on the other replica continues the same product
+        r2 = post(b, 2, {"product_id": pid, "measurements": stage_inputs(2)})
+        assert r2.status_code == 200, r2.text
+        assert set(r2.json()["commands"]) == {"3"}
+        # the stage-2 answer equals what a single replica gives for the same product
+        post(a, 1, {"product_id": "rep-ref", "measurements": stage_inputs(1)})
+        ref = post(a, 2, {"product_id": "rep-ref", "measurements": stage_inputs(2)}).json()
+        assert r2.json()["commands"] == ref["commands"]
+        # a retry of stage 1 on replica b replays a's stored answer; stage order holds across both
+        r1b = post(b, 1, {"product_id": pid, "measurements": stage_inputs(1)},
+                   {"Idempotency-Key": "rep-1-s1"})
+        assert r1b.content == r1.content and r1b.headers["idempotent-replayed"] == "true"
+        assert post(a, 2, {"product_id": pid, "measurements": stage_inputs(2)}).status_code == 409
+        assert post(a, 3, {"product_id": pid, "measurements": stage_inputs(3)}).status_code == 200
+        rec = httpx.get(f"{b.url}/products/{pid}", headers=AUTH).json()
+        assert rec["last_stage"] == 3 and rec["complete"]
+        assert httpx.get(f"{b.url}/readyz").json()["ready"] is True
+    finally:
+        import redis
+
+        r = redis.Redis.from_url("redis://127.0.0.1:6379/0")
+        keys = r.keys("{" + ns + "}*")
+        if keys:
+            r.delete(*keys)
+        r.close()
