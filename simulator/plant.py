@@ -55,6 +55,8 @@ __all__ = [
     "SetpointSchedule",
     "cascade_step",
     "plant_rhs",
+    "rk4_hold_step",
+    "solve_ivp_hold_step",
 ]
 
 NX = 17
@@ -319,6 +321,35 @@ class ProcessNoise:
         return np.clip(out, -self.bound, self.bound)
 
 
+def rk4_hold_step(c: _Consts, x, torque, chamber_in, dt: float, substeps: int) -> np.ndarray:
+    """Integrate `dt` [s] with inputs held, in `substeps` classical RK4 steps."""
+    h = dt / substeps
+    for _ in range(substeps):
+        k1 = plant_rhs(c, x, torque, chamber_in)
+        k2 = plant_rhs(c, x + 0.5 * h * k1, torque, chamber_in)
+        k3 = plant_rhs(c, x + 0.5 * h * k2, torque, chamber_in)
+        k4 = plant_rhs(c, x + h * k3, torque, chamber_in)
+        x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    return x
+
+
+def solve_ivp_hold_step(c: _Consts, x, torque, chamber_in, dt: float, substeps: int,
+                        rtol: float = 1e-11, atol: float = 1e-13) -> np.ndarray:
+    """Reference for :func:`rk4_hold_step`: the same interval with scipy's DOP853 at
+    tight tolerance (`substeps` ignored)."""
+    from scipy.integrate import solve_ivp
+
+    shape = x.shape
+
+    def f(_t, y):
+        return plant_rhs(c, y.reshape(shape), torque, chamber_in).ravel()
+
+    sol = solve_ivp(f, (0.0, dt), x.ravel(), method="DOP853", rtol=rtol, atol=atol)
+    if not sol.success:
+        raise RuntimeError(f"reference integration failed: {sol.message}")
+    return sol.y[:, -1].reshape(shape)
+
+
 def _initial_state(p: R2RParams, op: OperatingPoint):
     """Continuous state and integrators of the controlled line at rest at `op`."""
     ss = steady_state(p, op)
@@ -361,10 +392,12 @@ class LineSimulation:
         initial: list[OperatingPoint],
         schedule: SetpointSchedule,
         noise: list[ProcessNoise],
+        hold_step=None,
     ):
         if not (len(initial) == schedule.n == len(noise) >= 1):
             raise ValueError("initial, schedule and noise must describe the same trials")
         self.p = p
+        self.hold_step = hold_step or rk4_hold_step
         self.c = _Consts.of(p)
         self.n = len(initial)
         self.schedule = schedule
@@ -410,7 +443,6 @@ class LineSimulation:
     def advance(self, ticks: int, progress=None) -> None:
         """Integrate `ticks` controller samples."""
         p, c, g = self.p, self.c, self.p.gains
-        h = g.sample_s / p.substeps
         every = p.record_every
         for _ in range(ticks):
             t = self.time_s
@@ -421,14 +453,7 @@ class LineSimulation:
             )
             gamma_sp = sp[4:7]
             chamber_in = gamma_sp + sp[7:10] + nz[4:7] * (gamma_sp - c.ambient)
-            x = self.x
-            for _ in range(p.substeps):
-                k1 = plant_rhs(c, x, u, chamber_in)
-                k2 = plant_rhs(c, x + 0.5 * h * k1, u, chamber_in)
-                k3 = plant_rhs(c, x + 0.5 * h * k2, u, chamber_in)
-                k4 = plant_rhs(c, x + h * k3, u, chamber_in)
-                x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-            self.x = x
+            self.x = self.hold_step(c, self.x, u, chamber_in, g.sample_s, p.substeps)
             self.tick += 1
             if self.tick % every == 0:
                 self._record(self.schedule.value_at(self.time_s), u)
