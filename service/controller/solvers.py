@@ -1,0 +1,165 @@
+"""The three ways to solve one :class:`FeedforwardProblem`: fast path, IPOPT, IPOPT compiled.
+
+None of these objects is thread-safe on its own (CasADi solver memory and ctypes work
+arrays are per instance); the controller gives every thread its own instances, built from
+the shared, immutable artefacts (problem, compiled library path, CasADi functions).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+from .build import CompiledFunction
+from .newton import projected_newton
+from .problem import FeedforwardProblem
+
+__all__ = ["FastEvaluator", "IpoptSolver", "SolveOutcome", "fast_solve"]
+
+
+@dataclass(frozen=True)
+class SolveOutcome:
+    z: np.ndarray  # decision in scaled units (ΔX / s)
+    f: float  # objective, unit-free
+    iterations: int
+    status: str  # optimal | deadline | failed
+    message: str = ""
+
+
+class FastEvaluator:
+    """Objective, gradient, exact Hessian and deviations of one problem for one thread.
+
+    Backed by a compiled library (ctypes, no CasADi objects at call time) or, when no
+    compiler was available, by the uncompiled CasADi SX functions.
+    """
+
+    def __init__(self, problem: FeedforwardProblem, prefix: str, *, library: Path | None,
+                 functions: list[ca.Function] | None = None) -> None:
+        self.problem, self.prefix, self.library = problem, prefix, library
+        nz, npar, nq = problem.n_z, problem.n_p, problem.n_q
+        if library is not None:
+            lib = ctypes.CDLL(str(library))
+            self._fgh = CompiledFunction(lib, f"{prefix}_fgh", [nz, npar], [1, nz, nz * nz])
+            self._f = CompiledFunction(lib, f"{prefix}_f", [nz, npar], [1])
+            self._dev = CompiledFunction(lib, f"{prefix}_dev", [nz, npar], [nq])
+            self.compiled = True
+        else:
+            fns = functions if functions is not None else problem.fast_functions(prefix)
+            # a private copy: CasADi function objects are not shared across threads
+            self._cfns = [ca.Function.deserialize(fn.serialize()) for fn in fns]
+            self.compiled = False
+
+    def clone(self) -> FastEvaluator:
+        if self.compiled:
+            new = object.__new__(FastEvaluator)
+            new.problem, new.prefix, new.library, new.compiled = (
+                self.problem, self.prefix, self.library, True)
+            new._fgh, new._f, new._dev = self._fgh.clone(), self._f.clone(), self._dev.clone()
+            return new
+        return FastEvaluator(self.problem, self.prefix, library=None, functions=self._cfns)
+
+    def fgh(self, z: np.ndarray, p: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+        nz = self.problem.n_z
+        if self.compiled:
+            f, g, H = self._fgh(z, p)
+            return float(f[0]), g.copy(), H.reshape(nz, nz, order="F").copy()
+        f, g, H = self._cfns[0](z, p)
+        return float(f), np.asarray(g, float).ravel(), np.asarray(H, float).reshape(nz, nz)
+
+    def f(self, z: np.ndarray, p: np.ndarray) -> float:
+        if self.compiled:
+            return float(self._f(z, p)[0][0])
+        return float(self._cfns[1](z, p))
+
+    def dev(self, z: np.ndarray, p: np.ndarray) -> np.ndarray:
+        if self.compiled:
+            return self._dev(z, p)[0].copy()
+        return np.asarray(self._cfns[2](z, p), float).ravel()
+
+
+def fast_solve(ev: FastEvaluator, p: np.ndarray, lo: np.ndarray, hi: np.ndarray, *,
+               tol: float, max_iter: int, starts: int, t_end: float) -> SolveOutcome:
+    """Projected Newton from ΔX = 0 (and ``starts − 1`` further deterministic box points).
+
+    The best optimal outcome is kept; later starts run only while time is left.
+    """
+    best: SolveOutcome | None = None
+    total = 0
+    for s in range(starts):
+        if s == 0:
+            z0 = np.zeros(len(lo))
+        else:
+            if time.perf_counter() > t_end:
+                break
+            u = np.random.default_rng(s).uniform(size=len(lo))
+            z0 = lo + u * (hi - lo)
+        out = projected_newton(lambda z: ev.fgh(z, p), lambda z: ev.f(z, p), z0, lo, hi,
+                               tol=tol, max_iter=max_iter, t_end=t_end)
+        total += out.iterations
+        cand = SolveOutcome(out.z, out.f, total, out.status, out.message)
+        if s == 0 and out.status != "optimal":
+            return cand
+        if out.status == "optimal" and (best is None or out.f < best.f):
+            best = cand
+    assert best is not None  # start 0 either returned or set best
+    return SolveOutcome(best.z, best.f, total, best.status, best.message)
+
+
+class IpoptSolver:
+    """IPOPT through CasADi on one problem: ``mx`` (uncompiled MX graph, the paper's set-up),
+    ``sx`` (uncompiled SX) or ``compiled`` (the problem functions from a shared library)."""
+
+    def __init__(self, problem: FeedforwardProblem, mode: str, *, library: Path | None = None,
+                 tol: float = 1e-8, max_iter: int = 100, max_wall_time: float | None = None) -> None:
+        self.problem, self.mode = problem, mode
+        opts = {
+            "print_time": False,
+            "error_on_fail": False,
+            "ipopt.print_level": 0,
+            "ipopt.sb": "yes",
+            "ipopt.tol": tol,
+            "ipopt.max_iter": max_iter,
+        }
+        if max_wall_time is not None and np.isfinite(max_wall_time):
+            opts["ipopt.max_wall_time"] = float(max_wall_time)
+        if mode == "compiled":
+            if library is None:
+                raise ValueError("IPOPT compiled mode needs the compiled library")
+            self._solver = ca.nlpsol(f"ff_k{problem.k}", "ipopt", str(library), opts)
+        elif mode in ("mx", "sx"):
+            z, p, f, _ = problem.expressions(ca.MX if mode == "mx" else ca.SX)
+            self._solver = ca.nlpsol(f"ff_k{problem.k}", "ipopt", {"x": z, "p": p, "f": f}, opts)
+        else:
+            raise ValueError(f"unknown IPOPT mode {mode!r}")
+
+    @staticmethod
+    def sx_solver_for_codegen(problem: FeedforwardProblem) -> ca.Function:
+        z, p, f, _ = problem.expressions(ca.MX)
+        return ca.nlpsol("nlp_codegen", "ipopt", {"x": z, "p": p, "f": f},
+                         {"print_time": False, "ipopt.print_level": 0, "ipopt.sb": "yes"})
+
+    def solve(self, z0: np.ndarray, p: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> SolveOutcome:
+        sol = self._solver(x0=z0, p=p, lbx=lo, ubx=hi)
+        st = self._solver.stats()
+        ret = str(st.get("return_status", ""))
+        z = np.asarray(sol["x"], float).ravel()
+        f = float(sol["f"])
+        if st.get("success", False):
+            status = "optimal"
+        elif "WallTime" in ret or "CpuTime" in ret:
+            status = "deadline"
+        else:
+            status = "failed"
+        return SolveOutcome(z, f, int(st.get("iter_count", 0)), status, ret)
+
+
+def nlp_dependencies(problem: FeedforwardProblem) -> list[ca.Function]:
+    """The oracle and derivative functions IPOPT needs, for code generation."""
+    s = IpoptSolver.sx_solver_for_codegen(problem)
+    names = ["nlp_f", "nlp_g", "nlp_grad_f", "nlp_jac_g", "nlp_hess_l", "nlp_grad"]
+    return [s.oracle()] + [s.get_function(n) for n in names if s.has_function(n)]
