@@ -17,9 +17,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from simulator.line import STAGE_INPUTS, STAGE_QUALITIES
 from simulator.params import R2RParams
 from simulator.plant import LineSimulation, ProcessNoise, SetpointSchedule, operating_point_channels
-from simulator.products import STAGE_INPUTS, STAGE_QUALITIES, ProductTracker, StageBlock, product_id
+from simulator.products import ProductTracker, StageBlock, product_id
 from simulator.scenarios import (
     NOISE_STREAM,
     SENSOR_STREAM,

@@ -19,21 +19,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from simulator.line import STAGE_INPUTS, STAGE_QUALITIES
 from simulator.params import R2RParams
 from simulator.plant import RECORD_NAMES
 
-__all__ = ["STAGE_INPUTS", "STAGE_QUALITIES", "ProductTracker", "StageBlock", "product_id"]
-
-STAGE_INPUTS: tuple[tuple[str, ...], ...] = (
-    ("v0", "u0", "v1", "dv1", "u1", "Gamma1", "t1_sp"),
-    ("v2", "dv2", "u2", "Gamma2", "t2_sp"),
-    ("v3", "dv3", "u3", "Gamma3", "t3_sp"),
-)
-"""measured inputs X_k of stages I, II, III (the paper's Table 2 plus each span's tension
-set point)"""
-
-STAGE_QUALITIES: tuple[tuple[str, ...], ...] = (("t1", "l1"), ("t2", "l2"), ("t3", "l3"))
-"""quality indices Y_k: span tension [N] and pitch [um]"""
+__all__ = ["ProductTracker", "StageBlock", "product_id"]
 
 _IDX = {n: i for i, n in enumerate(RECORD_NAMES)}
 

@@ -24,9 +24,10 @@ from pathlib import Path
 import numpy as np
 
 from simulator.campaign import build_simulation
+from simulator.line import STAGE_INPUTS, STAGE_QUALITIES
 from simulator.params import OperatingPoint, R2RParams
 from simulator.plant import CHANNELS, RECORD_NAMES
-from simulator.products import STAGE_INPUTS, STAGE_QUALITIES, ProductTracker, product_id
+from simulator.products import ProductTracker, product_id
 from simulator.r2r_schema import COMMAND_CHANNEL, r2r_schema
 from simulator.scenarios import SENSOR_STREAM, Scenario, scenario_rng
 from simulator.steady_state import nominal_operating_point

@@ -22,11 +22,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from simulator.line import STAGE_INPUTS, STAGE_QUALITIES
 from simulator.params import OperatingPoint, R2RParams
 
 __all__ = [
     "SteadyState",
     "nominal_operating_point",
+    "nominal_stage_values",
     "pitch",
     "registered_tensions",
     "steady_state",
@@ -52,6 +54,20 @@ class SteadyState:
     """web temperatures θ_1..θ_3 [degC]"""
     pitch: np.ndarray
     """pitch lengths l_1..l_3 [m]"""
+
+    def stage_values(self) -> tuple[list[dict[str, float]], list[dict[str, float]]]:
+        """The stage inputs X_k and qualities Y_k at this steady state, by schema name and
+        in schema units (pitch in um), stages 1..3."""
+        v = {f"v{i}": float(self.speed[i]) for i in range(4)}
+        v |= {f"dv{i}": float(self.speed[i] - self.op.line_speed) for i in range(4)}
+        v |= {f"u{i}": float(self.torque[i]) for i in range(4)}
+        for k in range(3):
+            v[f"Gamma{k + 1}"] = float(self.chamber[k])
+            v[f"t{k + 1}_sp"] = float(self.op.tension_sp[k])
+            v[f"t{k + 1}"] = float(self.tension[k])
+            v[f"l{k + 1}"] = float(self.pitch[k] * 1e6)
+        return ([{n: v[n] for n in names} for names in STAGE_INPUTS],
+                [{n: v[n] for n in names} for names in STAGE_QUALITIES])
 
 
 def pitch(p: R2RParams, tension, web_temperature):
@@ -126,3 +142,11 @@ def nominal_operating_point(p: R2RParams | None = None) -> OperatingPoint:
     gamma = (p.nominal_chamber,) * 3
     t = registered_tensions(p, p.nominal_line_speed, p.nominal_tension, gamma)
     return OperatingPoint(line_speed=p.nominal_line_speed, tension_sp=t, chamber_sp=gamma)
+
+
+def nominal_stage_values(
+    p: R2RParams | None = None,
+) -> tuple[list[dict[str, float]], list[dict[str, float]]]:
+    """X_k and Y_k of stages 1..3 at the nominal (registered) operating point."""
+    p = p or R2RParams()
+    return steady_state(p, nominal_operating_point(p)).stage_values()

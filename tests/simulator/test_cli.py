@@ -22,7 +22,7 @@ def _run(argv):
         (["sim", "generate", "--trials", "0"], "--trials: must be a positive integer, got 0"),
         (["sim", "generate", "--trials", "many"], "expected a positive integer, got 'many'"),
         (["sim", "generate", "--duration", "5"], "--duration: must be between 10 and 3600 s"),
-        (["sim", "generate", "--seed", "-1"], "--seed: must be >= 0"),
+        (["sim", "generate", "--seed", "-1"], "--seed: must be a non-negative integer, got -1"),
         (["sim", "generate", "--workers", "0"], "--workers: must be a positive integer"),
         (["sim", "scenarios", "--seed", "x"], "--seed: expected a non-negative integer"),
         (["sim", "plot", "d", "--trial", "1"], "the following arguments are required: --out"),

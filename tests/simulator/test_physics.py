@@ -176,3 +176,23 @@ def test_fixed_step_rk4_matches_tight_solve_ivp(params):
         assert err < tol, f"{name}: RK4 differs from the reference by {err}"
     # the scenario was not trivial: tension moved by tens of newtons
     assert np.ptp(b[:, IDX["t2"]]) > 15
+
+
+def test_nominal_stage_values_are_what_the_plant_measures_at_rest(quiet):
+    from simulator.r2r_schema import r2r_schema
+    from simulator.steady_state import nominal_stage_values
+
+    xs, ys = nominal_stage_values(quiet)
+    schema = r2r_schema()
+    for k in (1, 2, 3):
+        schema.check_inputs(k, xs[k - 1])
+        schema.check_qualities(k, ys[k - 1])
+    plant = R2RPlant(quiet)
+    plant.run_until(30.0)
+    samples = plant.pop_product_samples()
+    assert {s.stage for s in samples} == {1, 2, 3}
+    for s in samples:
+        for name, v in s.inputs.items():
+            assert v == pytest.approx(xs[s.stage - 1][name], abs=1e-9), name
+        for name, v in s.qualities.items():
+            assert v == pytest.approx(ys[s.stage - 1][name], abs=1e-7), name

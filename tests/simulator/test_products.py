@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from simulator.campaign import product_rows, run_scenarios
-from simulator.products import STAGE_INPUTS, STAGE_QUALITIES
+from simulator.line import STAGE_INPUTS, STAGE_QUALITIES
 from simulator.r2r_plant import R2RPlant
 from simulator.scenarios import training_campaign
 
