@@ -184,14 +184,16 @@ def _chain(mp: MeanPath, X: list[np.ndarray]) -> list[np.ndarray]:
 
 
 def export_linear_bundle(model: LinearSoV, dest, *, data_fingerprint: str = "",
-                         metrics: dict | None = None, version: str | None = None):
+                         metrics: dict | None = None, version: str | None = None,
+                         input_coupling: list[dict[str, dict[str, float]]] | None = None):
     """Write a fitted :class:`LinearSoV` as a bundle of kind ``linear``."""
     from model_store.bundle import write_bundle
 
     return write_bundle(dest, schema=model.schema, mean_path=model.to_mean_path(), kind="linear",
                         training={"model": "ridge stream-of-variation", "alpha": model.alpha_,
                                   "seed": model.seed},
-                        data_fingerprint=data_fingerprint, metrics=metrics, version=version)
+                        data_fingerprint=data_fingerprint, metrics=metrics, version=version,
+                        input_coupling=input_coupling)
 
 
 class R2RHybrid:

@@ -91,6 +91,10 @@ with warnings.catch_warnings():
             description="per stage x_mean, x_std, y_mean, y_std in physical units "
             "(copied from the weights for readers; checked against them on open)",
         )
+        input_coupling: list[dict[str, dict[str, float]]] = Field(
+            default_factory=list,
+            description="per stage: dependent input -> {controllable input: steady-state gain}; "
+            "how measured inputs follow a set-point command (model_store.coupling); [] if none")
         training: dict[str, Any] = Field(default_factory=dict, description="training config")
         data_fingerprint: str = Field(default="", description="sha256 of the training data")
         metrics: dict[str, Any] = Field(default_factory=dict, description="evaluation metrics")
@@ -229,6 +233,23 @@ def _check_consistency(schema: StageSchema, mp: MeanPath, nominal: list[dict[str
                 raise BundleError(f"nominal_inputs: {name} = {v} is not finite")
 
 
+def _check_coupling(schema: StageSchema, coupling: list[dict[str, dict[str, float]]]) -> None:
+    if not coupling:
+        return
+    if len(coupling) != schema.n_stages:
+        raise BundleError(f"input_coupling has {len(coupling)} stages, schema has {schema.n_stages}")
+    for k, (st, c) in enumerate(zip(schema.stages, coupling, strict=True), start=1):
+        ctrl = {i.name for i in st.controllable}
+        for dep, gains in c.items():
+            if dep not in st.input_names or dep in ctrl:
+                raise BundleError(f"input_coupling stage {k}: {dep!r} is not a non-controllable input of {st.name}")
+            bad = [g for g in gains if g not in ctrl]
+            if bad:
+                raise BundleError(f"input_coupling stage {k}: {bad} are not controllable inputs of {st.name}")
+            if not all(np.isfinite(v) for v in gains.values()):
+                raise BundleError(f"input_coupling stage {k}: gains of {dep!r} must be finite")
+
+
 def _default_version(kind: str, content_hash: str) -> str:
     ts = _dt.datetime.now(_dt.UTC).strftime("%Y%m%dT%H%M%SZ")
     return f"{kind}-{ts}-{content_hash[:8]}"
@@ -242,6 +263,7 @@ def _content_hash(m: BundleManifest) -> str:
         "schema": json.loads(m.schema.model_dump_json()),
         "latent_dims": m.latent_dims,
         "nominal_inputs": m.nominal_inputs,
+        "input_coupling": m.input_coupling,
         "files": dict(sorted(m.files.items())),
     }
     return hashlib.sha256(json.dumps(doc, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
@@ -259,11 +281,13 @@ def write_bundle(
     metrics: dict[str, Any] | None = None,
     extra_files: dict[str, bytes | str | Path] | None = None,
     version: str | None = None,
+    input_coupling: list[dict[str, dict[str, float]]] | None = None,
 ) -> Path:
     """Write a complete bundle to `dest_dir` (which must not exist yet) and return its path.
 
     `nominal_inputs` defaults to the mean path's input normalisation means (the training
-    data's mean operating point).  `extra_files` maps a relative path to bytes, text or a
+    data's mean operating point).  `input_coupling` (see :mod:`model_store.coupling`) says
+    per stage how dependent inputs follow the controllable ones.  `extra_files` maps a relative path to bytes, text or a
     file to copy.  `version` defaults to ``<kind>-<UTC time>-<hash prefix>``.  The bundle is
     written to a temporary sibling and renamed into place, so `dest_dir` is either absent
     or complete.  Torch-free.
@@ -279,6 +303,7 @@ def write_bundle(
         ]
     nominal_inputs = [{k: float(v) for k, v in d.items()} for d in nominal_inputs]
     _check_consistency(schema, mean_path, nominal_inputs, None)
+    _check_coupling(schema, input_coupling or [])
 
     blobs: dict[str, bytes] = {WEIGHTS: _weights_bytes(mean_path)}
     for name, src in (extra_files or {}).items():
@@ -319,6 +344,7 @@ def write_bundle(
             latent_dims=[w.latent_dim for w in mean_path.stages],
             nominal_inputs=nominal_inputs,
             normalisation=_normalisation(mean_path),
+            input_coupling=input_coupling or [],
             training=training or {},
             data_fingerprint=data_fingerprint,
             metrics=metrics or {},
@@ -450,6 +476,10 @@ class Bundle:
             raise BundleError(f"bundle {manifest.version}: {WEIGHTS} cannot be read: {e}") from None
         try:
             _check_consistency(manifest.schema, mp, manifest.nominal_inputs, manifest.latent_dims)
+        except BundleError as e:
+            raise BundleError(f"bundle {manifest.version}: {e}") from None
+        try:
+            _check_coupling(manifest.schema, manifest.input_coupling)
         except BundleError as e:
             raise BundleError(f"bundle {manifest.version}: {e}") from None
         if manifest.normalisation and manifest.normalisation != _normalisation(mp):

@@ -24,7 +24,8 @@ import numpy as np
 from model_store.dataset import LineDataset
 from model_store.schema import StageSchema
 
-__all__ = ["MODELS", "EvaluationReport", "deviation_keys", "evaluate", "machine_info", "make_model",
+__all__ = ["MODELS", "EvaluationReport", "deviation_keys", "deviation_sensitivities", "evaluate",
+           "machine_info", "make_model", "r2r_physics_sensitivities",
            "normalised_rmse", "write_report"]
 
 log = logging.getLogger(__name__)
@@ -258,3 +259,72 @@ def plot_predictions(test: LineDataset, preds: dict[str, list[np.ndarray]], path
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def deviation_sensitivities(mean_path, schema: StageSchema, nominal: list[dict[str, float]],
+                            rel_step: float = 1e-3,
+                            coupling: list[dict[str, dict[str, float]]] | None = None
+                            ) -> dict[str, dict[str, float]]:
+    """∂(tracked deviation)/∂(controllable input) of a mean path at the nominal point.
+
+    Central finite differences on the numpy mean path; keys ``"<deviation>"`` →
+    ``"<input>"`` → value in deviation unit per input unit (e.g. um/N).  This is what the
+    feed-forward controller relies on: the gain of each lever on each deviation.  With
+    `coupling` (:func:`model_store.coupling.fit_input_coupling`) the dependent inputs of the
+    stage move with the lever (the total, steady-state effect of a command).
+    """
+    x0 = [np.array([nom[n] for n in st.input_names], float) for st, nom in zip(schema.stages, nominal, strict=True)]
+
+    def predict(xs):
+        h, ys = None, []
+        for k in range(schema.n_stages):
+            h = mean_path.propagate_np(k, h, xs[k])
+            ys.append(mean_path.predict_np(k, h))
+        return ys
+
+    out: dict[str, dict[str, float]] = {}
+    for k, st in enumerate(schema.stages):
+        for i, inp in enumerate(st.inputs):
+            if not inp.controllable:
+                continue
+            step = rel_step * (inp.bounds[1] - inp.bounds[0])
+            ys = []
+            for sgn in (+1, -1):
+                xs = [x.copy() for x in x0]
+                xs[k][i] += sgn * step
+                for dep, gains in (coupling[k] if coupling else {}).items():
+                    xs[k][st.input_names.index(dep)] += sgn * step * gains.get(inp.name, 0.0)
+                ys.append(predict(xs))
+            for lab, dk, dj, sk, sj in deviation_keys(schema):
+                dev = [y[dk][dj] - y[sk][sj] for y in ys]
+                out.setdefault(lab, {})[inp.name] = float((dev[0] - dev[1]) / (2 * step))
+    return out
+
+
+def r2r_physics_sensitivities(parameters: dict, schema: StageSchema) -> dict[str, dict[str, float]]:
+    """Steady-state gains of the R2R plant from its parameters (the simulator's dataset
+    manifest): l_k = (t_k/AE + 1) l0 + α(θ_k − Γ0) l0, θ_k = (a θ_{k−1} + Γ_k/τ_w)/(a + 1/τ_w),
+    a = v/L; tension set points act on their own span only.  Units: um per N / per K."""
+    AE = parameters["width"] * parameters["thickness"] * parameters["youngs_modulus"]
+    l0_um = parameters["pitch0"] * 1e6
+    alpha, tau = parameters["alpha"], parameters["tau_web"]
+    a = [parameters["nominal_line_speed"] / L for L in parameters["span_length"]]
+    n = schema.n_stages
+    # dθ_j/dΓ_k for j ≥ k
+    dtheta = np.zeros((n, n))
+    for k in range(n):
+        dtheta[k, k] = (1 / tau) / (a[k] + 1 / tau)
+        for j in range(k + 1, n):
+            dtheta[j, k] = dtheta[j - 1, k] * a[j] / (a[j] + 1 / tau)
+    out: dict[str, dict[str, float]] = {}
+    for lab, dk, _dj, _sk, _sj in deviation_keys(schema):
+        for k, st in enumerate(schema.stages):
+            for inp in st.controllable:
+                if inp.name == f"t{k + 1}_sp":
+                    g = l0_um / AE if k == dk else 0.0
+                elif inp.name == f"Gamma{k + 1}":
+                    g = alpha * l0_um * dtheta[dk, k]
+                else:
+                    continue
+                out.setdefault(lab, {})[inp.name] = float(g)
+    return out

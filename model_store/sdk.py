@@ -65,6 +65,9 @@ class SDKConfig(BaseModel):
     max_epochs: int = Field(default=400, ge=1)
     patience: int = Field(default=40, ge=1, description="epochs without validation gain before stopping")
     val_fraction: float = Field(default=0.1, gt=0, lt=0.5, description="shuffled validation split")
+    init_log_sigma: float = Field(
+        default=-3.0, description="initial ln σ̂ (encoder output bias): starts with little "
+        "sampling noise so the heads learn before the VAE spreads the latent")
     lr_decay: float = Field(default=0.5, gt=0, le=1, description="LR factor on a validation plateau")
     seed: int = 0
     threads: int | None = Field(
@@ -227,9 +230,13 @@ class SDKRegressor:
     # --- construction -------------------------------------------------------------------
     def _build(self) -> SDKNet:
         c = self.config
-        return SDKNet([len(s.inputs) for s in self.schema.stages],
-                      [len(s.qualities) for s in self.schema.stages], self._dims["latent_dim"],
-                      c.hidden, c.encoder_layers, c.head_layers, c.activation)
+        net = SDKNet([len(s.inputs) for s in self.schema.stages],
+                     [len(s.qualities) for s in self.schema.stages], self._dims["latent_dim"],
+                     c.hidden, c.encoder_layers, c.head_layers, c.activation)
+        with torch.no_grad():
+            for enc, d in zip(net.encoders, self._dims["latent_dim"], strict=True):
+                enc[-1].bias[d:] = c.init_log_sigma
+        return net
 
     @property
     def is_fitted(self) -> bool:
@@ -445,7 +452,8 @@ class SDKRegressor:
 
 
 def export_bundle(model: SDKRegressor, dest, *, data_fingerprint: str = "", metrics: dict | None = None,
-                  version: str | None = None, nominal_inputs: list[dict[str, float]] | None = None):
+                  version: str | None = None, nominal_inputs: list[dict[str, float]] | None = None,
+                  input_coupling: list[dict[str, dict[str, float]]] | None = None):
     """Write `model` as a bundle of kind ``sdk``: the mean path plus the full torch state
     (``sdk_state.npz``) so the model can be reloaded for analysis or retraining."""
     from model_store.bundle import write_bundle
@@ -457,7 +465,8 @@ def export_bundle(model: SDKRegressor, dest, *, data_fingerprint: str = "", metr
     return write_bundle(dest, schema=model.schema, mean_path=model.to_mean_path(), kind=model.kind,
                         nominal_inputs=nominal_inputs, training=training,
                         data_fingerprint=data_fingerprint, metrics=metrics,
-                        extra_files={SDKRegressor.STATE_FILE: model.state_bytes()}, version=version)
+                        extra_files={SDKRegressor.STATE_FILE: model.state_bytes()}, version=version,
+                        input_coupling=input_coupling)
 
 
 def load_from_bundle(bundle) -> SDKRegressor:

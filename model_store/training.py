@@ -59,16 +59,41 @@ def _fit(kind: str, train: LineDataset, overrides: dict, seed: int):
     return model, time.perf_counter() - t0
 
 
-def _test_metrics(model, train: LineDataset, test: LineDataset | None) -> dict:
-    if test is None:
-        return {}
-    from model_store.evaluate import deviation_errors, normalised_rmse
+def _physics_parameters(data_dir: Path | None) -> dict | None:
+    """Plant parameters recorded by the simulator in a dataset's manifest.json, if any."""
+    if data_dir is None:
+        return None
+    p = Path(data_dir) / "manifest.json"
+    try:
+        return json.loads(p.read_text()).get("parameters") if p.is_file() else None
+    except (json.JSONDecodeError, AttributeError):
+        return None
+
+
+def _metrics(model, train: LineDataset, test: LineDataset | None, coupling, nominal) -> dict:
+    from model_store.evaluate import (
+        deviation_errors,
+        deviation_sensitivities,
+        normalised_rmse,
+        r2r_physics_sensitivities,
+    )
     from model_store.sdk import Normaliser
 
-    pred = model.predict(test)
-    return {"test_nrmse": normalised_rmse(pred, test, Normaliser.fit(train.X, train.Y).y_std),
-            "test_deviation_error": deviation_errors(pred, test),
-            "test_data_fingerprint": test.fingerprint}
+    out: dict = {}
+    mp = model.to_mean_path()
+    out["sensitivities"] = deviation_sensitivities(mp, train.schema, nominal, coupling=coupling)
+    params = _physics_parameters(Path(train.source).parent if train.source else None)
+    if params is not None:
+        try:
+            out["sensitivities_plant_physics"] = r2r_physics_sensitivities(params, train.schema)
+        except (KeyError, TypeError, ZeroDivisionError):
+            pass  # not an R2R dataset
+    if test is not None:
+        pred = model.predict(test)
+        out.update({"test_nrmse": normalised_rmse(pred, test, Normaliser.fit(train.X, train.Y).y_std),
+                    "test_deviation_error": deviation_errors(pred, test),
+                    "test_data_fingerprint": test.fingerprint})
+    return out
 
 
 def train_bundle(train: LineDataset, out: str | Path, *, kind: str = "sdk", seed: int = 0,
@@ -80,15 +105,21 @@ def train_bundle(train: LineDataset, out: str | Path, *, kind: str = "sdk", seed
 
     if kind not in ("sdk", "linear"):
         raise ValueError(f"bundles can be made of kind 'sdk' or 'linear', not {kind!r}")
+    from model_store.coupling import fit_input_coupling
+
     model, secs = _fit(kind, train, overrides or {}, seed)
-    metrics = _test_metrics(model, train, test)
+    coupling = fit_input_coupling(train)
+    mp = model.to_mean_path()
+    nominal = [{n: float(v) for n, v in zip(st.input_names, w.x_mean, strict=True)}
+               for st, w in zip(train.schema.stages, mp.stages, strict=True)]
+    metrics = _metrics(model, train, test, coupling, nominal)
+    common = dict(data_fingerprint=train.fingerprint, metrics=metrics, version=version,
+                  input_coupling=coupling)
     if kind == "sdk":
-        path = export_bundle(model, out, data_fingerprint=train.fingerprint, metrics=metrics,
-                             version=version)
+        path = export_bundle(model, out, nominal_inputs=nominal, **common)
         epochs = len(model.history_)
     else:
-        path = export_linear_bundle(model, out, data_fingerprint=train.fingerprint,
-                                    metrics=metrics, version=version)
+        path = export_linear_bundle(model, out, **common)
         epochs = 0
     log.info("trained %s in %.1f s; bundle %s", kind, secs, path)
     return TrainResult(Path(path), secs, epochs, metrics)
@@ -157,6 +188,18 @@ def describe(bundle: Bundle) -> str:
     if dv:
         lines.append("test deviation error: " + ", ".join(
             f"{k} rmse={v['rmse']:.2f} {v['unit']}" for k, v in dv.items()))
+    sens = m.metrics.get("sensitivities")
+    if sens:
+        phys = m.metrics.get("sensitivities_plant_physics", {})
+        lines.append("deviation gains per controllable input at X_nom (model [plant physics]):")
+        for lab, g in sens.items():
+            lines.append(f"  {lab}: " + ", ".join(
+                f"{n}={v:.3g}" + (f" [{phys[lab][n]:.3g}]" if n in phys.get(lab, {}) else "")
+                for n, v in g.items()))
+    if m.input_coupling and any(m.input_coupling):
+        lines.append("input coupling: " + "; ".join(
+            f"{dep} += " + " + ".join(f"{g:.4g}·Δ{c}" for c, g in gains.items())
+            for stage in m.input_coupling for dep, gains in stage.items()))
     lines.append("files: " + ", ".join(f"{p} ({(bundle.path / p).stat().st_size // 1024} KiB)"
                                       for p in sorted(m.files)))
     return "\n".join(lines)
