@@ -401,6 +401,23 @@ class Bundle:
         nom = self.manifest.nominal_inputs[k]
         return np.array([nom[n] for n in self.schema.stages[k].input_names], float)
 
+    @property
+    def input_coupling(self) -> list[dict[str, dict[str, float]]]:
+        """Per 0-based stage: dependent input -> {controllable input: gain} ([] if none)."""
+        return self.manifest.input_coupling
+
+    def coupling_matrix(self, k: int) -> np.ndarray:
+        """(p_k × p_k) matrix M of 0-based stage `k` with ``X = X_nom + M ΔX`` for a command ΔX
+        that is non-zero on controllable entries only: identity plus the coupling gains
+        (row: dependent input, column: controllable input).  Identity without coupling."""
+        names = self.schema.stages[k].input_names
+        M = np.eye(len(names))
+        if self.manifest.input_coupling:
+            for dep, gains in self.manifest.input_coupling[k].items():
+                for ctrl, g in gains.items():
+                    M[names.index(dep), names.index(ctrl)] = g
+        return M
+
     def file(self, name: str) -> Path:
         """Path of a listed bundle file (e.g. an extra file); BundleError if not listed."""
         if name not in self.manifest.files:

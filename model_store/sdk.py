@@ -298,7 +298,8 @@ class SDKRegressor:
         xv = [x[val] for x in Xn]
         yv = [y[val] for y in Yn]
         best, best_state, since = float("inf"), None, 0
-        bar = tqdm(range(c.max_epochs), desc=f"SDK {label}", disable=not c.progress, leave=False)
+        bar = tqdm(range(c.max_epochs), desc=f"SDK {label}", disable=not c.progress, leave=False,
+                   mininterval=0.5)
         for epoch in bar:
             net.train()
             order = tr[rng.permutation(len(tr))]

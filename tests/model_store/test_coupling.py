@@ -33,7 +33,10 @@ def test_bundle_stores_and_checks_coupling(tmp_path, toy_schema):
     mp = random_mean_path(toy_schema)
     c = fit_input_coupling(_coupled())
     b = Bundle.open(write_bundle(tmp_path / "a", schema=toy_schema, mean_path=mp, kind="sdk", input_coupling=c))
-    assert b.manifest.input_coupling == c
+    assert b.manifest.input_coupling == c == b.input_coupling
+    M = b.coupling_matrix(1)  # inputs: oven_temp (controllable), belt_speed (follows it)
+    assert np.allclose(M, [[1.0, 0.0], [c[1]["belt_speed"]["oven_temp"], 1.0]])
+    assert np.array_equal(b.coupling_matrix(0), np.eye(3))
     with pytest.raises(BundleError, match="'oven_temp' is not a non-controllable input"):
         write_bundle(tmp_path / "b", schema=toy_schema, mean_path=mp, kind="sdk",
                      input_coupling=[{}, {"oven_temp": {"oven_temp": 1.0}}])
