@@ -8,6 +8,7 @@ result does not depend on the number of workers.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import multiprocessing as mp
 import os
@@ -144,9 +145,10 @@ def run_scenarios(
                                            else None)
         else:
             ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else None
-            q = (ctx or mp).Manager().Queue() if bar else None
-            with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
-                                     initargs=(q,)) as ex:
+            with contextlib.ExitStack() as stack:
+                q = stack.enter_context((ctx or mp).Manager()).Queue() if bar else None
+                ex = stack.enter_context(ProcessPoolExecutor(
+                    workers, mp_context=ctx, initializer=_init_worker, initargs=(q,)))
                 futures = [ex.submit(_chunk_job, job) for job in jobs]
                 while q is not None and not all(f.done() for f in futures):
                     try:

@@ -90,6 +90,10 @@ class ProductTracker:
             for names in (STAGE_INPUTS[k] + STAGE_QUALITIES[k] for k in range(3))
         ]
 
+    def position(self, n: int) -> float:
+        """Material coordinate of product `n` [m of unstretched web]."""
+        return self.p_first + n * self.l0
+
     def collect(self, times: np.ndarray, rec: np.ndarray) -> list[StageBlock]:
         """New stage samples up to ``times[-1]``; `rec` is this trial's (T, len(RECORD_NAMES))
         recording.  Returns one block per stage (possibly empty)."""

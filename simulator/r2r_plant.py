@@ -70,6 +70,17 @@ class PlantRecording:
         return path
 
 
+def _parse_product_id(product: str) -> tuple[int, int]:
+    try:
+        t, n = product.split("-")
+        if not (t[0] == "t" and n[0] == "p"):
+            raise ValueError
+        return int(t[1:]), int(n[1:])
+    except (ValueError, IndexError):
+        raise ValueError(f"{product!r} is not a product id of this simulator "
+                         "(expected like 't0000-p00012')") from None
+
+
 class R2RPlant:
     """One trial of the R2R line, advanced on demand.
 
@@ -174,6 +185,31 @@ class R2RPlant:
                 ))
         out.sort(key=lambda s: (s.time_s, s.stage))
         return out
+
+    def arrival_time_s(self, product: str, stage: int) -> float:
+        """When `product` is (or was) sampled at `stage` [s]: the recorded time if it has
+        passed, else a forecast at the current mass flow (exact if the line speed and the
+        strain of the spans stay as they are)."""
+        if stage not in (1, 2, 3):
+            raise ValueError(f"stage {stage} does not exist: the line has stages 1..3")
+        trial, n = _parse_product_id(product)
+        if trial != self.trial or n < 0:
+            raise ValueError(f"product {product!r} does not belong to trial {self.trial}")
+        times, vals = self._sim.recording()
+        m0 = vals[:, RECORD_NAMES.index(f"M{stage - 1}"), 0]
+        m1 = vals[:, RECORD_NAMES.index(f"M{stage}"), 0]
+        c = 0.5 * (m0 + m1)
+        pos = self._tracker.position(n)
+        if pos <= c[-1]:
+            return float(np.interp(pos, c, times))
+        x = self._sim.x[:, 0]
+        eps = np.concatenate([[self.params.wound_in_strain], x[4:7]])
+        flow = x[0:4] / (1.0 + eps)  # material leaving rollers 0..3 [m/s]
+        rate = 0.5 * (flow[stage - 1] + flow[stage])
+        cnow = 0.5 * (x[12 + stage] + x[13 + stage])
+        if rate <= 0:
+            return math.inf
+        return self.time_s + (pos - cnow) / rate
 
     def recording(self) -> PlantRecording:
         """Every recorded variable so far."""

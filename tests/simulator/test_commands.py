@@ -2,37 +2,54 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import pytest
 
+from simulator.campaign import run_scenarios
+from simulator.plant import RECORD_NAMES
 from simulator.r2r_plant import R2RPlant
 from simulator.r2r_schema import COMMAND_CHANNEL, r2r_schema
+from simulator.scenarios import Scenario, SetpointChange
 from simulator.steady_state import nominal_operating_point, steady_state
 
 QUALITIES = ("t1", "l1", "t2", "l2", "t3", "l3")
 
 
+COMMANDS = {  # scenario name -> (controllable input, absolute value)
+    "t2_sp": ("t2_sp", 40.0), "t3_sp": ("t3_sp", 40.0), "Gamma2": ("Gamma2", 60.0),
+    "Gamma3": ("Gamma3", 60.0), "t2_exact": ("t2_sp", 45.0), "Gamma2_lag": ("Gamma2", 62.0),
+}
+
+
+@dataclass(frozen=True)
+class _Rec:
+    time_s: np.ndarray
+    values: dict
+
+
 @pytest.fixture(scope="module")
-def baseline(quiet):
-    plant = R2RPlant(quiet)
-    plant.run_until(150.0)
-    return plant.recording()
-
-
-def _response(quiet, name, value, until=150.0):
-    plant = R2RPlant(quiet)
-    plant.set_input(name, value, at_s=5.0)
-    plant.run_until(until)
-    return plant.recording()
+def responses(quiet):
+    """One vectorised batch: the unperturbed line and each command applied at 5 s, applied
+    through the same channel mapping the stepping API uses."""
+    op = nominal_operating_point(quiet)
+    scen = [Scenario("base", 200.0, op)] + [
+        Scenario(name, 200.0, op, (SetpointChange(COMMAND_CHANNEL[inp], 5.0, val),))
+        for name, (inp, val) in COMMANDS.items()
+    ]
+    res = run_scenarios(quiet, scen, seed=0, workers=1, keep_recording=True)
+    return {r.scenario.name: _Rec(r.times, {n: r.recording[:, i]
+                                           for i, n in enumerate(RECORD_NAMES)})
+            for r in res}
 
 
 @pytest.mark.parametrize(
-    "name,value,stage",
-    [("t2_sp", 40.0, 2), ("t3_sp", 40.0, 3), ("Gamma2", 60.0, 2), ("Gamma3", 60.0, 3)],
+    "name,stage", [("t2_sp", 2), ("t3_sp", 3), ("Gamma2", 2), ("Gamma3", 3)],
 )
-def test_controllable_input_moves_its_stage_and_later_only(quiet, baseline, name, value, stage):
-    rec = _response(quiet, name, value)
-    d = {q: rec.values[q] - baseline.values[q] for q in QUALITIES}
+def test_controllable_input_moves_its_stage_and_later_only(responses, name, stage):
+    rec, base = responses[name], responses["base"]
+    d = {q: rec.values[q] - base.values[q] for q in QUALITIES}
     late = rec.time_s > 120.0  # 4 τ_c after the command: lasting effect
     own = np.abs(d[f"l{stage}"][late])
     assert own.min() > 30.0, f"{name}: l{stage} moved only {own.min():.2f} um"
@@ -42,23 +59,22 @@ def test_controllable_input_moves_its_stage_and_later_only(quiet, baseline, name
             assert np.max(np.abs(d[q])) < 0.06 * own.min(), f"{name} disturbs {q} too much"
 
 
-def test_tension_command_is_honoured_exactly_in_steady_state(quiet, baseline):
+def test_tension_command_is_honoured_exactly_in_steady_state(quiet, responses):
     p = quiet
-    rec = _response(quiet, "t2_sp", 45.0)
-    op = nominal_operating_point(p)
-    dt = 45.0 - op.tension_sp[1]
+    rec, base = responses["t2_exact"], responses["base"]
+    dt = 45.0 - nominal_operating_point(p).tension_sp[1]
     late = rec.time_s > 30.0
     np.testing.assert_allclose(rec.values["t2"][late], 45.0, atol=1e-3)
     # Δl = Δt/AE·l0, and the roller-2 torque trim Δu ≈ R·Δt (Δu2 = R2·(Δt2 − Δt3), Δt3 = 0)
-    dl = rec.values["l2"][late] - baseline.values["l2"][late]
+    dl = rec.values["l2"][late] - base.values["l2"][late]
     np.testing.assert_allclose(dl, dt / p.ae * p.pitch0 * 1e6, rtol=1e-4)
-    du2 = rec.values["u2"][-1] - baseline.values["u2"][-1]
+    du2 = rec.values["u2"][-1] - base.values["u2"][-1]
     assert du2 == pytest.approx(p.radius[2] * dt, rel=1e-3)
 
 
-def test_chamber_command_moves_the_set_point_and_the_chamber_follows(quiet, baseline):
+def test_chamber_command_moves_the_set_point_and_the_chamber_follows(quiet, responses):
     p = quiet
-    rec = _response(quiet, "Gamma2", 62.0, until=200.0)
+    rec = responses["Gamma2_lag"]
     assert rec.values["Gamma2_sp"][-1] == 62.0
     # first-order lag τ_c: 63 % of the step one τ_c after the command
     i = np.searchsorted(rec.time_s, 5.0 + p.tau_chamber)
@@ -68,6 +84,18 @@ def test_chamber_command_moves_the_set_point_and_the_chamber_follows(quiet, base
     ss = steady_state(p, op.__class__(op.line_speed, op.tension_sp, (50.0, 62.0, 50.0)))
     # 6.5 τ_c after the command: within 0.5 % of the ≈ 60 um change
     assert rec.values["l2"][-1] == pytest.approx(ss.pitch[1] * 1e6, abs=0.3)
+
+
+def test_stepping_api_applies_a_command_like_the_batch(quiet, responses):
+    plant = R2RPlant(quiet)
+    plant.run_until(5.0)
+    plant.set_input("t2_sp", 40.0)
+    plant.run_until(20.0)
+    rec = plant.recording()
+    ref = responses["t2_sp"]
+    n = len(rec.time_s)
+    for q in QUALITIES:
+        np.testing.assert_allclose(rec.values[q], ref.values[q][:n], rtol=0, atol=1e-9)
 
 
 def test_command_mapping_matches_the_schema():

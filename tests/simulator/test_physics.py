@@ -70,12 +70,12 @@ def test_steady_state_matches_analytic_relations(quiet):
 
 
 def test_gamma1_step_moves_l1_by_alpha_times_web_temperature(quiet):
-    p = quiet
+    p = replace(quiet, tau_chamber=3.0)  # settle quickly; the relation does not involve τ_c
     plant = R2RPlant(p)
     l1_0 = plant.recording().values["l1"][0]
     th1_0 = plant.recording().values["theta1"][0]
     plant.set_setpoint("Gamma1_sp", p.nominal_chamber + 10.0, at_s=1.0)
-    plant.run_until(300.0)  # 10 τ_c
+    plant.run_until(40.0)  # 13 τ_c
     rec = plant.recording()
     dl1 = (_last(rec, "l1") - l1_0) * 1e-6
     dth1 = _last(rec, "theta1") - th1_0

@@ -82,3 +82,18 @@ def test_recording_exports_every_variable(params, tmp_path):
     assert table.num_rows == 21
     for name in ("time_s", "v0", "u3", "t2", "l3", "theta1", "Gamma2_sp", "Gamma1_dist"):
         assert name in table.column_names
+
+
+def test_arrival_forecast_matches_the_sample_time(params):
+    plant = R2RPlant(params, seed=2)
+    plant.run_until(5.0)
+    forecast = {k: plant.arrival_time_s("t0000-p00020", k) for k in (1, 2, 3)}
+    plant.run_until(50.0)
+    got = {s.stage: s.time_s for s in plant.pop_product_samples() if s.product_id == "t0000-p00020"}
+    for k in (1, 2, 3):
+        assert forecast[k] == pytest.approx(got[k], abs=0.05)  # noise-level speed ripple only
+        assert plant.arrival_time_s("t0000-p00020", k) == pytest.approx(got[k], abs=1e-9)
+    with pytest.raises(ValueError, match="not a product id"):
+        plant.arrival_time_s("widget-7", 1)
+    with pytest.raises(ValueError, match="stages 1..3"):
+        plant.arrival_time_s("t0000-p00001", 4)
