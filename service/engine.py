@@ -18,6 +18,7 @@ from __future__ import annotations
 import datetime as _dt
 import hashlib
 import logging
+import math
 import threading
 import time
 from dataclasses import dataclass
@@ -235,7 +236,7 @@ def _smoke_test(m: ServedModel) -> None:
         tracked.update(y)
         if k < n:
             res = m.solve(k, h, nominal={j: m.nominal[j] for j in range(k + 1, n + 1)},
-                          tracked=dict(tracked), deadline_s=None)
+                          tracked=dict(tracked), deadline_s=math.inf)
             if res.fallback:
                 raise BundleError(f"stage {k}: the warm-up solve failed ({res.status})")
 

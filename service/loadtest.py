@@ -468,22 +468,24 @@ def _get(url: str, token: str | None, timeout: float = 5.0):
     return httpx.get(url, headers=headers, timeout=timeout)
 
 
-def _wait_ready(url: str, spawned: _Spawned | None, timeout: float = 120.0) -> float:
+def _wait_ready(url: str, spawned: _Spawned | None, timeout: float = 900.0) -> float:
+    """Seconds until ``/readyz`` answers 200 (a first start may compile the solver)."""
     import httpx
 
     t0 = time.monotonic()
-    while time.monotonic() - t0 < timeout:
-        if spawned is not None and spawned.proc.poll() is not None:
-            spawned.log.flush()
-            tail = Path(spawned.log_path).read_text()[-2000:]
-            raise RuntimeError(f"koopline serve exited with status {spawned.proc.returncode}; "
-                               f"its log ({spawned.log_path}) ends:\n{tail}")
-        try:
-            if httpx.get(f"{url}/readyz", timeout=1.0).status_code == 200:
-                return time.monotonic() - t0
-        except httpx.TransportError:
-            pass
-        time.sleep(0.02)
+    with httpx.Client(timeout=1.0) as client:
+        while time.monotonic() - t0 < timeout:
+            if spawned is not None and spawned.proc.poll() is not None:
+                spawned.log.flush()
+                tail = Path(spawned.log_path).read_text()[-2000:]
+                raise RuntimeError(f"koopline serve exited with status {spawned.proc.returncode}; "
+                                   f"its log ({spawned.log_path}) ends:\n{tail}")
+            try:
+                if client.get(f"{url}/readyz").status_code == 200:
+                    return time.monotonic() - t0
+            except httpx.TransportError:
+                pass
+            time.sleep(0.02)
     raise TimeoutError(f"{url} not ready after {timeout} s")
 
 

@@ -248,3 +248,8 @@ def test_json_logs_carry_request_ids_and_never_tokens(service):
     assert mine and mine[0]["route"] == "/stages/{k}/measurements" and mine[0]["status"] == 200
     text = service.logs()
     assert API_TOKEN not in text and API_TOKEN_2 not in text and ADMIN["Authorization"][7:] not in text
+
+
+def test_serve_process_never_loads_torch(service):
+    maps = open(f"/proc/{service.proc.pid}/maps").read()
+    assert "torch" not in maps and "casadi" in maps

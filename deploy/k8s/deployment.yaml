@@ -1,0 +1,69 @@
+# Two replicas of `koopline serve` sharing product state through Redis.  Bundles come from a
+# read-only volume (publish with `koopline model publish` into it); compiled solvers are
+# cached per pod in an emptyDir (the first load compiles, ~seconds).
+apiVersion: apps/v1
+kind: Deployment
+metadata:
+  name: koopline
+  labels: {app.kubernetes.io/name: koopline}
+spec:
+  replicas: 2
+  selector:
+    matchLabels: {app.kubernetes.io/name: koopline}
+  template:
+    metadata:
+      labels: {app.kubernetes.io/name: koopline}
+      annotations:
+        prometheus.io/scrape: "true"
+        prometheus.io/port: "8000"
+        prometheus.io/path: /metrics
+    spec:
+      terminationGracePeriodSeconds: 30
+      securityContext: {runAsNonRoot: true, runAsUser: 10001}
+      containers:
+        - name: koopline
+          image: koopline:latest
+          args: ["koopline", "serve"]
+          envFrom:
+            - configMapRef: {name: koopline-config}
+            - secretRef: {name: koopline-tokens}
+          ports:
+            - {name: http, containerPort: 8000}
+            - {name: grpc, containerPort: 50051}
+          startupProbe:
+            httpGet: {path: /healthz, port: http}
+            periodSeconds: 1
+            failureThreshold: 30
+          livenessProbe:
+            httpGet: {path: /healthz, port: http}
+            periodSeconds: 10
+          readinessProbe:
+            # 200 once the bundle is loaded and the solver warm; 503 while draining on SIGTERM
+            httpGet: {path: /readyz, port: http}
+            periodSeconds: 2
+          resources:
+            requests: {cpu: "1", memory: 256Mi}
+            limits: {memory: 512Mi}
+          securityContext: {allowPrivilegeEscalation: false, readOnlyRootFilesystem: true}
+          volumeMounts:
+            - {name: models, mountPath: /models, readOnly: true}
+            - {name: solver-cache, mountPath: /var/cache/koopline}
+            - {name: tmp, mountPath: /tmp}
+      volumes:
+        - name: models
+          persistentVolumeClaim: {claimName: koopline-models, readOnly: true}
+        - name: solver-cache
+          emptyDir: {}
+        - name: tmp
+          emptyDir: {}
+---
+apiVersion: v1
+kind: Service
+metadata:
+  name: koopline
+  labels: {app.kubernetes.io/name: koopline}
+spec:
+  selector: {app.kubernetes.io/name: koopline}
+  ports:
+    - {name: http, port: 8000, targetPort: http}
+    - {name: grpc, port: 50051, targetPort: grpc, appProtocol: grpc}

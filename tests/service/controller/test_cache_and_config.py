@@ -1,0 +1,111 @@
+"""Compiled-solver cache (content-hash keys, rebuild on change, reuse when unchanged, no
+compiler -> uncompiled with a warning) and the controller's config file."""
+
+from __future__ import annotations
+
+import json
+import logging
+
+import numpy as np
+import pytest
+from controllerkit import linear_toy
+
+from service.controller import ControllerConfig, FeedforwardController
+
+
+def _build(mp, schema, nominal, cache, **cfg):
+    ctl = FeedforwardController(mp, ControllerConfig(cache_dir=cache, **cfg), schema=schema,
+                                nominal_inputs=nominal)
+    return ctl, ctl.warm()
+
+
+@pytest.mark.parametrize("solver,units", [("fast", ["fast"]), ("ipopt_compiled", ["nlp_k1", "nlp_k2"])])
+def test_unchanged_reuses_changed_rebuilds(tmp_path, solver, units):
+    schema, mp, nominal = linear_toy(seed=1)
+    _, a = _build(mp, schema, nominal, tmp_path, solver=solver)
+    assert a.compiled and a.reused == {u: False for u in units}
+    libs = {u: (a.directory / f"{u}.so").stat().st_mtime_ns for u in units}
+    manifest = json.loads((a.directory / "manifest.json").read_text())
+    assert manifest["casadi"] and manifest["compiler"] and manifest["weights_sha256"]
+
+    _, b = _build(mp, schema, nominal, tmp_path, solver=solver)  # same bundle, new process-like
+    assert b.key == a.key and b.reused == {u: True for u in units}
+    assert {u: (b.directory / f"{u}.so").stat().st_mtime_ns for u in units} == libs
+
+    _, mp2, _ = linear_toy(seed=2)  # same layout, other weights: a changed bundle
+    _, c = _build(mp2, schema, nominal, tmp_path, solver=solver)
+    assert c.key != a.key and c.reused == {u: False for u in units}
+
+    _, d = _build(mp, schema, nominal, tmp_path, solver=solver, horizon=1)  # changed formulation
+    assert d.key not in (a.key, c.key) and not any(d.reused.values())
+    assert (a.directory / f"{units[0]}.so").stat().st_mtime_ns == libs[units[0]]  # untouched
+
+
+def test_weights_do_not_change_the_key(tmp_path):
+    """Q/R weights are NLP parameters: a re-weighted config reuses the compiled library."""
+    schema, mp, nominal = linear_toy(seed=1)
+    _, a = _build(mp, schema, nominal, tmp_path)
+    _, b = _build(mp, schema, nominal, tmp_path, r_default=0.5, q_weights={"y2": 3.0})
+    assert b.key == a.key and b.reused == {"fast": True}
+
+
+def test_no_compiler_falls_back_with_a_warning(tmp_path, caplog):
+    schema, mp, nominal = linear_toy(seed=1, track=True)
+    with caplog.at_level(logging.WARNING, logger="service.controller"):
+        ctl, info = _build(mp, schema, nominal, tmp_path, compiler="no-such-cc-koopline")
+    assert not info.compiled
+    assert any("uncompiled" in r.getMessage() and "no-such-cc" in r.getMessage() for r in caplog.records)
+    ref, _ = _build(mp, schema, nominal, tmp_path)
+    h = mp.propagate_np(0, None, np.array([0.5]))
+    a = ctl.solve(1, h, tracked={"y1": 1.0}, deadline_s=10.0)
+    b = ref.solve(1, h, tracked={"y1": 1.0}, deadline_s=10.0)
+    assert a.status == b.status == "optimal"
+    assert a.objective == pytest.approx(b.objective, rel=1e-9)
+    assert not list(tmp_path.glob("*/*.tmp*"))  # no half-built leftovers
+
+
+def test_cache_dir_from_environment(tmp_path, monkeypatch):
+    monkeypatch.setenv("KOOPLINE_SOLVER_CACHE", str(tmp_path / "env-cache"))
+    schema, mp, nominal = linear_toy(seed=1)
+    ctl = FeedforwardController(mp, ControllerConfig(), schema=schema, nominal_inputs=nominal)
+    info = ctl.warm()
+    assert info.directory.parent == tmp_path / "env-cache"
+
+
+def test_config_files_json_and_toml(tmp_path):
+    j = tmp_path / "c.json"
+    j.write_text(json.dumps({"solver": "ipopt", "horizon": 1, "r_default": 0.01,
+                             "targets": {"y3": {"kind": "track", "quality": "y1"}}}))
+    cfg = ControllerConfig.load(j)
+    assert cfg.solver == "ipopt" and cfg.horizon == 1 and cfg.targets["y3"].quality == "y1"
+    t = tmp_path / "c.toml"
+    t.write_text('solver = "fast"\ndeadline_s = 0.002\n[q_weights]\ny2 = 2.0\n')
+    cfg = ControllerConfig.load(t)
+    assert cfg.deadline_s == 0.002 and cfg.q_weights == {"y2": 2.0}
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"solver": "magic"}')
+    with pytest.raises(ValueError, match="solver"):
+        ControllerConfig.load(bad)
+    bad.write_text('{"deadline_s": -1}')
+    with pytest.raises(ValueError, match="deadline_s"):
+        ControllerConfig.load(bad)
+    with pytest.raises(ValueError, match="does not exist"):
+        ControllerConfig.load(tmp_path / "missing.toml")
+
+
+def test_shipped_r2r_config_is_valid():
+    from pathlib import Path
+
+    import service.controller as pkg
+
+    cfg = ControllerConfig.load(Path(pkg.__file__).parent / "r2r.json")
+    assert cfg.solver == "fast" and cfg.horizon is None
+
+
+def test_config_names_are_checked_against_the_schema(tmp_path):
+    schema, mp, nominal = linear_toy(seed=1)
+    for bad, word in ({"r_weights": {"w2": 1.0}}, "r_weights"), ({"rate_limits": {"u9": 1.0}}, "rate_limits"), \
+                     ({"targets": {"y2": {"kind": "track", "quality": "y3"}}}, "y3"):
+        with pytest.raises(ValueError, match=word):
+            FeedforwardController(mp, ControllerConfig(cache_dir=tmp_path, **bad), schema=schema,
+                                  nominal_inputs=nominal)

@@ -1,0 +1,255 @@
+"""The OCP and its solvers: closed-form optimum on a linear-Gaussian toy, bounds, fallbacks,
+agreement of every solver variant, thread safety, input validation."""
+
+from __future__ import annotations
+
+import math
+import threading
+
+import numpy as np
+import pytest
+from controllerkit import linear_toy
+from scipy.optimize import lsq_linear
+
+from service.controller import ControllerConfig, FeedforwardController
+from service.controller.synthetic import NOMINAL, r2r_like_schema, random_cases, synthetic_mean_path
+
+SOLVERS = ["fast", "ipopt", "ipopt_compiled"]
+
+
+def _ctl(schema, mp, nominal, cache_dir, **cfg):
+    return FeedforwardController(mp, ControllerConfig(cache_dir=cache_dir, **cfg), schema=schema,
+                                 nominal_inputs=nominal)
+
+
+def _y_downstream(mp, schema, k, h_k, nominal, delta):
+    """Reference: the model's numpy mean path, downstream qualities for adjustments `delta`."""
+    ys, h = [], h_k
+    for ls in range(k + 1, schema.n_stages + 1):
+        st = schema.stage(ls)
+        x = np.array([nominal[ls - 1][n] + delta.get(ls, {}).get(n, 0.0) for n in st.input_names])
+        h = mp.propagate_np(ls - 1, h, x)
+        ys.append(mp.predict_np(ls - 1, h))
+    return np.concatenate(ys)
+
+
+def _linear_reference(schema, mp, nominal, k, h_k, target, r_weight, box):
+    """Closed form of min Σ ((y−τ)/σ)² + r Σ (ΔX/s)² for an affine model, with optional box."""
+    dec = [(ls, i.name, i.max_delta) for ls in range(k + 1, schema.n_stages + 1)
+           for i in schema.stage(ls).controllable]
+    y0 = _y_downstream(mp, schema, k, h_k, nominal, {})
+    A = np.column_stack([_y_downstream(mp, schema, k, h_k, nominal, {ls: {n: 1.0}}) - y0
+                         for ls, n, _ in dec])
+    sig = np.concatenate([mp.stages[ls - 1].y_std for ls in range(k + 1, schema.n_stages + 1)])
+    s = np.array([md for _, _, md in dec])
+    M = np.vstack([A / sig[:, None], math.sqrt(r_weight) * np.diag(1 / s)])
+    rhs = np.concatenate([-(y0 - target) / sig, np.zeros(len(dec))])
+    if box:
+        lo = np.array([max(-md, -50 - nominal[ls - 1][n]) for ls, n, md in dec])
+        hi = np.array([min(md, 50 - nominal[ls - 1][n]) for ls, n, md in dec])
+        sol = lsq_linear(M, rhs, bounds=(lo, hi), method="bvls", tol=1e-14).x
+    else:
+        sol = np.linalg.lstsq(M, rhs, rcond=None)[0]
+    return {(ls, n): v for (ls, n, _), v in zip(dec, sol, strict=True)}, sol
+
+
+def _h(mp, schema, nominal, k, disturbance):
+    h = None
+    for j in range(1, k + 1):
+        x = np.array([nominal[j - 1][n] for n in schema.stage(j).input_names]) + disturbance
+        h = mp.propagate_np(j - 1, h, x)
+    return h
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_linear_gaussian_closed_form_unconstrained(solver, cache_dir):
+    schema, mp, nominal = linear_toy(max_delta=1e3)  # box far away: the unconstrained optimum
+    ctl = _ctl(schema, mp, nominal, cache_dir, solver=solver, r_default=1e-2)
+    h1 = _h(mp, schema, nominal, 1, 0.7)
+    y_nom = _y_downstream(mp, schema, 1, _h(mp, schema, nominal, 1, 0.0), nominal, {})
+    ref, sol = _linear_reference(schema, mp, nominal, 1, h1, y_nom, 1e-2, box=False)
+    assert np.max(np.abs(sol)) > 1e-2  # the disturbance does need compensating
+    res = ctl.solve(1, h1, deadline_s=10.0)
+    assert res.status == "optimal" and not res.fallback
+    for (ls, n), v in ref.items():
+        assert res.delta[ls][n] == pytest.approx(v, rel=1e-6, abs=1e-8)
+    # predicted deviations with the commands shrink, and match the reference model
+    y_with = _y_downstream(mp, schema, 1, h1, nominal, res.delta)
+    got = [res.predicted_with[ls][f"y{ls}"] for ls in (2, 3)]
+    np.testing.assert_allclose(got, y_with - y_nom, rtol=1e-9, atol=1e-9)
+    assert sum(v**2 for v in got) < sum(res.predicted_without[ls][f"y{ls}"] ** 2 for ls in (2, 3))
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_bounds_are_honoured_when_the_optimum_lies_outside(solver, cache_dir):
+    schema, mp, nominal = linear_toy(max_delta=0.05, track=True)
+    ctl = _ctl(schema, mp, nominal, cache_dir, solver=solver)
+    h1 = _h(mp, schema, nominal, 1, 2.0)
+    y1 = 3.0  # a measured y1 far from the prediction: both stages want more than 0.05
+    ref_free, free = _linear_reference(schema, mp, nominal, 1, h1, np.array([y1, y1]), 1e-3, box=False)
+    assert np.all(np.abs(free) > 0.05)
+    ref, _ = _linear_reference(schema, mp, nominal, 1, h1, np.array([y1, y1]), 1e-3, box=True)
+    res = ctl.solve(1, h1, tracked={"y1": y1}, deadline_s=10.0)
+    assert res.status == "optimal"
+    for (ls, n), v in ref.items():
+        assert abs(res.delta[ls][n]) <= 0.05
+        assert res.delta[ls][n] == pytest.approx(v, abs=1e-7)
+        assert res.setpoint[ls][n] == pytest.approx(nominal[ls - 1][n] + res.delta[ls][n])
+
+
+def test_rate_limits_and_infeasible_boxes(cache_dir):
+    schema, mp, nominal = linear_toy(max_delta=5.0, track=True)
+    ctl = _ctl(schema, mp, nominal, cache_dir, rate_limits={"u2": 0.1, "u3": 0.1})
+    h1 = _h(mp, schema, nominal, 1, 2.0)
+    prev = {2: {"u2": 1.0}, 3: {"u3": -1.0}}
+    res = ctl.solve(1, h1, tracked={"y1": 3.0}, previous=prev, deadline_s=10.0)
+    assert res.status == "optimal"
+    assert abs(res.delta[2]["u2"] - 1.0) <= 0.1 + 1e-12 and abs(res.delta[3]["u3"] + 1.0) <= 0.1 + 1e-12
+    # a previous command the box can no longer reach: infeasible, ΔX = 0 flagged
+    bad = ctl.solve(1, h1, tracked={"y1": 3.0}, previous={2: {"u2": 9.0}}, deadline_s=10.0)
+    assert bad.status == "infeasible" and bad.fallback
+    assert bad.delta == {2: {"u2": 0.0}, 3: {"u3": 0.0}}
+    assert "u2" in bad.message
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_injected_failure_gives_the_flagged_zero_fallback(solver, cache_dir, monkeypatch):
+    schema, mp, nominal = linear_toy(track=True)
+    ctl = _ctl(schema, mp, nominal, cache_dir, solver=solver)
+    ctl.warm()
+    h1 = _h(mp, schema, nominal, 1, 1.0)
+    from service.controller import solvers
+
+    def boom(*a, **kw):
+        raise RuntimeError("injected")
+
+    monkeypatch.setattr(solvers.IpoptSolver, "solve", boom)
+    monkeypatch.setattr("service.controller.controller.fast_solve", boom)
+    res = ctl.solve(1, h1, tracked={"y1": 1.0}, deadline_s=10.0)
+    assert res.status == "failed" and res.fallback and "injected" in res.message
+    assert all(v == 0.0 for d in res.delta.values() for v in d.values())
+    assert res.predicted_with == res.predicted_without
+
+
+def test_a_broken_model_never_yields_nan(cache_dir):
+    schema, mp, nominal = linear_toy(track=True)
+    ctl0 = _ctl(schema, mp, nominal, cache_dir)
+    h1 = _h(mp, schema, nominal, 1, 1.0)
+    st = mp.stages[2]
+    broken = type(mp)([*mp.stages[:2], type(st)(st.encoder, [type(st.head[0])(
+        np.full_like(st.head[0].W, np.nan), st.head[0].b, "identity")], st.K, st.x_mean, st.x_std,
+        st.y_mean, st.y_std)])
+    ctl = FeedforwardController(broken, ctl0.config, schema=schema)  # no nominal: track targets only
+    res = ctl.solve(1, h1, tracked={"y1": 1.0},
+                    nominal={ls: nominal[ls - 1] for ls in (2, 3)}, deadline_s=10.0)
+    assert res.fallback and res.status == "failed"
+    values = [v for part in (res.delta, res.setpoint, res.predicted_with, res.predicted_without)
+              for d in part.values() for v in d.values()]
+    assert all(math.isfinite(v) for v in values)
+    assert 3 not in res.predicted_with  # the non-finite prediction is left out, not NaN
+    assert res.objective is None or math.isfinite(res.objective)
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_a_deadline_too_short_to_solve_falls_back(solver, cache_dir):
+    schema, mp, nominal = linear_toy(track=True)
+    ctl = _ctl(schema, mp, nominal, cache_dir, solver=solver)
+    ctl.warm()
+    res = ctl.solve(1, _h(mp, schema, nominal, 1, 1.0), tracked={"y1": 1.0}, deadline_s=1e-7)
+    assert res.status == "deadline" and res.fallback and not res.deadline_met
+    assert all(v == 0.0 for d in res.delta.values() for v in d.values())
+
+
+def test_last_stage_has_no_commands(cache_dir):
+    schema, mp, nominal = linear_toy()
+    ctl = _ctl(schema, mp, nominal, cache_dir)
+    res = ctl.solve(3, _h(mp, schema, nominal, 3, 0.0))
+    assert res.status == "optimal" and res.delta == {} and res.setpoint == {} and not res.fallback
+
+
+@pytest.fixture(scope="module")
+def r2r():
+    schema = r2r_like_schema()
+    return schema, synthetic_mean_path(schema, seed=3)
+
+
+def _case_state(ctl, case):
+    h, tracked = None, {}
+    for j, x in enumerate(case.inputs, start=1):
+        h = ctl.propagate(j, h, x)
+        tracked.update(ctl.predict(j, h))
+    return h, {"l1": tracked["l1"] + 20.0}
+
+
+def test_every_solver_and_compiled_uncompiled_agree_on_the_r2r_sized_line(r2r, cache_dir):
+    schema, mp = r2r
+    variants = {
+        "fast": dict(solver="fast"),
+        "fast_uncompiled": dict(solver="fast", compile=False),
+        "ipopt": dict(solver="ipopt"),
+        "ipopt_compiled": dict(solver="ipopt_compiled"),
+    }
+    ctls = {n: _ctl(schema, mp, NOMINAL, cache_dir, **kw) for n, kw in variants.items()}
+    assert ctls["fast"].warm().compiled and not ctls["fast_uncompiled"].warm().compiled
+    assert ctls["ipopt_compiled"].warm().compiled
+    for case in random_cases(schema, 12, seed=5):
+        h, tracked = _case_state(ctls["fast"], case)
+        res = {n: c.solve(case.k, h, tracked=tracked, deadline_s=30.0) for n, c in ctls.items()}
+        assert all(r.status == "optimal" for r in res.values()), {n: r.message for n, r in res.items()}
+        f = {n: r.objective for n, r in res.items()}
+        # compiled and uncompiled fast paths: the same iterations on the same numbers
+        assert f["fast"] == pytest.approx(f["fast_uncompiled"], rel=1e-9)
+        assert f["ipopt"] == pytest.approx(f["ipopt_compiled"], rel=1e-6)
+        # the fast path is never worse than IPOPT from the same start beyond 1e-6
+        assert f["fast"] <= f["ipopt"] * (1 + 1e-6) + 1e-12
+        for ls, d in res["fast"].delta.items():
+            for n, v in d.items():
+                inp = next(i for i in schema.stage(ls).inputs if i.name == n)
+                assert abs(v) <= inp.max_delta
+                assert inp.bounds[0] <= res["fast"].setpoint[ls][n] <= inp.bounds[1]
+
+
+def test_one_controller_serves_many_threads(r2r, cache_dir):
+    schema, mp = r2r
+    ctl = _ctl(schema, mp, NOMINAL, cache_dir)
+    ctl.warm()
+    cases = random_cases(schema, 16, seed=9)
+    states = [_case_state(ctl, c) for c in cases]
+    expected = [ctl.solve(c.k, h, tracked=t, deadline_s=30.0).objective
+                for c, (h, t) in zip(cases, states, strict=True)]
+    got: dict[int, list] = {}
+
+    def work(tid):
+        got[tid] = [ctl.solve(c.k, h, tracked=t, deadline_s=30.0).objective
+                    for c, (h, t) in zip(cases, states, strict=True)]
+
+    threads = [threading.Thread(target=work, args=(i,)) for i in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    for tid in range(4):
+        assert got[tid] == expected
+
+
+def test_bad_requests_name_the_problem(cache_dir):
+    schema, mp, nominal = linear_toy(track=True)
+    ctl = _ctl(schema, mp, nominal, cache_dir)
+    h1 = _h(mp, schema, nominal, 1, 0.0)
+    with pytest.raises(ValueError, match="shape"):
+        ctl.solve(1, h1[:2], tracked={"y1": 0.0})
+    with pytest.raises(ValueError, match="NaN"):
+        ctl.solve(1, np.full_like(h1, np.nan), tracked={"y1": 0.0})
+    with pytest.raises(ValueError, match="unknown inputs"):
+        ctl.solve(1, h1, tracked={"y1": 0.0}, nominal={2: {"nope": 1.0}})
+    with pytest.raises(ValueError, match="not a finite number"):
+        ctl.solve(1, h1, tracked={"y1": float("inf")})
+    with pytest.raises(ValueError, match="stage 9"):
+        ctl.solve(9, h1)
+    with pytest.raises(ValueError, match="y1"):  # track target of an upstream quality, unknown
+        FeedforwardController(mp, ctl.config, schema=schema, nominal_inputs=nominal).solve(2, _h(
+            mp, schema, nominal, 2, 0.0))
+    with pytest.raises(ValueError, match="q_weights"):
+        _ctl(schema, mp, nominal, cache_dir, q_weights={"nope": 1.0})
+    with pytest.raises(ValueError, match="a1"):
+        ctl.propagate(1, None, {"a1": float("nan")})
