@@ -31,7 +31,6 @@ from model_store.registry import Registry
 from model_store.schema import SchemaError, StageSchema
 from service.contracts import (
     Command,
-    ErrorBody,
     MeasurementRequest,
     MeasurementResponse,
     PredictedDeviation,
@@ -39,6 +38,7 @@ from service.contracts import (
     StageRecord,
 )
 from service.controller import ControllerConfig, FeedforwardController, FeedforwardResult
+from service.errors import ServiceError
 from service.metrics import ServiceMetrics
 from service.state import (
     Commit,
@@ -53,28 +53,12 @@ __all__ = [
     "ModelSlot",
     "PostResult",
     "ServedModel",
-    "ServiceError",
 ]
 
 log = logging.getLogger("koopline.service")
 
 _IDEM_PATTERN_CHARS = set(map(chr, range(0x21, 0x7F))) - {"|"}
 _MAX_COMMIT_TRIES = 5
-
-
-class ServiceError(Exception):
-    """An error answer: HTTP `status`, a machine `code`, a message naming the field/stage."""
-
-    def __init__(self, status: int, code: str, message: str, field: str | None = None, *,
-                 stage: int | None = None, expected_stage: int | None = None) -> None:
-        super().__init__(message)
-        self.status = status
-        self.body = ErrorBody(error=code, message=message, field=field, stage=stage,
-                              expected_stage=expected_stage)
-
-    @property
-    def code(self) -> str:
-        return self.body.error
 
 
 def _not_ready(reason: str) -> ServiceError:

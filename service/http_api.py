@@ -9,7 +9,6 @@ in its worker threads, off the event loop).
 
 from __future__ import annotations
 
-import hmac
 import logging
 import time
 from contextlib import asynccontextmanager
@@ -33,7 +32,7 @@ from service.contracts import (
     ReadinessResponse,
     SchemaResponse,
 )
-from service.engine import ServiceError
+from service.errors import ServiceError, check_bearer, pydantic_error
 from service.logs import new_request_id, request_id_var
 from service.metrics import CONTENT_TYPE
 from service.runtime import ServiceRuntime
@@ -148,47 +147,19 @@ async def _runtime(request: Request) -> ServiceRuntime:
 Runtime = Annotated[ServiceRuntime, Depends(_runtime)]
 
 
-def _bearer(authorization: str | None) -> str:
-    if not authorization:
-        raise ServiceError(401, "missing_token",
-                           "missing Authorization header: send 'Authorization: Bearer <token>'",
-                           field="Authorization")
-    scheme, _, token = authorization.partition(" ")
-    if scheme.lower() != "bearer" or not token.strip():
-        raise ServiceError(401, "malformed_token",
-                           "Authorization must be 'Bearer <token>'", field="Authorization")
-    return token.strip()
-
-
-def _matches(token: str, allowed: list[str]) -> bool:
-    ok = False
-    for t in allowed:  # compare with every token, in constant time each
-        ok |= hmac.compare_digest(token.encode(), t.encode())
-    return ok
-
-
 async def require_api_token(rt: Runtime, authorization: Annotated[str | None, Header()] = None) -> None:
     if rt.settings.auth == "off":
         return
-    token = _bearer(authorization)
-    if not _matches(token, rt.api_tokens):
-        raise ServiceError(403, "invalid_token", "the bearer token is not accepted",
-                           field="Authorization")
+    check_bearer(authorization, rt.api_tokens, field="Authorization")
 
 
 async def require_admin_token(rt: Runtime,
                         authorization: Annotated[str | None, Header()] = None) -> None:
     if rt.settings.auth == "off":
         return
-    token = _bearer(authorization)
     admin = rt.settings.admin_token
-    if admin is None:
-        raise ServiceError(403, "admin_disabled",
-                           "model activation is disabled: KOOPLINE_ADMIN_TOKEN is not set",
-                           field="Authorization")
-    if not _matches(token, [admin.get_secret_value()]):
-        raise ServiceError(403, "invalid_token", "this operation needs the admin token",
-                           field="Authorization")
+    check_bearer(authorization, [admin.get_secret_value()] if admin else [],
+                 field="Authorization", what="this operation needs the admin token")
 
 
 ApiToken = Depends(require_api_token)
@@ -222,7 +193,7 @@ async def post_stage_measurements(
     try:
         body = MeasurementRequest.model_validate_json(raw)
     except ValidationError as e:
-        raise ServiceError(422, **_pydantic_error(e.errors(), where="body")) from None
+        raise ServiceError(422, **pydantic_error(e.errors(), where="body")) from None
     if rt.offload_http:  # the store does blocking network I/O: keep it off the event loop
         out = await run_in_threadpool(rt.engine.post, k, body,
                                       idempotency_key=idempotency_key, api="http")
@@ -300,45 +271,6 @@ def metrics(rt: Runtime) -> Response:
 # the app
 # --------------------------------------------------------------------------------------
 
-_TYPE_CODES = {
-    "finite_number": "not_finite",
-    "missing": "missing_field",
-    "extra_forbidden": "unknown_field",
-    "json_invalid": "invalid_json",
-    "string_pattern_mismatch": "invalid_id",
-    "float_type": "wrong_type",
-    "float_parsing": "wrong_type",
-    "int_type": "wrong_type",
-    "int_parsing": "wrong_type",
-    "dict_type": "wrong_type",
-    "string_type": "wrong_type",
-    "timezone_aware": "invalid_timestamp",
-    "datetime_parsing": "invalid_timestamp",
-    "datetime_from_date_parsing": "invalid_timestamp",
-    "datetime_type": "invalid_timestamp",
-}
-
-
-def _pydantic_error(errors: list[dict], *, where: str) -> dict:
-    """``ServiceError`` keyword arguments (code, message, field) for pydantic's first error."""
-    err = errors[0]
-    loc = [str(p) for p in err.get("loc", ())]
-    if err.get("type") == "json_invalid":
-        loc = []
-    field = ".".join(p for p in loc if p != "[key]") or None
-    code = _TYPE_CODES.get(err.get("type", ""), "invalid_request")
-    msg = err.get("msg", "invalid request")
-    if field is None and where == "body" and err.get("type") in ("missing", "json_invalid") \
-            and not err.get("input"):
-        msg, code = "the request body is missing or empty (send a JSON object)", "missing_body"
-    text = f"{field}: {msg}" if field else msg
-    if code == "not_finite":
-        text += " (NaN and ±Infinity are not measurements)"
-    if field == "k" and where == "path":
-        code = "unknown_stage"
-    return {"code": code, "message": text, "field": field}
-
-
 def _validation_body(exc: RequestValidationError) -> ErrorBody:
     errors = list(exc.errors())
     loc = list(errors[0].get("loc", ()))
@@ -346,7 +278,7 @@ def _validation_body(exc: RequestValidationError) -> ErrorBody:
     if loc and loc[0] in ("body", "path", "query", "header"):
         where = str(loc[0])
         errors[0] = {**errors[0], "loc": tuple(loc[1:])}
-    kw = _pydantic_error(errors, where=where)
+    kw = pydantic_error(errors, where=where)
     return ErrorBody(error=kw["code"], message=kw["message"], field=kw["field"])
 
 

@@ -22,7 +22,8 @@ from service.contracts import (
     ReadinessResponse,
     SchemaResponse,
 )
-from service.engine import ControlEngine, ModelSlot, ServedModel, ServiceError
+from service.engine import ControlEngine, ModelSlot, ServedModel
+from service.errors import ServiceError
 from service.metrics import ServiceMetrics
 from service.settings import ServiceSettings
 from service.state import make_store

@@ -7,7 +7,6 @@ HTTP API.  Health reports NOT_SERVING until the model is warm and again while dr
 
 from __future__ import annotations
 
-import hmac
 import logging
 import time
 from concurrent import futures
@@ -18,7 +17,7 @@ from grpc_reflection.v1alpha import reflection
 from pydantic import ValidationError
 
 from service.contracts import MeasurementRequest, MeasurementResponse
-from service.engine import ServiceError
+from service.errors import ServiceError, check_bearer, pydantic_error
 from service.grpc_api.codegen import stubs
 from service.logs import new_request_id, request_id_var
 from service.runtime import ServiceRuntime
@@ -76,33 +75,13 @@ def response_to_proto(r: MeasurementResponse):
     return out
 
 
-def _field_of(e: ValidationError) -> tuple[str | None, str]:
-    err = e.errors()[0]
-    field = ".".join(str(p) for p in err.get("loc", ()) if p != "[key]") or None
-    return field, (f"{field}: {err['msg']}" if field else err["msg"])
-
-
 class QualityControlServicer(pb2_grpc.QualityControlServicer):
     def __init__(self, runtime: ServiceRuntime) -> None:
         self.rt = runtime
 
     def _authorise(self, md: dict) -> None:
-        if self.rt.settings.auth == "off":
-            return
-        auth = md.get("authorization")
-        if not auth:
-            raise ServiceError(401, "missing_token", "missing 'authorization: Bearer <token>' "
-                               "metadata", field="authorization")
-        scheme, _, token = auth.partition(" ")
-        if scheme.lower() != "bearer" or not token.strip():
-            raise ServiceError(401, "malformed_token", "authorization must be 'Bearer <token>'",
-                               field="authorization")
-        ok = False
-        for t in self.rt.api_tokens:
-            ok |= hmac.compare_digest(token.strip().encode(), t.encode())
-        if not ok:
-            raise ServiceError(403, "invalid_token", "the bearer token is not accepted",
-                               field="authorization")
+        if self.rt.settings.auth != "off":
+            check_bearer(md.get("authorization"), self.rt.api_tokens, field="authorization")
 
     def PostMeasurements(self, request, context):  # noqa: N802 - gRPC method name
         t0 = time.perf_counter()
@@ -115,10 +94,7 @@ class QualityControlServicer(pb2_grpc.QualityControlServicer):
             try:
                 req = MeasurementRequest.model_validate(body)
             except ValidationError as e:
-                field, msg = _field_of(e)
-                kind = e.errors()[0].get("type", "")
-                raise ServiceError(422, "not_finite" if kind == "finite_number" else
-                                   "invalid_request", msg, field=field) from None
+                raise ServiceError(422, **pydantic_error(e.errors())) from None
             out = self.rt.engine.post(k, req, idempotency_key=md.get("idempotency-key"),
                                       api="grpc")
             if out.replayed:
