@@ -26,7 +26,14 @@ from model_store.schema import QualityTarget, SchemaError, StageSchema
 from .build import CompilerUnavailable, compiler_version, ensure_library, formulation_key
 from .config import ControllerConfig
 from .problem import FeedforwardProblem
-from .solvers import FastEvaluator, IpoptSolver, SolveOutcome, fast_solve, nlp_dependencies
+from .solvers import (
+    FastEvaluator,
+    IpoptSolver,
+    SolveOutcome,
+    fast_functions,
+    fast_solve,
+    nlp_dependencies,
+)
 
 __all__ = ["BuildInfo", "FeedforwardController", "FeedforwardResult"]
 
@@ -192,7 +199,7 @@ class FeedforwardController:
                 directory = cfg.resolved_cache_dir() / key
                 if solver == "fast":
                     def fast_fns():
-                        return [fn for k, pr in problems.items() for fn in pr.fast_functions(f"ff_k{k}")]
+                        return [fn for k, pr in problems.items() for fn in fast_functions(pr, f"ff_k{k}")]
                     so, reused["fast"] = ensure_library(directory, "fast", fast_fns, cc, manifest)
                     self._protos = {k: FastEvaluator(pr, f"ff_k{k}", library=so)
                                     for k, pr in problems.items()}
@@ -224,16 +231,21 @@ class FeedforwardController:
             self._local.state = st
         return st
 
-    def _ipopt(self, k: int, mode: str) -> IpoptSolver:
+    def _ipopt(self, k: int, mode: str, deadline_s: float) -> IpoptSolver:
+        """This thread's IPOPT for stage k; IPOPT's wall-time limit is fixed per instance, so
+        one instance per distinct deadline (in practice: the config's, and unlimited)."""
         st = self._thread_state()["ipopt"]
-        if (k, mode) not in st:
+        key = (k, mode, deadline_s)
+        if key not in st:
             lib = self._nlp_libs.get(k) if mode == "compiled" else None
             if mode == "compiled" and lib is None:
                 mode = "sx"  # compiler unavailable: same problem, uncompiled SX
-            st[(k, mode)] = IpoptSolver(self.problems[k], mode, library=lib,
-                                        max_iter=max(self.config.max_iterations, 100),
-                                        max_wall_time=self.config.deadline_s)
-        return st[(k, mode)]
+            if len(st) > 16:
+                st.clear()
+            st[key] = IpoptSolver(self.problems[k], mode, library=lib,
+                                  max_iter=max(self.config.max_iterations, 100),
+                                  max_wall_time=deadline_s)
+        return st[key]
 
     # --- solve -------------------------------------------------------------------------------
     def solve(self, k: int, h_k: np.ndarray, *, nominal: StageValues | None = None,
@@ -283,7 +295,7 @@ class FeedforwardController:
                                      starts=self.config.fast_starts, t_end=t_end)
                 elif solver in ("ipopt", "ipopt_mx", "ipopt_compiled"):
                     mode = "compiled" if solver == "ipopt_compiled" else "mx"
-                    out = self._ipopt(k, mode).solve(np.clip(zero, lo, hi), p, lo, hi)
+                    out = self._ipopt(k, mode, deadline).solve(np.clip(zero, lo, hi), p, lo, hi)
                     if time.perf_counter() > t_end and out.status == "optimal":
                         out = SolveOutcome(out.z, out.f, out.iterations, "deadline", "finished after the deadline")
                 else:

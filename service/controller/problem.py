@@ -23,17 +23,10 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from model_store.mean_path import ACTIVATIONS, Dense, MeanPath
+from model_store.mean_path import MeanPath, MeanPathFunctions
 from model_store.schema import QualityTarget, StageSchema
 
 __all__ = ["Decision", "FeedforwardProblem", "QualityTerm"]
-
-
-def _mlp(layers: list[Dense], z):
-    """The mean path's MLP for any CasADi symbol type (same maths as MeanPath.casadi_functions)."""
-    for L in layers:
-        z = ACTIVATIONS[L.activation][1](ca.mtimes(ca.DM(L.W), z) + ca.DM(L.b))
-    return z
 
 
 @dataclass(frozen=True)
@@ -107,6 +100,12 @@ class FeedforwardProblem:
         self.n_z = len(self.decisions)
         self.n_q = len(self.qualities)
         self.n_p = self.latent_dim + sum(self.n_inputs) + 2 * self.n_q + self.n_z
+        self._fns: dict = {}
+
+    def _functions(self, sym) -> MeanPathFunctions:
+        if sym not in self._fns:
+            self._fns[sym] = self.mean_path.build_casadi_functions(sym)
+        return self._fns[sym]
 
     # --- structure, for cache keys -------------------------------------------------------
     def structure(self) -> dict:
@@ -129,10 +128,12 @@ class FeedforwardProblem:
     def expressions(self, sym=ca.MX):
         """Symbols z, p and expressions (objective f, deviation vector d in physical units).
 
-        The mean path is written natively in ``sym``: with MX the layers stay dense matrix
-        products, so the generated code (and its derivatives) are loops over the weights
-        rather than hundreds of thousands of scalar statements (seconds, not minutes, of gcc).
+        The mean-path functions are built in ``sym`` too: with MX each layer stays one dense
+        matrix product, so the generated code (and its derivatives) are loops over the
+        weights rather than ~10⁵ scalar statements (a second, not minutes, of gcc, and a
+        faster library).
         """
+        fns = self._functions(sym)
         z = sym.sym("z", self.n_z)
         p = sym.sym("p", self.n_p)
         h = p[: self.latent_dim]
@@ -152,9 +153,8 @@ class FeedforwardProblem:
                     e = np.zeros(self.n_inputs[pos])
                     e[d.index] = d.scale
                     x = x + ca.DM(e) * z[i]
-            w = self.mean_path.stages[ls - 1]
-            h = _mlp(w.encoder, (x - ca.DM(w.x_mean)) / ca.DM(w.x_std)) + ca.mtimes(ca.DM(w.K), h)
-            ys.append(_mlp(w.head, h) * ca.DM(w.y_std) + ca.DM(w.y_mean))
+            h = fns.propagate[ls - 1](h, x)
+            ys.append(fns.predict[ls - 1](h))
         devs = []
         for j, qt in enumerate(self.qualities):
             y = ys[self.stages.index(qt.stage)][qt.index]
@@ -170,9 +170,9 @@ class FeedforwardProblem:
         f = ca.sum1(qw * (d / scale_y) ** 2) + ca.sum1(rw * z**2)
         return z, p, f, d
 
-    def fast_functions(self, prefix: str) -> list[ca.Function]:
-        """Functions of the fast path: ``<prefix>_fgh(z,p) -> (f, ∇f, ∇²f)`` (dense),
-        ``<prefix>_f(z,p) -> f`` and ``<prefix>_dev(z,p) -> d`` (physical deviations)."""
+    def ad_functions(self, prefix: str) -> list[ca.Function]:
+        """``<prefix>_fgh`` by generic AD (the reference), ``<prefix>_f(z,p) -> f`` and
+        ``<prefix>_dev(z,p) -> d`` (physical deviations)."""
         z, p, f, d = self.expressions(ca.MX)
         g = ca.gradient(f, z)
         H = ca.jacobian(g, z)

@@ -18,8 +18,9 @@ import numpy as np
 from .build import CompiledFunction
 from .newton import projected_newton
 from .problem import FeedforwardProblem
+from .second_order import structured_functions
 
-__all__ = ["FastEvaluator", "IpoptSolver", "SolveOutcome", "fast_solve"]
+__all__ = ["FastEvaluator", "IpoptSolver", "SolveOutcome", "fast_functions", "fast_solve"]
 
 
 @dataclass(frozen=True)
@@ -29,6 +30,12 @@ class SolveOutcome:
     iterations: int
     status: str  # optimal | deadline | failed
     message: str = ""
+
+
+def fast_functions(problem: FeedforwardProblem, prefix: str) -> list[ca.Function]:
+    """The fast path's functions: ``<prefix>_fgh`` (structured exact Hessian), ``<prefix>_f``
+    and ``<prefix>_dev``."""
+    return structured_functions(problem, prefix) + problem.ad_functions(prefix)[1:]
 
 
 class FastEvaluator:
@@ -49,7 +56,7 @@ class FastEvaluator:
             self._dev = CompiledFunction(lib, f"{prefix}_dev", [nz, npar], [nq])
             self.compiled = True
         else:
-            fns = functions if functions is not None else problem.fast_functions(prefix)
+            fns = functions if functions is not None else fast_functions(problem, prefix)
             # a private copy: CasADi function objects are not shared across threads
             self._cfns = [ca.Function.deserialize(fn.serialize()) for fn in fns]
             self.compiled = False

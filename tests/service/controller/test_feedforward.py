@@ -253,3 +253,27 @@ def test_bad_requests_name_the_problem(cache_dir):
         _ctl(schema, mp, nominal, cache_dir, q_weights={"nope": 1.0})
     with pytest.raises(ValueError, match="a1"):
         ctl.propagate(1, None, {"a1": float("nan")})
+
+
+@pytest.mark.parametrize("k,targets", [(1, {}), (2, {}), (1, {"l3": {"kind": "track", "quality": "l2"}})])
+def test_structured_hessian_equals_generic_ad(r2r, k, targets):
+    """The fast path's second-order forward mode against CasADi's reverse-then-forward AD,
+    including a tracked quality inside the horizon (target depends on the decisions)."""
+    from model_store.schema import QualityTarget
+    from service.controller.problem import FeedforwardProblem
+    from service.controller.second_order import structured_functions
+
+    schema, mp = r2r
+    pr = FeedforwardProblem(mp, schema, k, schema.n_stages - k,
+                            {n: QualityTarget(**t) for n, t in targets.items()}, {})
+    fast = structured_functions(pr, "s")[0]
+    ad = pr.ad_functions("a")[0]
+    rng = np.random.default_rng(k)
+    nom = np.concatenate([[NOMINAL[ls - 1][n] for n in schema.stage(ls).input_names] for ls in pr.stages])
+    for _ in range(3):
+        p = np.concatenate([rng.normal(size=pr.latent_dim), nom, 1e5 + 50 * rng.normal(size=pr.n_q),
+                            rng.random(pr.n_q), 1e-3 * np.ones(pr.n_z)])
+        z = rng.uniform(-0.7, 0.7, pr.n_z)
+        for a, b in zip(fast(z, p), ad(z, p), strict=True):
+            a, b = np.asarray(a), np.asarray(b)
+            assert np.max(np.abs(a - b)) <= 1e-12 * max(1.0, np.max(np.abs(b)))
