@@ -10,6 +10,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     """Add this area's sub-commands to the top-level parser."""
     _register_serve(sub)
     _register_loadtest(sub)
+    _register_controller(sub)
 
 
 # --- koopline serve ---------------------------------------------------------------------
@@ -126,3 +127,64 @@ def _loadtest(args: argparse.Namespace) -> int:
         print(f"FAIL: solve p99 {report.max_solve_p99_ms:.3f} ms > {args.max_solve_p99_ms} ms")
         ok = False
     return 0 if ok else 1
+
+
+# --- koopline controller (the feed-forward OCP: service/controller/) -----------------------
+
+def _register_controller(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("controller", help="the feed-forward controller (OCP solvers)")
+    csub = p.add_subparsers(dest="controller_command", metavar="COMMAND", required=True)
+    b = csub.add_parser(
+        "bench", help="solver latency benchmark -> bench/results/solver.json",
+        description="Solve the feed-forward OCP on ≥ 1000 disturbance cases with IPOPT "
+        "(uncompiled MX), IPOPT (compiled) and the fast path; p50/p99/max and the objective gap "
+        "to a multi-start tight-tolerance IPOPT reference.  Uses the registry's active bundle and "
+        "the simulator's test trials; --synthetic uses a random R2R-sized model instead.")
+    b.add_argument("--model-store", help="bundle registry (default: KOOPLINE_MODEL_STORE or model_store/bundles)")
+    b.add_argument("--model-version", help="bundle version (default: the active one)")
+    b.add_argument("--data", default="data/r2r/test", help="test dataset directory (dataset.parquet)")
+    b.add_argument("--synthetic", action="store_true", help="random model and cases (no bundle/data)")
+    b.add_argument("-n", type=int, default=1000, help="number of solves per variant (default 1000)")
+    b.add_argument("--config", help="ControllerConfig file (.json/.toml)")
+    b.add_argument("--cache-dir", help="compiled-solver cache (default KOOPLINE_SOLVER_CACHE or .cache/solvers)")
+    b.add_argument("--out", default="bench/results/solver.json", help="result JSON (a .md is written next to it)")
+    b.set_defaults(func=_controller_bench)
+
+
+def _controller_bench(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from service.controller import ControllerConfig
+    from service.controller.bench import run_solver_bench, write_results
+
+    if args.n < 1:
+        raise ValueError(f"-n must be ≥ 1, got {args.n}")
+    cfg = ControllerConfig.load(args.config) if args.config else ControllerConfig()
+    if args.synthetic:
+        from service.controller.synthetic import NOMINAL, r2r_like_schema, synthetic_mean_path
+
+        schema = r2r_like_schema()
+        model = _SyntheticBundle(synthetic_mean_path(schema), schema, NOMINAL)
+        data = None
+    else:
+        from model_store.registry import Registry
+
+        reg = Registry(args.model_store)
+        model = reg.open(args.model_version) if args.model_version else reg.open_active()
+        data = Path(args.data)
+        if not (data / "dataset.parquet").is_file():
+            raise ValueError(f"{data}: no dataset.parquet (generate the test trials, or use --synthetic)")
+    doc = run_solver_bench(model, n=args.n, dataset_dir=data, config=cfg,
+                           cache_dir=Path(args.cache_dir) if args.cache_dir else None)
+    js, md = write_results(doc, Path(args.out))
+    print(md.read_text())
+    print(f"wrote {js} and {md}")
+    return 0
+
+
+class _SyntheticBundle:
+    """The parts of a bundle the controller reads, for the synthetic line."""
+
+    def __init__(self, mean_path, schema, nominal_inputs) -> None:
+        self.mean_path, self.schema, self.nominal_inputs = mean_path, schema, nominal_inputs
+        self.version = "synthetic"
