@@ -351,6 +351,7 @@ class ControlEngine:
                 commit, result = self._compute(model, k, req, state, rev, idem_key, fp)
                 if self.store.commit(commit):
                     self._record_metrics(k, result.response)
+                    self._record_measured(model.schema, k, req.quality or {}, commit.state)
                     return result
             raise ServiceError(409, "concurrent_update",
                                f"product {req.product_id!r} was updated concurrently; retry",
@@ -401,13 +402,14 @@ class ControlEngine:
 
         commands: dict[int, dict[str, Command]] = {}
         deviation: dict[int, dict[str, PredictedDeviation]] = {}
+        # the product's qualities so far: measured where posted, else predicted
+        tracked: dict[str, float] = {}
+        for rec in state.stages if state is not None else []:
+            tracked.update(rec.predicted_quality)
+            tracked.update(rec.quality)
+        tracked.update(predicted)
+        tracked.update(measured)
         if k < n:
-            tracked: dict[str, float] = {}
-            for rec in state.stages if state is not None else []:
-                tracked.update(rec.predicted_quality)
-                tracked.update(rec.quality)
-            tracked.update(predicted)
-            tracked.update(measured)
             nominal = self._nominal(model, req, k)
             previous = None
             if state is not None and state.stages:  # this product's plan from its last stage
@@ -461,6 +463,20 @@ class ControlEngine:
             d.update(planned.get(j, {}))
             out[j] = d
         return out
+
+    def _record_measured(self, schema: StageSchema, k: int, measured: dict[str, float],
+                         state: ProductState) -> None:
+        """Achieved deviation of measured qualities that track an earlier one (monitoring)."""
+        if not measured:
+            return
+        known: dict[str, float] = {}
+        for rec in state.stages:
+            known.update(rec.predicted_quality)
+            known.update(rec.quality)
+        for q in schema.stage(k).qualities:
+            if q.name in measured and q.target.kind == "track" and q.target.quality in known:
+                self.metrics.measured_deviation.labels(str(k), q.name).set(
+                    measured[q.name] - known[q.target.quality])
 
     def _record_metrics(self, k: int, resp: MeasurementResponse) -> None:
         m = self.metrics

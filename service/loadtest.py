@@ -183,7 +183,8 @@ def machine_info() -> dict:
     except OSError:
         pass
     return {"cores": os.cpu_count(), "cpu_model": model, "python": platform.python_version(),
-            "platform": platform.platform()}
+            "platform": platform.platform(),
+            "load_average_1m": round(os.getloadavg()[0], 2)}
 
 
 # --------------------------------------------------------------------------------------

@@ -63,6 +63,10 @@ class ServiceMetrics:
             "koopline_predicted_deviation", "Latest predicted deviation from target of a "
             "downstream quality, in the quality's unit, without and with the commands",
             ["stage", "quality", "commands"], registry=r)
+        self.measured_deviation = Gauge(
+            "koopline_measured_deviation", "Latest measured deviation of a quality from the "
+            "earlier quality it tracks (e.g. l3 - l1), in the quality's unit", ["stage", "quality"],
+            registry=r)
         self.products = Gauge(
             "koopline_products_in_state", "Products whose state the store holds", registry=r)
         self.ready = Gauge("koopline_ready", "1 when a model is loaded and warm", registry=r)

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import sys
 import threading
 
 import uvicorn
@@ -33,6 +34,7 @@ def serve(settings: ServiceSettings) -> int:
     from service.http_api import create_app
 
     configure_logging(settings.log_level)
+    sys.setswitchinterval(settings.switch_interval_ms / 1e3)
     if settings.auth == "off":
         for _ in range(3):
             log.warning("AUTHENTICATION IS OFF (KOOPLINE_AUTH=off): anyone who reaches this "

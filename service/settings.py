@@ -52,7 +52,11 @@ class ServiceSettings(BaseSettings):
     http_offload: Literal["auto", "always", "never"] = Field(
         default="auto", description="run stage posts in worker threads: 'auto' = when the "
         "state store does network I/O (Redis); inline on the event loop otherwise")
-    grpc_workers: int = Field(default=8, ge=1, le=256, description="gRPC thread-pool size")
+    grpc_workers: int = Field(default=4, ge=1, le=256, description="gRPC thread-pool size")
+    switch_interval_ms: float = Field(
+        default=1.0, gt=0, description="Python's thread switch interval, ms: the longest a "
+        "CPU-bound thread (a solve) holds the GIL against the event loop or a gRPC worker "
+        "(Python's default 5 ms is as long as the whole latency budget)")
 
     # --- security ------------------------------------------------------------------------
     auth: Literal["on", "off"] = Field(

@@ -46,6 +46,8 @@ def test_full_stage_sequence(service):
     a3 = r3.json()
     assert a3["commands"] == {} and a3["solver"]["status"] == "none"
 
+    m = httpx.get(f"{service.url}/metrics", timeout=10).text
+    assert 'koopline_measured_deviation{quality="q3",stage="3"} -1.0' in m  # 54 - 55
     rec = _product(service, "seq-1").json()
     assert rec["last_stage"] == 3 and rec["complete"] and rec["n_stages"] == 3
     assert [s["stage"] for s in rec["stages"]] == [1, 2, 3]
