@@ -222,7 +222,8 @@ def _smoke_test(m: ServedModel) -> None:
             res = m.solve(k, h, nominal={j: m.nominal[j] for j in range(k + 1, n + 1)},
                           tracked=dict(tracked), deadline_s=math.inf)
             if res.fallback:
-                raise BundleError(f"stage {k}: the warm-up solve failed ({res.status})")
+                raise BundleError(f"stage {k}: the warm-up solve at the nominal point ended "
+                                  f"{res.status!r}: {getattr(res, 'message', '')}")
 
 
 # --------------------------------------------------------------------------------------
