@@ -32,7 +32,7 @@ import casadi as ca
 import numpy as np
 
 __all__ = ["CFLAGS", "CompilerUnavailable", "CompiledFunction", "compiler_version",
-           "ensure_library", "formulation_key"]
+           "ensure_library", "ensure_source_library", "formulation_key"]
 
 log = logging.getLogger(__name__)
 
@@ -165,6 +165,30 @@ def ensure_library(directory: Path, unit: str, functions: Callable[[], list[ca.F
     return so, False
 
 
+def ensure_source_library(root: Path, source: Path, compiler: str) -> Path:
+    """Compile a fixed C source of this package (e.g. the native Newton loop) once per
+    source text, compiler and flags: ``<root>/<stem>-<hash>/<stem>.so``."""
+    text = source.read_bytes()
+    cc_id = compiler_version(compiler)
+    h = hashlib.sha256(text + cc_id.encode() + " ".join(CFLAGS).encode()).hexdigest()[:20]
+    directory = root / f"{source.stem}-{h}"
+    so = directory / f"{source.stem}.so"
+    if so.is_file():
+        return so
+    directory.mkdir(parents=True, exist_ok=True)
+    tmp = directory / f"{source.stem}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}.so"
+    cmd = [shutil.which(compiler) or compiler, *CFLAGS, str(source), "-o", str(tmp), "-lm"]
+    try:
+        r = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    except (OSError, subprocess.SubprocessError) as e:
+        raise CompilerUnavailable(f"compiling {source.name}: {e}") from None
+    if r.returncode != 0:
+        tmp.unlink(missing_ok=True)
+        raise CompilerUnavailable(f"compiling {source.name} failed: {r.stderr.strip()[-2000:]}")
+    os.replace(tmp, so)
+    return so
+
+
 def _write_manifest(directory: Path, manifest: dict) -> None:
     path = directory / "manifest.json"
     if path.is_file():
@@ -196,6 +220,7 @@ class CompiledFunction:
         if work(*[ctypes.byref(s) for s in sz]) != 0:
             raise RuntimeError(f"{name}_work failed")
         n_arg, n_res, n_iw, n_w = (max(int(s.value), 1) for s in sz)
+        self.n_arg, self.n_res = n_arg, n_res
         self.inputs = [np.zeros(n) for n in in_sizes]
         self.outputs = [np.zeros(n) for n in out_sizes]
         self._arg = (ctypes.c_void_p * max(n_arg, len(in_sizes)))()
@@ -206,6 +231,12 @@ class CompiledFunction:
             self._res[i] = a.ctypes.data
         self._iw = (_casadi_int * n_iw)()
         self._w = (ctypes.c_double * n_w)()
+
+    @property
+    def pointers(self) -> tuple[int, int, int]:
+        """(function, iw, w) addresses, for native code calling this function directly."""
+        return (ctypes.cast(self._fn, ctypes.c_void_p).value, ctypes.addressof(self._iw),
+                ctypes.addressof(self._w))
 
     def __call__(self, *args: np.ndarray) -> list[np.ndarray]:
         """Evaluate; returns the output buffers (overwritten by the next call)."""

@@ -23,7 +23,13 @@ import numpy as np
 from model_store.mean_path import MeanPath
 from model_store.schema import QualityTarget, SchemaError, StageSchema
 
-from .build import CompilerUnavailable, compiler_version, ensure_library, formulation_key
+from .build import (
+    CompilerUnavailable,
+    compiler_version,
+    ensure_library,
+    ensure_source_library,
+    formulation_key,
+)
 from .config import ControllerConfig
 from .problem import FeedforwardProblem
 from .solvers import (
@@ -32,6 +38,7 @@ from .solvers import (
     SolveOutcome,
     fast_functions,
     fast_solve,
+    load_native_newton,
     nlp_dependencies,
 )
 
@@ -201,8 +208,13 @@ class FeedforwardController:
                     def fast_fns():
                         return [fn for k, pr in problems.items() for fn in fast_functions(pr, f"ff_k{k}")]
                     so, reused["fast"] = ensure_library(directory, "fast", fast_fns, cc, manifest)
+                    native = load_native_newton(ensure_source_library(
+                        cfg.resolved_cache_dir(), Path(__file__).with_name("newton.c"), cc))
                     self._protos = {k: FastEvaluator(pr, f"ff_k{k}", library=so)
                                     for k, pr in problems.items()}
+                    for ev in self._protos.values():
+                        if ev.native_capable():
+                            ev.native = native
                 else:
                     for k, pr in problems.items():
                         so, reused[f"nlp_k{k}"] = ensure_library(

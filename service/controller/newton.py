@@ -81,9 +81,15 @@ def projected_newton(
             if convex and at_bound and -0.5 * float(g[free] @ d[free]) <= _DECREMENT * abs(f) + 1e-24:
                 return NewtonOutcome(z, f, it - 1, "optimal", "Newton decrement below resolution")
         alpha = 1.0
-        for _ in range(_MAX_BACKTRACK):
+        new = None  # (f, g, H) at the accepted point when the full step was taken
+        for bt in range(_MAX_BACKTRACK):
             zn = np.clip(z + alpha * d, lo, hi)
-            fn = float(fval(zn))
+            if bt == 0:  # the full step is usually accepted: evaluate its derivatives at once
+                new = fgh(zn)
+                fn = float(new[0])
+            else:
+                new = None
+                fn = float(fval(zn))
             if np.isfinite(fn) and fn <= f + _ARMIJO * float(g @ (zn - z)):
                 break
             if time.perf_counter() > t_end:
@@ -98,7 +104,7 @@ def projected_newton(
         if f - fn <= 4e-16 * abs(f) and np.max(np.abs(zn - z)) <= 1e-12 * (1.0 + np.max(np.abs(z))):
             return NewtonOutcome(zn, min(f, fn), it, "optimal", "stalled at floating-point resolution")
         z = zn
-        f, g, H = fgh(z)
+        f, g, H = new if new is not None else fgh(z)
         f = float(f)
         if not np.isfinite(f) or not np.all(np.isfinite(g)):
             return NewtonOutcome(z, f, it, "failed", "objective or gradient not finite")

@@ -16,7 +16,7 @@ import casadi as ca
 import numpy as np
 
 from .build import CompiledFunction
-from .newton import projected_newton
+from .newton import NewtonOutcome, projected_newton
 from .problem import FeedforwardProblem
 from .second_order import structured_functions
 
@@ -61,14 +61,41 @@ class FastEvaluator:
             self._cfns = [ca.Function.deserialize(fn.serialize()) for fn in fns]
             self.compiled = False
 
+    native: ctypes.CDLL | None = None  # the compiled Newton loop (newton.c), if available
+
     def clone(self) -> FastEvaluator:
         if self.compiled:
             new = object.__new__(FastEvaluator)
             new.problem, new.prefix, new.library, new.compiled = (
                 self.problem, self.prefix, self.library, True)
             new._fgh, new._f, new._dev = self._fgh.clone(), self._f.clone(), self._dev.clone()
+            new.native = self.native
             return new
         return FastEvaluator(self.problem, self.prefix, library=None, functions=self._cfns)
+
+    def native_capable(self) -> bool:
+        """newton.c's limits: ≤ 32 decisions, ≤ 256 argument slots of the generated code."""
+        return (self.compiled and self.problem.n_z <= 32
+                and max(self._fgh.n_arg, self._fgh.n_res, self._f.n_arg, self._f.n_res) <= 256)
+
+    def newton_native(self, p: np.ndarray, z0: np.ndarray, lo: np.ndarray, hi: np.ndarray, *,
+                      tol: float, max_iter: int, budget_s: float) -> NewtonOutcome:
+        """The whole projected Newton solve in C (newton.c), GIL released."""
+        fn = self.native.ff_newton
+        fgh, iw1, w1 = self._fgh.pointers
+        fv, iw2, w2 = self._f.pointers
+        p = np.ascontiguousarray(p, float)
+        lo = np.ascontiguousarray(lo, float)
+        hi = np.ascontiguousarray(hi, float)
+        z = np.array(z0, float)
+        f = ctypes.c_double()
+        it = ctypes.c_int()
+        why = ctypes.c_int()
+        rc = fn(fgh, iw1, w1, fv, iw2, w2, p.ctypes.data, len(z), lo.ctypes.data, hi.ctypes.data,
+                z.ctypes.data, tol, max_iter, budget_s if np.isfinite(budget_s) else -1.0,
+                ctypes.byref(f), ctypes.byref(it), ctypes.byref(why))
+        status = {0: "optimal", 1: "deadline"}.get(rc, "failed")
+        return NewtonOutcome(z, f.value, it.value, status, _NATIVE_REASONS.get((rc, why.value), ""))
 
     def fgh(self, z: np.ndarray, p: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
         nz = self.problem.n_z
@@ -89,6 +116,23 @@ class FastEvaluator:
         return np.asarray(self._cfns[2](z, p), float).ravel()
 
 
+_NATIVE_REASONS = {
+    (0, 1): "Newton decrement below resolution", (0, 2): "converged to machine precision",
+    (0, 3): "stalled at floating-point resolution", (1, 0): "deadline reached",
+    (2, 4): "line search found no decrease", (2, 5): "objective, gradient or Hessian not finite",
+    (2, 6): "no convergence within the iteration limit",
+}
+
+
+def load_native_newton(path: Path) -> ctypes.CDLL:
+    lib = ctypes.CDLL(str(path))
+    vp, ci, cd = ctypes.c_void_p, ctypes.c_int, ctypes.c_double
+    lib.ff_newton.argtypes = [vp, vp, vp, vp, vp, vp, vp, ci, vp, vp, vp, cd, ci, cd,
+                              ctypes.POINTER(cd), ctypes.POINTER(ci), ctypes.POINTER(ci)]
+    lib.ff_newton.restype = ci
+    return lib
+
+
 def fast_solve(ev: FastEvaluator, p: np.ndarray, lo: np.ndarray, hi: np.ndarray, *,
                tol: float, max_iter: int, starts: int, t_end: float) -> SolveOutcome:
     """Projected Newton from ΔX = 0 (and ``starts − 1`` further deterministic box points).
@@ -105,8 +149,12 @@ def fast_solve(ev: FastEvaluator, p: np.ndarray, lo: np.ndarray, hi: np.ndarray,
                 break
             u = np.random.default_rng(s).uniform(size=len(lo))
             z0 = lo + u * (hi - lo)
-        out = projected_newton(lambda z: ev.fgh(z, p), lambda z: ev.f(z, p), z0, lo, hi,
-                               tol=tol, max_iter=max_iter, t_end=t_end)
+        if ev.native is not None:
+            out = ev.newton_native(p, z0, lo, hi, tol=tol, max_iter=max_iter,
+                                   budget_s=max(t_end - time.perf_counter(), 0.0))
+        else:
+            out = projected_newton(lambda z: ev.fgh(z, p), lambda z: ev.f(z, p), z0, lo, hi,
+                                   tol=tol, max_iter=max_iter, t_end=t_end)
         total += out.iterations
         cand = SolveOutcome(out.z, out.f, total, out.status, out.message)
         if s == 0 and out.status != "optimal":
