@@ -81,6 +81,116 @@ def register(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--out", default="bench/results", help="results folder")
     b.set_defaults(func=_bench)
 
+    c = ss.add_parser(
+        "closed-loop",
+        help="drive the test trials through a running koopline service (case study 2)",
+        description="Run the three Gamma1-disturbance test trials with the plant driven by "
+        "supervisors: 'none', 'oracle' (plant physics) and 'service' (the koopline service at "
+        "--service over HTTP, or --grpc). Writes a results table and Fig. 7/8 style plots.",
+    )
+    c.add_argument("--service", default=None, help="service base URL, e.g. http://127.0.0.1:8000")
+    c.add_argument("--grpc", default=None, metavar="HOST:PORT",
+                   help="talk gRPC to this address instead of HTTP")
+    c.add_argument("--token", default=None,
+                   help="bearer token (default: env KOOPLINE_API_TOKEN, else the first of "
+                   "KOOPLINE_API_TOKENS)")
+    c.add_argument("--label", default="sdk",
+                   help="name of the service's controller in the results (sdk, linear, ...)")
+    c.add_argument("--controllers", default=None,
+                   help="comma list of none, oracle, service (default: all that apply)")
+    c.add_argument("--trials", default="1,2,3", type=_trial_list, help="e.g. 1,3")
+    c.add_argument("--duration", type=_duration, default=None,
+                   help="shorten each trial to this many seconds")
+    c.add_argument("--cycle", type=_seconds, default=10.0, help="supervisory cycle [s]")
+    c.add_argument("--lead", type=_seconds, default=0.5,
+                   help="apply a product's set point this long before its sample [s]")
+    c.add_argument("--test-data", default="data/r2r/test",
+                   help="test dataset whose manifest holds the calibrated trials")
+    c.add_argument("--out", default="out/closed_loop", help="folder for the table and plots")
+    c.add_argument("--results", action="store_true",
+                   help="also write bench/results/closed_loop.{json,md}")
+    c.set_defaults(func=_closed_loop)
+
+
+def _trial_list(s: str) -> list[int]:
+    try:
+        out = sorted({int(x) for x in s.split(",") if x.strip()})
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected trial numbers like 1,2,3, got {s!r}") from None
+    if not out or any(not 1 <= t <= 3 for t in out):
+        raise argparse.ArgumentTypeError(f"trials are numbered 1..3, got {s!r}")
+    return out
+
+
+def _seconds(s: str) -> float:
+    try:
+        v = float(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected seconds, got {s!r}") from None
+    if not (0 < v <= 600):
+        raise argparse.ArgumentTypeError(f"must be in (0, 600] s, got {s}")
+    return v
+
+
+def _closed_loop(args) -> int:
+    import os
+    from pathlib import Path
+
+    from simulator.closed_loop import (
+        ClosedLoopConfig,
+        NoSupervisor,
+        OracleSupervisor,
+        ServiceSupervisor,
+        grpc_poster,
+        http_poster,
+        run_comparison,
+        test_trials,
+    )
+    from simulator.closed_loop_report import write_report
+    from simulator.params import R2RParams
+    from simulator.r2r_schema import r2r_schema
+
+    has_service = bool(args.service or args.grpc)
+    wanted = (args.controllers.split(",") if args.controllers
+              else ["none", "oracle"] + (["service"] if has_service else []))
+    unknown = [c for c in wanted if c not in ("none", "oracle", "service")]
+    if unknown:
+        raise ValueError(f"--controllers: unknown {unknown}; use none, oracle, service")
+    if "service" in wanted and not has_service:
+        raise ValueError("controller 'service' needs --service URL or --grpc HOST:PORT")
+    token = args.token or os.environ.get("KOOPLINE_API_TOKEN") or (
+        os.environ.get("KOOPLINE_API_TOKENS", "").split(",")[0] or None)
+    p = R2RParams()
+    schema = r2r_schema()
+    bounds = {v.name: v.bounds for st in schema.stages for v in st.inputs if v.controllable}
+    sups, closers = [], []
+    for c in wanted:
+        if c == "none":
+            sups.append(NoSupervisor())
+        elif c == "oracle":
+            sups.append(OracleSupervisor(p, bounds))
+        else:
+            post, close = (grpc_poster(args.grpc, token) if args.grpc
+                           else http_poster(args.service, token))
+            closers.append(close)
+            sups.append(ServiceSupervisor(args.label, post, line_id=f"closed-loop-{args.label}"))
+    cfg = ClosedLoopConfig(cycle_s=args.cycle, lead_s=args.lead)
+    try:
+        outcomes = run_comparison(p, test_trials(p, args.test_data), sups,
+                                  trials=[t - 1 for t in args.trials], config=cfg,
+                                  duration_s=args.duration)
+    finally:
+        for close in closers:
+            close()
+    payload = write_report(
+        outcomes, {s.name: s for s in sups},
+        {"cycle_s": cfg.cycle_s, "lead_s": cfg.lead_s, "duration_s": args.duration,
+         "transport": "grpc" if args.grpc else "http"},
+        Path(args.out), results_dir=Path("bench/results") if args.results else None)
+    print(payload["markdown"])
+    errors = sum(s.stats.errors for s in sups)
+    return 1 if errors else 0
+
 
 def _check_out_dir(path: str):
     from pathlib import Path

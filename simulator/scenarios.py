@@ -83,6 +83,21 @@ class Scenario:
             "changes": [asdict(c) for c in self.changes],
         }
 
+    @classmethod
+    def from_dict(cls, d: dict) -> Scenario:
+        """The inverse of :meth:`to_dict` (e.g. a dataset manifest's scenarios)."""
+        try:
+            ini = d["initial"]
+            return cls(
+                name=d["name"], duration_s=float(d["duration_s"]),
+                initial=OperatingPoint(float(ini["line_speed"]), tuple(ini["tension_sp"]),
+                                       tuple(ini["chamber_sp"])),
+                changes=tuple(SetpointChange(**c) for c in d.get("changes", ())),
+                description=d.get("description", ""),
+            )
+        except (KeyError, TypeError) as e:
+            raise ValueError(f"not a scenario description: {e}") from None
+
 
 @dataclass(frozen=True)
 class CampaignRanges:

@@ -37,7 +37,9 @@ def test_simulator_imports_neither_model_nor_controller():
             bad.append((path, mod))
         if top == "model_store" and mod not in ("model_store", "model_store.schema") and not mod.startswith("model_store.schema"):
             bad.append((path, mod))
-        if top == "service" and not (mod == "service" or mod.startswith("service.contracts")):
+        # the service's wire contracts only: JSON models and the generated gRPC stubs
+        if top == "service" and not (mod == "service" or mod.startswith("service.contracts")
+                                     or mod.startswith("service.grpc_api.codegen")):
             bad.append((path, mod))
     assert not bad, f"simulator imports model/controller code: {bad}"
 
