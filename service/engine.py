@@ -299,12 +299,12 @@ class ControlEngine:
     def post(self, k: int, req: MeasurementRequest, *, idempotency_key: str | None = None,
              api: str = "http") -> PostResult:
         """Handle one stage post; raises :class:`ServiceError` (nothing is stored then)."""
-        stage_label = str(k)
+        m = self.slot.current
+        stage_label = str(k) if m is not None and 1 <= k <= m.schema.n_stages else "other"
         try:
             out = self._post(k, req, idempotency_key)
         except ServiceError as e:
-            self.metrics.measurements.labels(api, stage_label if 0 < k < 100 else "other",
-                                             e.code).inc()
+            self.metrics.measurements.labels(api, stage_label, e.code).inc()
             raise
         self.metrics.measurements.labels(api, stage_label,
                                          "replayed" if out.replayed else "ok").inc()

@@ -79,6 +79,8 @@ class ProtocolResult:
     error_samples: list[str]
     max_lag_ms: float
     fallbacks: int
+    server_p50_ms: float | None = None
+    server_p99_ms: float | None = None
 
     def summary(self) -> dict:
         lat = np.asarray(self.latencies_ms) if self.latencies_ms else np.array([math.nan])
@@ -97,6 +99,8 @@ class ProtocolResult:
             "solve_max_ms": _r(sol.max()),
             "fallbacks": self.fallbacks,
             "max_schedule_lag_ms": _r(self.max_lag_ms),
+            "server_p50_ms_le": self.server_p50_ms,
+            "server_p99_ms_le": self.server_p99_ms,
             "error_samples": self.error_samples[:5],
         }
 
@@ -144,7 +148,8 @@ class LoadtestReport:
             s = r.summary()
             lines.append(f"{name:5s} {s['rate_rps']:7.1f} req/s for {s['duration_s']:.1f} s: "
                          f"p50 {s['p50_ms']} ms, p99 {s['p99_ms']} ms, max {s['max_ms']} ms, "
-                         f"errors {s['errors']}, solve p99 {s['solve_p99_ms']} ms")
+                         f"errors {s['errors']}, solve p99 {s['solve_p99_ms']} ms, "
+                         f"server-side p99 ≤ {s['server_p99_ms_le']} ms")
             for e in s["error_samples"]:
                 lines.append(f"      error: {e}")
         if self.rss_mb is not None:
@@ -160,12 +165,17 @@ class LoadtestReport:
                f"`koopline loadtest` against `koopline serve` over loopback, model "
                f"`{self.model_version}`, {m['cores']} cores ({m['cpu_model']}), {doc['timestamp']}.",
                "", "| protocol | rate (req/s) | duration (s) | p50 (ms) | p99 (ms) | max (ms) | "
-               "errors | solve p99 (ms) |", "|---|---|---|---|---|---|---|---|"]
+               "errors | solve p99 (ms) | server p99 (ms, bucket ≤) |",
+               "|---|---|---|---|---|---|---|---|---|"]
         for name in self.results:
             s = doc[name]
             out.append(f"| {name} | {s['rate_rps']} | {s['duration_s']} | {s['p50_ms']} | "
-                       f"{s['p99_ms']} | {s['max_ms']} | {s['errors']} | {s['solve_p99_ms']} |")
-        out += ["", f"RSS of the serve process after the load: {self.rss_mb} MB; start-up to "
+                       f"{s['p99_ms']} | {s['max_ms']} | {s['errors']} | {s['solve_p99_ms']} | "
+                       f"{s['server_p99_ms_le']} |")
+        out += ["", "Latencies are client-side, end to end over loopback; the server-side p99 is "
+                "the upper bound of the Prometheus bucket holding it.  Host load average (1 min) "
+                f"at the end: {m.get('load_average_1m')} on {m['cores']} cores.",
+                "", f"RSS of the serve process after the load: {self.rss_mb} MB; start-up to "
                 f"ready with a cached compiled solver: {self.ready_s} s.", "",
                 "Targets: ≥ 300 req/s for ≥ 60 s, p99 ≤ 5 ms (HTTP) and ≤ 3 ms (gRPC), 0 errors, "
                 "RSS ≤ 300 MB, ready ≤ 10 s.  Shared 2-core machines are noisy: rerun on a quiet "
@@ -490,6 +500,42 @@ def _wait_ready(url: str, spawned: _Spawned | None, timeout: float = 900.0) -> f
     raise TimeoutError(f"{url} not ready after {timeout} s")
 
 
+_BUCKET = re.compile(r'^(koopline_(?:http|grpc)_request_duration_seconds)_bucket\{(.*)\} (\S+)$', re.M)
+
+
+def _server_buckets(url: str, proto: str) -> dict[float, float]:
+    """Cumulative server-side latency histogram of successful stage posts (le s -> count)."""
+    try:
+        text = _get(f"{url}/metrics", None).text
+    except Exception:  # noqa: BLE001 - metrics are optional for the load test
+        return {}
+    out: dict[float, float] = {}
+    for name, labels, val in _BUCKET.findall(text):
+        if proto == "http" and not (name.startswith("koopline_http") and
+                                    'route="/stages/{k}/measurements"' in labels and
+                                    'status="200"' in labels):
+            continue
+        if proto == "grpc" and not (name.startswith("koopline_grpc") and 'code="OK"' in labels):
+            continue
+        le = re.search(r'le="([^"]+)"', labels).group(1)
+        key = math.inf if le == "+Inf" else float(le)
+        out[key] = out.get(key, 0.0) + float(val)
+    return out
+
+
+def _bucket_quantile(before: dict[float, float], after: dict[float, float], q: float
+                     ) -> float | None:
+    """Upper bucket bound (ms) below which a fraction q of the run's requests finished."""
+    les = sorted(after)
+    counts = [after[le] - before.get(le, 0.0) for le in les]
+    if not counts or counts[-1] <= 0:
+        return None
+    for le, c in zip(les, counts, strict=True):
+        if c >= q * counts[-1]:
+            return le * 1e3 if math.isfinite(le) else None
+    return None
+
+
 def _rss_mb(pid: int) -> float | None:
     try:
         for line in Path(f"/proc/{pid}/status").read_text().splitlines():
@@ -569,7 +615,12 @@ def run_loadtest(cfg: LoadtestConfig) -> LoadtestReport:
             if cfg.warmup_s > 0:
                 runner(cfg, seq, cfg.warmup_s)
             log.info("loadtest %s: %.0f req/s for %.0f s", proto, cfg.rate_rps, cfg.duration_s)
-            results[proto] = runner(cfg, seq, cfg.duration_s)
+            before = _server_buckets(cfg.url, proto)
+            res = runner(cfg, seq, cfg.duration_s)
+            after = _server_buckets(cfg.url, proto)
+            res.server_p50_ms = _bucket_quantile(before, after, 0.5)
+            res.server_p99_ms = _bucket_quantile(before, after, 0.99)
+            results[proto] = res
         rss = _rss_mb(pid) if pid else _rss_from_metrics(cfg.url)
         report = LoadtestReport(results, cfg, rss_mb=rss, ready_s=ready_s,
                                 model_version=schema_resp.model_version)

@@ -60,6 +60,24 @@ def test_ci_loadtest_zero_errors_and_solves_under_10_ms(toy_registry, solver_cac
         assert res["rate_rps"] == pytest.approx(100, rel=0.15)
         assert 0 < res["p50_ms"] <= res["p99_ms"] <= res["max_ms"]
         assert res["solve_p99_ms"] < 10
+        assert 0 < res["server_p50_ms_le"] <= res["server_p99_ms_le"]
     assert 0 < doc["rss_mb"] < 1000 and 0 < doc["ready_s"] < 60
     assert doc["machine"]["cores"] >= 1 and doc["timestamp"]
     assert (tmp_path / "service.md").read_text().startswith("# Service latency")
+
+
+def test_dataset_rows_feed_the_products(tmp_path):
+    schema = toy_schema()
+    csv = tmp_path / "rows.csv"
+    csv.write_text("a1,b1,q1,u2,b2,q2,u3,b3,q3\n1,30,40,2,31,41,3,32,42\n4,60,50,5,61,51,6,62,52\n")
+    resp = SchemaResponse(model_version="v", schema_=schema.model_dump(mode="json"),
+                          nominal_inputs={1: {"a1": 5, "b1": 50}, 2: {"u2": 5, "b2": 50},
+                                          3: {"u3": 5, "b3": 50}})
+    src = ProductSource(resp, LoadtestConfig(dataset=str(csv)))
+    p1 = src.product(1)
+    assert p1[1] == ({"a1": 4.0, "b1": 60.0}, {"q1": 50.0})
+    assert p1[3][0] == {"u3": 6.0, "b3": 62.0}
+    assert src.product(2)[2][0] == {"u2": 2.0, "b2": 31.0}  # rows are reused cyclically
+    (tmp_path / "bad.csv").write_text("a1,b1\n1,2\n")
+    with pytest.raises(ValueError, match="lacks the schema's input columns"):
+        ProductSource(resp, LoadtestConfig(dataset=str(tmp_path / "bad.csv")))
