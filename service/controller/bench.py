@@ -3,7 +3,7 @@
 For every disturbance case (a product of the simulator's test trials after stage 1 and after
 stage 2, or synthetic cases when no trained bundle and test data exist) it solves the OCP with
 IPOPT on uncompiled CasADi MX (the paper's set-up), IPOPT on the compiled problem functions,
-and the fast path, interleaved, and compares each objective with a tight-tolerance IPOPT
+and the fast path, one pass per variant, and compares each objective with a tight-tolerance IPOPT
 reference started from ΔX = 0, from each variant's answer and from random points of the box
 (the problem is non-convex).  Times are the wall time of the whole ``solve`` call, which is
 what the service pays.
@@ -15,6 +15,7 @@ import datetime as _dt
 import json
 import logging
 import math
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -119,22 +120,28 @@ def run_solver_bench(model, *, n: int = 1000, dataset_dir: Path | None = None,
         source = "synthetic (random model and cases; no trained bundle/test data given)"
     rng = np.random.default_rng(seed)
     times = {v: [] for v in VARIANTS}
+    cpu = {v: [] for v in VARIANTS}  # thread CPU time: the same solves without preemption
     gaps = {v: [] for v in VARIANTS}
     iters = {v: [] for v in VARIANTS}
     status = {v: {} for v in VARIANTS}
     ref_cache: dict = {}
-    order = list(VARIANTS)
-    for i, case in enumerate(tqdm(cases, desc="solver bench", unit="case")):
-        res = {}
-        for v in order[i % 3:] + order[: i % 3]:  # rotate the order: no variant always first
-            res[v] = ctls[v].solve(case.k, case.h, tracked=case.tracked, deadline_s=math.inf)
-        cands = []
-        for r in res.values():
-            if not r.fallback:
-                pr = ref_ctl.problems[case.k]
-                cands.append(np.array([r.delta[d.stage][d.name] for d in pr.decisions]) / pr.scales)
+    # One pass per variant over all cases (each solver in its steady state, as a service runs
+    # one), then the reference pass; the same cases and the same run for every variant.
+    results: dict[str, list] = {}
+    for v in VARIANTS:
+        results[v] = []
+        for case in tqdm(cases, desc=f"solver bench: {v}", unit="solve"):
+            c0 = time.thread_time()
+            r = ctls[v].solve(case.k, case.h, tracked=case.tracked, deadline_s=math.inf)
+            cpu[v].append((time.thread_time() - c0) * 1e3)
+            results[v].append(r)
+    for i, case in enumerate(tqdm(cases, desc="solver bench: reference", unit="case")):
+        pr = ref_ctl.problems[case.k]
+        cands = [np.array([results[v][i].delta[d.stage][d.name] for d in pr.decisions]) / pr.scales
+                 for v in VARIANTS if not results[v][i].fallback]
         f_ref = _reference(ref_ctl, case, cands, rng, ref_cache)
-        for v, r in res.items():
+        for v in VARIANTS:
+            r = results[v][i]
             times[v].append(r.solve_s * 1e3)
             iters[v].append(r.iterations)
             status[v][r.status] = status[v].get(r.status, 0) + 1
@@ -149,6 +156,8 @@ def run_solver_bench(model, *, n: int = 1000, dataset_dir: Path | None = None,
             "max_ms": round(float(t.max()), 4),
             "max_rel_gap": float(max(gaps[v])),
             "median_rel_gap": float(np.median(gaps[v])),
+            "cpu_p50_ms": round(float(np.percentile(cpu[v], 50)), 4),
+            "cpu_p99_ms": round(float(np.percentile(cpu[v], 99)), 4),
             "mean_iterations": round(float(np.mean(iters[v])), 2),
             "status": status[v],
             "build": build[v],
@@ -179,14 +188,17 @@ def write_results(doc: dict, out: Path) -> tuple[Path, Path]:
         f"{doc['n']} solves of the feed-forward OCP on {doc['cases']['source']} "
         f"(model `{doc['cases']['model_version']}`; cases per stage {doc['cases']['by_stage']}).",
         f"Machine: {m['cores']} cores, {m['cpu_model']}; {doc['timestamp']}.", "",
-        "| variant | p50 ms | p99 ms | max ms | max rel. gap | mean iterations |",
-        "|---|---|---|---|---|---|",
+        "| variant | p50 ms | p99 ms | max ms | CPU p50 / p99 ms | max rel. gap | mean iterations |",
+        "|---|---|---|---|---|---|---|",
     ]
     for v, r in doc["variants"].items():
         lines.append(f"| {v} | {r['p50_ms']:.3f} | {r['p99_ms']:.3f} | {r['max_ms']:.3f} | "
+                     f"{r['cpu_p50_ms']:.3f} / {r['cpu_p99_ms']:.3f} | "
                      f"{r['max_rel_gap']:.1e} | {r['mean_iterations']} |")
     lines += ["", f"Reference: {doc['reference']['solver']} from {doc['reference']['starts']}; "
               f"gap = {doc['reference']['gap']}.",
+              "Times are wall time of the whole `solve` call (what the service pays); CPU columns "
+              "are the calling thread's CPU time for the same calls (no preemption).",
               "Targets: fast p99 ≤ 1 ms, gap ≤ 1e-6.  Shared 2-core machines are noisy: rerun on a "
               "quiet one before quoting.", ""]
     md = out.with_suffix(".md")

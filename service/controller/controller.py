@@ -337,7 +337,7 @@ class FeedforwardController:
             sp = x0 + float(delta[i])
             if ok:  # never outside the absolute bounds, even by rounding
                 sp = min(max(sp, dec.bounds[0]), dec.bounds[1])
-            setpoints[dec.stage][dec.name] = sp
+            setpoints[dec.stage][dec.name] = float(sp)
         elapsed = time.perf_counter() - t0
         return FeedforwardResult(
             stage=k, status=out.status if out.status != "optimal" or ok else "failed",
