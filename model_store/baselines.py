@@ -10,8 +10,8 @@ Every model follows one shape: ``Model(schema, seed=...).fit(train) -> self`` an
   ``linear`` (a :class:`MeanPath` with identity activations), so it can be served.
 * :class:`R2RHybrid` – physics-informed, R2R only: the pitch relation
   ``l_k = (t_k/AE + 1) l0 + α(θ_k − Γ0) l0`` with θ_k a fitted linear mix of the chamber
-  temperatures Γ_1..Γ_k (advection of the web temperature) and fitted coefficients, plus
-  a learned (ANN) correction; tensions come from the stage-wise ANN.
+  temperatures Γ_1..Γ_k (advection of the web temperature) and fitted coefficients, fed by
+  a learned tension model (optionally plus a learned pitch correction).
 
 The stage-wise models see the product's inputs of all stages up to k (X_1..X_k), since
 stage-k quality depends on all of them; this is the fair form of "one model per stage".
@@ -199,14 +199,23 @@ def export_linear_bundle(model: LinearSoV, dest, *, data_fingerprint: str = "",
 class R2RHybrid:
     """Physics-informed model of the R2R line (see the module doc).
 
-    Pitch qualities ``l_k``: ``l_k = c_0 + c_t t̂_k + Σ_{j≤k} c_j Γ_j + r_k(X_1..X_k)`` where t̂_k
-    is the predicted tension, the c are fitted by least squares (physics: c_t = l0/AE,
-    Σ c_j = α l0) and r_k is a small ANN on the residual.  Tensions: the stage-wise ANN.
+    Pitch qualities ``l_k``: ``l_k = c_0 + c_t t̂_k + Σ_{j≤k} c_j Γ_j [+ r_k(X_1..X_k)]``: the
+    pitch relation, its coefficients fitted by least squares on the *measured* tensions
+    (physics: c_t = l0/AE, Σ c_j = α l0, θ_k a linear mix of the chamber temperatures), used
+    with the tension t̂_k of a learned model: ``tension="linear"`` (ridge SoV, the default: the
+    most accurate variant on the R2R data) or ``"ann"``.  ``residual=True`` adds a stage-wise
+    ANN on the pitch residual (off by default: on the R2R data it fits noise and transients and
+    raises the test error).
     """
 
     kind = "hybrid"
 
-    def __init__(self, schema: StageSchema, seed: int = 0) -> None:
+    def __init__(self, schema: StageSchema, seed: int = 0, tension: str = "linear",
+                 residual: bool = False) -> None:
+        if tension not in ("ann", "linear"):
+            raise ValueError(f"tension model must be 'ann' or 'linear', not {tension!r}")
+        self.tension = tension
+        self.residual = residual
         n = schema.n_stages
         need = [(f"t{k}", f"l{k}", f"Gamma{k}") for k in range(1, n + 1)]
         for k, (t, pitch, g) in enumerate(need):
@@ -231,10 +240,15 @@ class R2RHybrid:
         return self.schema.stages[k].quality_names.index(f"l{k + 1}")
 
     def fit(self, data: LineDataset) -> R2RHybrid:
-        self.tension_ = StagewiseANN(self.schema, self.seed).fit(data)
+        cls = StagewiseANN if self.tension == "ann" else LinearSoV
+        self.tension_ = cls(self.schema, seed=self.seed).fit(data)
         t_hat = self.tension_.predict(data)
-        self.coef_ = [_ridge(self._phys(data.X, t_hat, k), data.Y[k][:, self._pitch_index(k)], 1e-9)
+        # the pitch relation holds for the measured tension: fit it there, predict with t̂
+        self.coef_ = [_ridge(self._phys(data.X, data.Y, k), data.Y[k][:, self._pitch_index(k)], 1e-9)
                       for k in range(self.schema.n_stages)]
+        if not self.residual:
+            self.residual_ = None
+            return self
         resid_Y = [y.copy() for y in data.Y]
         for k, phys in enumerate(self._pitch_phys(data.X, t_hat)):
             resid_Y[k][:, self._pitch_index(k)] -= phys
@@ -245,8 +259,8 @@ class R2RHybrid:
     def predict(self, X) -> list[np.ndarray]:
         X = _inputs(X)
         out = self.tension_.predict(X)
-        r = self.residual_.predict(X)
+        r = self.residual_.predict(X) if self.residual_ is not None else None
         for k, phys in enumerate(self._pitch_phys(X, out)):
             li = self._pitch_index(k)
-            out[k][:, li] = phys + r[k][:, li]
+            out[k][:, li] = phys + (r[k][:, li] if r is not None else 0.0)
         return out

@@ -82,10 +82,14 @@ def _mini_r2r(n=1500, seed=0):
 
 def test_hybrid_uses_the_pitch_relation():
     train, test = _mini_r2r(), _mini_r2r(400, seed=1)
-    hy = R2RHybrid(train.schema, seed=0).fit(train)
-    # the fitted tension coefficient is the physical l0/AE = 3.33 um/N
-    assert hy.coef_[1][0] == pytest.approx(1e5 / 3e4, rel=0.05)
-    pitch_err = [np.sqrt(np.mean((p[:, 1] - y[:, 1]) ** 2)) for p, y in zip(hy.predict(test), test.Y, strict=True)]
-    assert max(pitch_err) < 3.0  # um, against a pitch std of ≈ 100 um
+    for variant in ({"tension": "ann", "residual": True}, {}):
+        hy = R2RHybrid(train.schema, seed=0, **variant).fit(train)
+        # the fitted tension coefficient is the physical l0/AE = 3.33 um/N
+        assert hy.coef_[1][0] == pytest.approx(1e5 / 3e4, rel=0.05)
+        pitch_err = [np.sqrt(np.mean((p[:, 1] - y[:, 1]) ** 2))
+                     for p, y in zip(hy.predict(test), test.Y, strict=True)]
+        assert max(pitch_err) < 3.0, variant  # um, against a pitch std of ≈ 100 um
+    with pytest.raises(ValueError, match="tension model must be"):
+        R2RHybrid(train.schema, tension="rf")
     with pytest.raises(ValueError, match="R2R hybrid needs qualities t1, l1"):
         R2RHybrid(press_bake_data(n_batches=1).schema)
