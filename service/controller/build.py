@@ -3,8 +3,10 @@
 Layout (one directory per formulation key, each library written atomically)::
 
     <cache_dir>/<key>/manifest.json      what the key was computed from (versions, structure)
-    <cache_dir>/<key>/<unit>.c           generated source
-    <cache_dir>/<key>/<unit>.so          compiled library
+    <cache_dir>/<key>/fast.c, fast.so    fast path: f/∇f/∇²f, f, deviations of every stage k
+    <cache_dir>/<key>/nlp_k<k>.c, .so    IPOPT's problem functions for stage k (ipopt_compiled)
+    <cache_dir>/newton-<hash>/newton.so  the native Newton loop (newton.c; model-independent,
+                                         keyed by its source, compiler and flags)
 
 The key hashes the mean-path weights, the stage schema, the problem structure, a formulation
 version, the CasADi version, and the compiler's version and flags, so a changed model or

@@ -10,14 +10,14 @@ from model_store.schema import StageSchema
 
 
 def linear_toy(*, seed: int = 0, max_delta: float = 5.0, track: bool = False,
-               n_stages: int = 3) -> tuple[StageSchema, MeanPath, list[dict[str, float]]]:
+               n_stages: int = 3, fixed: tuple[int, ...] = ()) -> tuple[StageSchema, MeanPath, list[dict[str, float]]]:
     """A linear SDK (identity activations): stage 1 input a1 (measured only); stages ≥ 2 have
-    a controllable u_k and a measured w_k; qualities y_k (nominal target, or track y1)."""
+    a controllable u_k (except stages in ``fixed``) and a measured w_k; qualities y_k (nominal target, or track y1)."""
     rng = np.random.default_rng(seed)
     stages, weights, nominal = [], [], []
     for k in range(1, n_stages + 1):
         ins = [{"name": f"a{k}" if k == 1 else f"w{k}", "unit": "1", "physical_range": [-100.0, 100.0]}]
-        if k > 1:
+        if k > 1 and k not in fixed:
             ins.append({"name": f"u{k}", "unit": "1", "physical_range": [-100.0, 100.0],
                         "controllable": True, "bounds": [-50.0, 50.0], "max_delta": max_delta})
         q = {"name": f"y{k}", "unit": "1", "physical_range": [-1e4, 1e4]}

@@ -277,3 +277,14 @@ def test_structured_hessian_equals_generic_ad(r2r, k, targets):
         for a, b in zip(fast(z, p), ad(z, p), strict=True):
             a, b = np.asarray(a), np.asarray(b)
             assert np.max(np.abs(a - b)) <= 1e-12 * max(1.0, np.max(np.abs(b)))
+
+
+def test_a_horizon_without_controllable_inputs_returns_predictions_only(cache_dir):
+    schema, mp, nominal = linear_toy(fixed=(2,), track=True)
+    short = _ctl(schema, mp, nominal, cache_dir, horizon=1)  # stage 2 only: nothing to decide
+    h1 = _h(mp, schema, nominal, 1, 1.0)
+    res = short.solve(1, h1, tracked={"y1": 0.5})
+    assert res.status == "optimal" and not res.fallback and res.delta == {}
+    assert set(res.predicted_with) == {2} and res.predicted_with == res.predicted_without
+    full = _ctl(schema, mp, nominal, cache_dir).solve(1, h1, tracked={"y1": 0.5}, deadline_s=10.0)
+    assert full.status == "optimal" and set(full.delta) == {3}  # only u3 decides, for y2 and y3
