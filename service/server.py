@@ -19,7 +19,7 @@ import threading
 
 import uvicorn
 
-from service.logs import configure_logging
+from service.logs import configure_logging, stop_logging
 from service.runtime import ServiceRuntime
 from service.settings import ServiceSettings
 
@@ -57,6 +57,7 @@ def serve(settings: ServiceSettings) -> int:
         grpc_server.stop(grace=5.0).wait(10.0)
         runtime.close()
         log.info("stopped")
+        stop_logging()
     return 0
 
 
