@@ -234,19 +234,22 @@ def plot_predictions(test: LineDataset, preds: dict[str, list[np.ndarray]], path
     ncol = 2
     fig, axes = plt.subplots((n + 1) // ncol, ncol, figsize=(12, 2.4 * ((n + 1) // ncol)), squeeze=False)
     idx = np.arange(min(len(test), max_points))
-    styles = {"sdk": ("tab:red", 1.2), "linear": ("tab:green", 0.8), "ann": ("tab:orange", 0.8),
-              "rf": ("tab:purple", 0.8), "hybrid": ("tab:blue", 0.8)}
+    styles = {"sdk": ("tab:red", 1.3), "linear": ("tab:green", 0.7), "ann": ("tab:orange", 0.7),
+              "rf": ("tab:purple", 0.7), "hybrid": ("tab:blue", 0.7)}
+
+    def draw(ax, truth, series):
+        ax.plot(idx, truth, color="k", lw=1.6, label="ground truth", zorder=2)
+        for m, v in series.items():
+            c, lw = styles.get(m, (None, 0.7))
+            # the SDK on top; the baselines thin and faint behind it
+            ax.plot(idx, v, color=c, lw=lw, label=m, alpha=1.0 if m == "sdk" else 0.6,
+                    zorder=3 if m == "sdk" else 1)
     for ax, (title, k, j) in zip(axes.flat, panels, strict=False):
-        ax.plot(idx, test.Y[k][idx, j], color="k", lw=1.5, label="ground truth")
-        for m, p in preds.items():
-            c, lw = styles.get(m, (None, 0.8))
-            ax.plot(idx, p[k][idx, j], color=c, lw=lw, label=m, alpha=0.85)
+        draw(ax, test.Y[k][idx, j], {m: p[k][idx, j] for m, p in preds.items()})
         ax.set_title(f"{title} [{schema.stages[k].qualities[j].unit}]", fontsize=9)
     for ax, (lab, k, j, sk, sj) in zip(list(axes.flat)[len(panels):], devs, strict=False):
-        ax.plot(idx, test.Y[k][idx, j] - test.Y[sk][idx, sj], color="k", lw=1.5, label="ground truth")
-        for m, p in preds.items():
-            c, lw = styles.get(m, (None, 0.8))
-            ax.plot(idx, p[k][idx, j] - p[sk][idx, sj], color=c, lw=lw, label=m, alpha=0.85)
+        draw(ax, test.Y[k][idx, j] - test.Y[sk][idx, sj],
+             {m: p[k][idx, j] - p[sk][idx, sj] for m, p in preds.items()})
         ax.set_title(f"deviation {lab} [{schema.stages[k].qualities[j].unit}]", fontsize=9)
     for ax in list(axes.flat)[n:]:
         ax.set_visible(False)

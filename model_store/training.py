@@ -25,7 +25,8 @@ from model_store.bundle import Bundle
 from model_store.dataset import LineDataset, load_dataset
 from model_store.registry import Registry
 
-__all__ = ["R2R_SDK_DEFAULTS", "TrainResult", "describe", "train_bundle", "train_reference"]
+__all__ = ["R2R_SDK_DEFAULTS", "TrainResult", "describe", "train_bundle", "train_reference",
+           "write_training_report"]
 
 log = logging.getLogger(__name__)
 
@@ -156,17 +157,49 @@ def train_reference(train_dir: str | Path = PROJECT / "data/r2r/train",
                "data_fingerprint": train.fingerprint, "sdk_config": overrides,
                "linear_train_s": round(timings["linear"].fit_seconds, 3),
                "bundles": versions, "machine": machine_info(), "timestamp": timestamp()}
-        out = Path(results_dir)
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "training.json").write_text(json.dumps(doc, indent=2) + "\n")
-        (out / "training.md").write_text(
-            "# SDK training cost\n\n"
-            f"`koopline model train-reference` on {len(train)} products ({train_dir}): "
-            f"{doc['train_s']} s wall for {doc['epochs']} epochs (early stopping), peak RSS "
-            f"{doc['peak_rss_mb']} MB, {doc['machine']['cores']} cores "
-            f"({doc['machine']['cpu']}), {doc['timestamp']}. Target: ≤ 300 s, ≤ 4 GB.\n\n"
-            f"Published bundles: {', '.join(versions.values())} (active: {versions['sdk']}).\n")
+        write_training_report(results_dir, doc, registry)
     return versions
+
+
+def write_training_report(results_dir: str | Path, doc: dict, registry: Registry) -> Path:
+    """Write training.json and training.md (with the deviation gains of the reference
+    bundles against the plant physics) to `results_dir`."""
+    out = Path(results_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "training.json").write_text(json.dumps(doc, indent=2) + "\n")
+    versions = doc["bundles"]
+    lines = [
+        "# SDK training cost", "",
+        f"`koopline model train-reference` on {doc['n_products']} products ({doc['dataset']}): "
+        f"{doc['train_s']} s wall for {doc['epochs']} epochs (early stopping), peak RSS "
+        f"{doc['peak_rss_mb']} MB, {doc['machine']['cores']} cores ({doc['machine']['cpu']}), "
+        f"{doc['timestamp']}. Target: ≤ 300 s, ≤ 4 GB.", "",
+        f"Published bundles: {', '.join(versions.values())} (active: {versions['sdk']}).", "",
+        "## Gains of the controllable inputs on the tracked deviations", "",
+        "At the bundle's nominal point, with the fitted input coupling (e.g. u3 follows t3_sp); "
+        "plant physics = steady-state relations with the simulator's parameters.", "",
+        "| bundle | deviation | " + " | ".join(["input", "model", "plant physics"]) + " |",
+        "|---|---|---|---|---|",
+    ]
+    errors = []
+    for kind, v in versions.items():
+        m = registry.open(v, verify=False).manifest.metrics
+        phys = m.get("sensitivities_plant_physics", {})
+        for lab, gains in m.get("sensitivities", {}).items():
+            for name, g in gains.items():
+                ref = phys.get(lab, {}).get(name)
+                lines.append(f"| {kind} | {lab} | {name} | {g:.3f} | {'' if ref is None else f'{ref:.3f}'} |")
+        dev = m.get("test_deviation_error", {})
+        if dev:
+            errors.append(f"- {kind}: " + ", ".join(
+                f"{lab} RMSE {d['rmse']:.2f} {d['unit']} (max {d['max_abs']:.1f})" for lab, d in dev.items()))
+    lines += ["", "Units: deviation unit per input unit (um/N for tension set points, um/K for "
+              "chamber temperatures).", ""]
+    if errors:
+        lines += ["Test-trial error of the predicted deviations:", "", *errors]
+    path = out / "training.md"
+    path.write_text("\n".join(lines) + "\n")
+    return path
 
 
 def describe(bundle: Bundle) -> str:

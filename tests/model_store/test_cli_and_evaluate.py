@@ -75,3 +75,24 @@ def test_evaluate_report_and_plot(tmp_path):
     assert "| sdk |" in mpath.read_text()
     png = plot_predictions(test, keep, tmp_path / "fig.png")
     assert png.stat().st_size > 10_000
+
+
+def test_train_reference_publishes_activates_and_reports(datasets, capsys):
+    d = datasets
+    args = ["model", "train-reference", "--train", str(d / "train"), "--test", str(d / "test"),
+            "--registry", str(d / "reg"), "--results", str(d / "res"),
+            "--set", "latent_dim=4", "--set", "hidden=8", "--epochs", "3"]
+    assert main(args) == 0
+    from model_store.registry import Registry
+
+    reg = Registry(d / "reg")
+    kinds = {s.kind: s.version for s in reg.list()}
+    assert set(kinds) == {"sdk", "linear"} and reg.active_version() == kinds["sdk"]
+    assert kinds["sdk"].startswith("press-bake-sdk-")
+    doc = json.loads((d / "res" / "training.json").read_text())
+    assert doc["epochs"] == 3 and doc["train_s"] > 0 and doc["peak_rss_mb"] > 0 and "machine" in doc
+    md = (d / "res" / "training.md").read_text()
+    assert "| sdk | final_thickness-thickness | oven_temp |" in md
+    # the same data and settings give the same bundles: publishing again is a no-op
+    assert main(args) == 0
+    assert len(reg.versions()) == 2
