@@ -197,8 +197,12 @@ def test_every_solver_and_compiled_uncompiled_agree_on_the_r2r_sized_line(r2r, c
         res = {n: c.solve(case.k, h, tracked=tracked, deadline_s=30.0) for n, c in ctls.items()}
         assert all(r.status == "optimal" for r in res.values()), {n: r.message for n, r in res.items()}
         f = {n: r.objective for n, r in res.items()}
-        # compiled and uncompiled fast paths: the same iterations on the same numbers
+        # compiled fast path (newton.c over the C library) and uncompiled one (newton.py over
+        # CasADi's virtual machine): the same algorithm on the same numbers
         assert f["fast"] == pytest.approx(f["fast_uncompiled"], rel=1e-9)
+        for ls, d in res["fast"].delta.items():
+            for n, v in d.items():
+                assert v == pytest.approx(res["fast_uncompiled"].delta[ls][n], rel=1e-6, abs=1e-6)
         assert f["ipopt"] == pytest.approx(f["ipopt_compiled"], rel=1e-6)
         # the fast path is never worse than IPOPT from the same start beyond 1e-6
         assert f["fast"] <= f["ipopt"] * (1 + 1e-6) + 1e-12
