@@ -59,7 +59,9 @@ class FeedforwardResult:
     per downstream stage and quality, the predicted deviation from its target (quality's
     unit) with ΔX = 0 and with the returned ΔX; non-finite predictions (a broken model) are
     left out, so no value is ever NaN.  ``fallback`` means ΔX = 0 was returned because the
-    solve failed, ran out of time or was infeasible.  ``objective`` is unit-free (None if
+    solve failed, ran out of time or was infeasible (then setpoint = nominal: no change).
+    Otherwise every setpoint lies inside its absolute bounds and every |delta| within
+    max_delta (and the rate limit around ``previous``).  ``objective`` is unit-free (None if
     not finite).  ``solve_s`` is the wall time of the whole call, s.
     """
 
