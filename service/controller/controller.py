@@ -100,12 +100,15 @@ class FeedforwardController:
     ``model`` is a bundle (anything with ``.mean_path``, ``.schema`` and ``.nominal_inputs``,
     e.g. :class:`model_store.bundle.Bundle`) or a :class:`MeanPath`, in which case ``schema``
     (and, for ``nominal`` targets or default downstream settings, ``nominal_inputs``: one dict
-    name -> value per stage, the line's operating point) must be given.
+    name -> value per stage, the line's operating point) must be given.  ``input_coupling``
+    (a bundle's, by default): per stage, dependent input -> {controllable input: steady-state
+    gain}; a command then moves those measured inputs too in the model's prediction.
     """
 
     def __init__(self, model: Any, config: ControllerConfig | None = None, *,
                  schema: StageSchema | None = None,
-                 nominal_inputs: list[dict[str, float]] | None = None) -> None:
+                 nominal_inputs: list[dict[str, float]] | None = None,
+                 input_coupling: list[dict[str, dict[str, float]]] | None = None) -> None:
         if isinstance(model, MeanPath):
             if schema is None:
                 raise ValueError("a MeanPath needs its StageSchema (schema=...)")
@@ -114,6 +117,8 @@ class FeedforwardController:
             mean_path, schema = model.mean_path, model.schema
             if nominal_inputs is None:
                 nominal_inputs = getattr(model, "nominal_inputs", None)
+            if input_coupling is None:
+                input_coupling = getattr(model, "input_coupling", None) or None
         else:
             raise TypeError(f"expected a Bundle or a MeanPath, got {type(model).__name__}")
         self.config = config or ControllerConfig()
@@ -123,13 +128,14 @@ class FeedforwardController:
         self._targets = _resolve_targets(schema, self.config)
         _check_config_names(schema, self.config)
         self._nominal = _nominal_vectors(schema, nominal_inputs)
+        self.input_coupling = _check_coupling(schema, input_coupling)
         self._y_nominal = self._nominal_predictions()
         n = schema.n_stages
         self.problems: dict[int, FeedforwardProblem] = {}
         for k in range(1, n):
             horizon = n - k if self.config.horizon is None else min(self.config.horizon, n - k)
             self.problems[k] = FeedforwardProblem(mean_path, schema, k, horizon, self._targets,
-                                                  self.config.rate_limits)
+                                                  self.config.rate_limits, self.input_coupling)
         for pr in self.problems.values():
             for qt in pr.qualities:
                 if qt.target.kind == "nominal" and self._y_nominal is None:
@@ -508,6 +514,22 @@ def _check_config_names(schema: StageSchema, cfg: ControllerConfig) -> None:
         neg = [n for n, v in names.items() if not (math.isfinite(v) and v >= 0)]
         if neg or (what == "rate_limits" and any(v <= 0 for v in names.values())):
             raise ValueError(f"controller config {what}: values must be finite and positive: {names}")
+
+
+def _check_coupling(schema: StageSchema, coupling) -> list[dict[str, dict[str, float]]] | None:
+    if not coupling:
+        return None
+    if len(coupling) != schema.n_stages:
+        raise ValueError(f"input_coupling: {len(coupling)} stages, the schema has {schema.n_stages}")
+    for k, (st, c) in enumerate(zip(schema.stages, coupling, strict=True), start=1):
+        ctrl = {i.name for i in st.controllable}
+        for dep, gains in c.items():
+            if dep not in st.input_names or dep in ctrl or not set(gains) <= ctrl:
+                raise ValueError(f"input_coupling stage {k}: {dep!r} <- {sorted(gains)} is not "
+                                 "a measured input following controllable inputs of that stage")
+            if not all(math.isfinite(float(v)) for v in gains.values()):
+                raise ValueError(f"input_coupling stage {k}: gains of {dep!r} must be finite")
+    return [{d: {c: float(v) for c, v in g.items()} for d, g in st.items()} for st in coupling]
 
 
 def _nominal_vectors(schema: StageSchema, nominal_inputs) -> list[np.ndarray] | None:

@@ -7,6 +7,8 @@ controllable inputs of the downstream stages l = k+1 .. k+H::
     s.t.    h_l = f_l(h_{ls−1}, X_nom,ls + ΔX_l),   y_l = MLP_l(h_l)
             lo ≤ z ≤ hi        (max_delta ∩ absolute bounds around nominal ∩ rate limits)
 
+G_l is the identity plus the bundle's input coupling: measured inputs that follow a set point
+in steady state (R2R: the torque u_k that holds t_k_sp) move with the command.
 Targets τ are the product's nominal-operation prediction (``nominal``), or another quality of
 the same product (``track``): known (a parameter) when that quality is at stage ≤ k, else the
 model's prediction under the planned commands (an expression of z).
@@ -40,6 +42,7 @@ class Decision:
     bounds: tuple[float, float]  # absolute admissible set-point range, input's unit
     max_delta: float | None  # |ΔX| limit, input's unit
     rate_limit: float | None  # |ΔX − previous ΔX| limit, input's unit
+    step: tuple[float, ...]  # change of all the stage's inputs per unit z (scale × coupling column)
 
 
 @dataclass(frozen=True)
@@ -66,6 +69,7 @@ class FeedforwardProblem:
         horizon: int,
         targets: dict[str, QualityTarget],
         rate_limits: dict[str, float],
+        input_coupling: list[dict[str, dict[str, float]]] | None = None,
     ) -> None:
         n = schema.n_stages
         if not 1 <= k < n:
@@ -81,9 +85,17 @@ class FeedforwardProblem:
             for i, inp in enumerate(st.inputs):
                 if inp.controllable:
                     scale = inp.max_delta if inp.max_delta is not None else float(w.x_std[i])
+                    # how stage ls's inputs move per unit command of this one: itself, plus
+                    # the measured inputs that follow it (the bundle's input coupling)
+                    direction = np.zeros(len(st.inputs))
+                    direction[i] = 1.0
+                    if input_coupling:
+                        for dep, gains in input_coupling[ls - 1].items():
+                            if inp.name in gains:
+                                direction[st.input_names.index(dep)] = float(gains[inp.name])
                     self.decisions.append(Decision(
                         ls, inp.name, i, float(scale), inp.bounds, inp.max_delta,
-                        rate_limits.get(inp.name, inp.rate_limit)))
+                        rate_limits.get(inp.name, inp.rate_limit), tuple(direction * scale)))
             for j, q in enumerate(st.qualities):
                 tgt = targets.get(q.name, q.target)
                 ts = None
@@ -113,7 +125,7 @@ class FeedforwardProblem:
         return {
             "k": self.k,
             "stages": self.stages,
-            "decisions": [[d.stage, d.name, d.scale] for d in self.decisions],
+            "decisions": [[d.stage, d.name, d.scale, list(d.step)] for d in self.decisions],
             "qualities": [[q.stage, q.name, q.scale, q.target.kind, q.target.quality]
                           for q in self.qualities],
         }
@@ -150,9 +162,7 @@ class FeedforwardProblem:
             x = x_nom[pos]
             for i, d in enumerate(self.decisions):
                 if d.stage == ls:
-                    e = np.zeros(self.n_inputs[pos])
-                    e[d.index] = d.scale
-                    x = x + ca.DM(e) * z[i]
+                    x = x + ca.DM(d.step) * z[i]
             h = fns.propagate[ls - 1](h, x)
             ys.append(fns.predict[ls - 1](h))
         devs = []

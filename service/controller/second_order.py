@@ -122,8 +122,7 @@ def structured_functions(problem: FeedforwardProblem, prefix: str) -> list[ca.Fu
         dx = []
         for i, d in enumerate(pr.decisions):
             if d.stage == ls:
-                e = np.zeros(pr.n_inputs[pos])
-                e[d.index] = d.scale
+                e = np.array(d.step)
                 x = x + ca.DM(e) * z[i]
                 labels.append(("d", i))
                 dx.append(ca.DM(e / w.x_std))

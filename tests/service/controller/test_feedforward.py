@@ -22,23 +22,27 @@ def _ctl(schema, mp, nominal, cache_dir, **cfg):
                                  nominal_inputs=nominal)
 
 
-def _y_downstream(mp, schema, k, h_k, nominal, delta):
-    """Reference: the model's numpy mean path, downstream qualities for adjustments `delta`."""
+def _y_downstream(mp, schema, k, h_k, nominal, delta, coupling=None):
+    """Reference: the model's numpy mean path, downstream qualities for adjustments `delta`
+    (with `coupling`, dependent inputs move by gain × their set point's adjustment)."""
     ys, h = [], h_k
     for ls in range(k + 1, schema.n_stages + 1):
         st = schema.stage(ls)
-        x = np.array([nominal[ls - 1][n] + delta.get(ls, {}).get(n, 0.0) for n in st.input_names])
+        dl = dict(delta.get(ls, {}))
+        for dep, gains in (coupling[ls - 1] if coupling else {}).items():
+            dl[dep] = sum(g * delta.get(ls, {}).get(c, 0.0) for c, g in gains.items())
+        x = np.array([nominal[ls - 1][n] + dl.get(n, 0.0) for n in st.input_names])
         h = mp.propagate_np(ls - 1, h, x)
         ys.append(mp.predict_np(ls - 1, h))
     return np.concatenate(ys)
 
 
-def _linear_reference(schema, mp, nominal, k, h_k, target, r_weight, box):
+def _linear_reference(schema, mp, nominal, k, h_k, target, r_weight, box, coupling=None):
     """Closed form of min Σ ((y−τ)/σ)² + r Σ (ΔX/s)² for an affine model, with optional box."""
     dec = [(ls, i.name, i.max_delta) for ls in range(k + 1, schema.n_stages + 1)
            for i in schema.stage(ls).controllable]
     y0 = _y_downstream(mp, schema, k, h_k, nominal, {})
-    A = np.column_stack([_y_downstream(mp, schema, k, h_k, nominal, {ls: {n: 1.0}}) - y0
+    A = np.column_stack([_y_downstream(mp, schema, k, h_k, nominal, {ls: {n: 1.0}}, coupling) - y0
                          for ls, n, _ in dec])
     sig = np.concatenate([mp.stages[ls - 1].y_std for ls in range(k + 1, schema.n_stages + 1)])
     s = np.array([md for _, _, md in dec])
@@ -292,3 +296,25 @@ def test_a_horizon_without_controllable_inputs_returns_predictions_only(cache_di
     assert set(res.predicted_with) == {2} and res.predicted_with == res.predicted_without
     full = _ctl(schema, mp, nominal, cache_dir).solve(1, h1, tracked={"y1": 0.5}, deadline_s=10.0)
     assert full.status == "optimal" and set(full.delta) == {3}  # only u3 decides, for y2 and y3
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_input_coupling_moves_dependent_inputs_with_the_command(solver, cache_dir):
+    """A measured input that follows a set point (R2R: torque u_k holding t_k_sp) moves with the
+    command in the model's prediction: the optimum is the coupled closed form, not the plain one."""
+    schema, mp, nominal = linear_toy(max_delta=1e3, track=True)
+    coupling = [{}, {"w2": {"u2": 0.7}}, {"w3": {"u3": -0.4}}]
+    ctl = FeedforwardController(mp, ControllerConfig(cache_dir=cache_dir, solver=solver),
+                                schema=schema, nominal_inputs=nominal, input_coupling=coupling)
+    h1 = _h(mp, schema, nominal, 1, 0.7)
+    y1 = 1.5
+    ref, _ = _linear_reference(schema, mp, nominal, 1, h1, np.array([y1, y1]), 1e-3, False, coupling)
+    plain, _ = _linear_reference(schema, mp, nominal, 1, h1, np.array([y1, y1]), 1e-3, False)
+    res = ctl.solve(1, h1, tracked={"y1": y1}, deadline_s=10.0)
+    assert res.status == "optimal"
+    for (ls, n), v in ref.items():
+        assert res.delta[ls][n] == pytest.approx(v, rel=1e-6, abs=1e-8)
+    assert max(abs(ref[key] - plain[key]) for key in ref) > 1e-3  # the coupling matters here
+    with pytest.raises(ValueError, match="input_coupling"):
+        FeedforwardController(mp, ctl.config, schema=schema, nominal_inputs=nominal,
+                              input_coupling=[{}, {"u2": {"w2": 1.0}}, {}])
