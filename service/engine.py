@@ -390,12 +390,16 @@ class ControlEngine:
 
         # latent state after stage k-1, under the served model (replayed after a switch)
         h_prev = None
+        upstream_predicted: dict[str, float] = {}
         if state is not None:
             if state.model_version == model.version and state.latent:
                 h_prev = np.asarray(state.latent, float)
-            else:
+                for rec in state.stages:
+                    upstream_predicted.update(rec.predicted_quality)
+            else:  # recorded under another model: replay the measurements, predictions too
                 for rec in state.stages:
                     h_prev = model.propagate(rec.stage, h_prev, rec.measurements)
+                    upstream_predicted.update(model.predict(rec.stage, h_prev))
         h = model.propagate(k, h_prev, req.measurements)
         predicted = model.predict(k, h)
         measured = dict(req.quality or {})
@@ -404,9 +408,8 @@ class ControlEngine:
         commands: dict[int, dict[str, Command]] = {}
         deviation: dict[int, dict[str, PredictedDeviation]] = {}
         # the product's qualities so far: measured where posted, else predicted
-        tracked: dict[str, float] = {}
+        tracked: dict[str, float] = dict(upstream_predicted)
         for rec in state.stages if state is not None else []:
-            tracked.update(rec.predicted_quality)
             tracked.update(rec.quality)
         tracked.update(predicted)
         tracked.update(measured)

@@ -143,6 +143,21 @@ def test_two_replicas_share_product_state_through_redis(spawn):
         assert post(a, 3, {"product_id": pid, "measurements": stage_inputs(3)}).status_code == 200
         rec = httpx.get(f"{b.url}/products/{pid}", headers=AUTH).json()
         assert rec["last_stage"] == 3 and rec["complete"]
+        # racing duplicates of one stage on both replicas: exactly one is accepted
+        post(a, 1, {"product_id": "race-1", "measurements": stage_inputs(1)})
+        codes: list[int] = []
+
+        def dup(svc):
+            codes.append(post(svc, 2, {"product_id": "race-1",
+                                       "measurements": stage_inputs(2)}).status_code)
+
+        threads = [threading.Thread(target=dup, args=(a if i % 2 else b,)) for i in range(8)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(30)
+        assert sorted(codes) == [200] + [409] * 7
+        assert len(httpx.get(f"{a.url}/products/race-1", headers=AUTH).json()["stages"]) == 2
         assert httpx.get(f"{b.url}/readyz").json()["ready"] is True
     finally:
         import redis
@@ -152,3 +167,30 @@ def test_two_replicas_share_product_state_through_redis(spawn):
         if keys:
             r.delete(*keys)
         r.close()
+
+
+def test_switch_mid_product_replays_its_state_under_the_new_model(spawn, registry_copy, tmp_path):
+    from model_store.bundle import write_bundle
+    from model_store.mean_path import random_mean_path
+    from model_store.toy_line import press_bake_schema
+
+    svc = spawn(registry=registry_copy)
+    svc.wait_ready()
+    x1, x2 = stage_inputs(1, 1.0), stage_inputs(2, -3.0)
+    assert post(svc, 1, {"product_id": "mid-a", "measurements": x1}).json()["model_version"] == "v1"
+    assert httpx.post(f"{svc.url}/models/v2/activate", headers=ADMIN, timeout=60).status_code == 200
+    assert post(svc, 1, {"product_id": "mid-b", "measurements": x1}).json()["model_version"] == "v2"
+    a = post(svc, 2, {"product_id": "mid-a", "measurements": x2}).json()
+    b = post(svc, 2, {"product_id": "mid-b", "measurements": x2}).json()
+    # product a's stage-1 latent was recomputed under v2 from its stored measurements
+    assert a["model_version"] == b["model_version"] == "v2"
+    assert a["commands"] == b["commands"]
+    assert a["predicted_deviation"] == b["predicted_deviation"]
+    # a bundle of another line layout is refused; v2 keeps serving
+    other = tmp_path / "staged-other"
+    write_bundle(other, schema=press_bake_schema(), kind="sdk", version="other-line",
+                 mean_path=random_mean_path(press_bake_schema(), seed=0))
+    Registry(registry_copy).publish(other)
+    r = httpx.post(f"{svc.url}/models/other-line/activate", headers=ADMIN, timeout=60)
+    assert r.status_code == 409 and r.json()["error"] == "incompatible_schema"
+    assert httpx.get(f"{svc.url}/readyz").json()["model_version"] == "v2"
