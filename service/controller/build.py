@@ -170,7 +170,10 @@ def ensure_library(directory: Path, unit: str, functions: Callable[[], list[ca.F
 def ensure_source_library(root: Path, source: Path, compiler: str) -> Path:
     """Compile a fixed C source of this package (e.g. the native Newton loop) once per
     source text, compiler and flags: ``<root>/<stem>-<hash>/<stem>.so``."""
-    text = source.read_bytes()
+    try:
+        text = source.read_bytes()
+    except OSError as e:
+        raise CompilerUnavailable(f"C source {source} not readable: {e}") from None
     cc_id = compiler_version(compiler)
     h = hashlib.sha256(text + cc_id.encode() + " ".join(CFLAGS).encode()).hexdigest()[:20]
     directory = root / f"{source.stem}-{h}"
