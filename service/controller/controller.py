@@ -216,12 +216,17 @@ class FeedforwardController:
                     def fast_fns():
                         return [fn for k, pr in problems.items() for fn in fast_functions(pr, f"ff_k{k}")]
                     so, reused["fast"] = ensure_library(directory, "fast", fast_fns, cc, manifest)
-                    native = load_native_newton(ensure_source_library(
-                        cfg.resolved_cache_dir(), Path(__file__).with_name("newton.c"), cc))
                     self._protos = {k: FastEvaluator(pr, f"ff_k{k}", library=so)
                                     for k, pr in problems.items()}
+                    try:
+                        native = load_native_newton(ensure_source_library(
+                            cfg.resolved_cache_dir(), Path(__file__).with_name("newton.c"), cc))
+                    except (CompilerUnavailable, OSError) as e:
+                        log.warning("native Newton loop unavailable (%s): the compiled functions are "
+                                    "driven from Python (slower, same results)", e)
+                        native = None
                     for ev in self._protos.values():
-                        if ev.native_capable():
+                        if native is not None and ev.native_capable():
                             ev.native = native
                 else:
                     for k, pr in problems.items():
