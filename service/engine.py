@@ -292,8 +292,9 @@ class ControlEngine:
         self.metrics = metrics
         self._lines = set(lines) if lines else None
 
-    def accepted_lines(self, schema: StageSchema) -> set[str]:
-        return self._lines if self._lines is not None else {"default", schema.line}
+    def line_accepted(self, line_id: str) -> bool:
+        """Any line id when none are configured, else one of ``KOOPLINE_LINES``."""
+        return self._lines is None or line_id in self._lines
 
     # --- POST /stages/{k}/measurements ------------------------------------------------
     def post(self, k: int, req: MeasurementRequest, *, idempotency_key: str | None = None,
@@ -318,10 +319,10 @@ class ControlEngine:
             raise ServiceError(404, "unknown_stage",
                                f"stage {k} does not exist: line {schema.line!r} has stages 1..{n}",
                                field="k", stage=k)
-        if req.line_id not in self.accepted_lines(schema):
+        if not self.line_accepted(req.line_id):
             raise ServiceError(404, "unknown_line",
                                f"line_id {req.line_id!r} is not a line served here; lines: "
-                               f"{sorted(self.accepted_lines(schema))}", field="line_id")
+                               f"{sorted(self._lines or ())}", field="line_id")
         idem_key = check_idempotency_key(idem_key)
         fp = _fingerprint(k, req)
         _check_values(schema, k, req.measurements, where="measurements", kind="input", exact=True)

@@ -75,7 +75,8 @@ class ServiceSettings(BaseSettings):
         default=None, description="ControllerConfig file (TOML/JSON); default: its defaults")
     lines: Annotated[list[str] | None, NoDecode] = Field(
         default=None,
-        description="line ids accepted (comma-separated); default: 'default' and the schema's line")
+        description="line ids accepted (comma-separated); default: any (each line id keeps "
+        "its own latest reported settings)")
 
     # --- product state -------------------------------------------------------------------
     state_backend: Literal["memory", "redis"] = "memory"

@@ -52,7 +52,8 @@ def spawn(toy_registry, solver_cache, tmp_path):
 @pytest.fixture(scope="module")
 def service(toy_registry, solver_cache, tmp_path_factory):
     """One ready serve process (memory state) shared by a test module."""
-    p = ServeProcess(toy_registry, solver_cache, tmp_path_factory.mktemp("logs"))
+    p = ServeProcess(toy_registry, solver_cache, tmp_path_factory.mktemp("logs"),
+                     KOOPLINE_LINES="default,line-b")
     try:
         p.wait_ready()
         yield p

@@ -255,3 +255,12 @@ def test_json_logs_carry_request_ids_and_never_tokens(service):
 def test_serve_process_never_loads_torch(service):
     maps = open(f"/proc/{service.proc.pid}/maps").read()
     assert "torch" not in maps and "casadi" in maps
+
+
+def test_lines_keep_separate_products(service):
+    r = post(service, 1, {"product_id": "ln-1", "line_id": "line-b", "measurements": stage_inputs(1)})
+    assert r.status_code == 200 and r.json()["line_id"] == "line-b"
+    r = post(service, 2, {"product_id": "ln-1", "measurements": stage_inputs(2)})
+    assert r.status_code == 409 and r.json()["expected_stage"] == 1
+    assert _product(service, "ln-1", line="line-b").json()["last_stage"] == 1
+    assert _product(service, "ln-1").status_code == 404

@@ -159,6 +159,9 @@ def test_two_replicas_share_product_state_through_redis(spawn):
         assert sorted(codes) == [200] + [409] * 7
         assert len(httpx.get(f"{a.url}/products/race-1", headers=AUTH).json()["stages"]) == 2
         assert httpx.get(f"{b.url}/readyz").json()["ready"] is True
+        # without KOOPLINE_LINES any line id is served (e.g. one per closed-loop run)
+        r = post(a, 1, {"product_id": pid, "line_id": "sim-run-17", "measurements": stage_inputs(1)})
+        assert r.status_code == 200 and r.json()["line_id"] == "sim-run-17"
     finally:
         import redis
 
