@@ -324,7 +324,7 @@ class ControlEngine:
                                f"line_id {req.line_id!r} is not a line served here; lines: "
                                f"{sorted(self._lines or ())}", field="line_id")
         idem_key = check_idempotency_key(idem_key)
-        fp = _fingerprint(k, req)
+        fp = _fingerprint(k, req) if idem_key is not None else ""
         _check_values(schema, k, req.measurements, where="measurements", kind="input", exact=True)
         if req.quality:
             _check_values(schema, k, req.quality, where="quality", kind="quality", exact=False)
