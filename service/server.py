@@ -22,6 +22,7 @@ import uvicorn
 from service.logs import configure_logging, stop_logging
 from service.runtime import ServiceRuntime
 from service.settings import ServiceSettings
+from service.state import StateStoreError
 
 __all__ = ["serve"]
 
@@ -40,7 +41,12 @@ def serve(settings: ServiceSettings) -> int:
             log.warning("AUTHENTICATION IS OFF (KOOPLINE_AUTH=off): anyone who reaches this "
                         "port can post measurements and switch models")
     log.info("starting", extra={"settings": settings.describe()})
-    runtime = ServiceRuntime(settings)
+    try:
+        runtime = ServiceRuntime(settings)
+    except StateStoreError as e:
+        log.error("cannot start: %s", e)
+        stop_logging()
+        raise ValueError(str(e)) from None  # the CLI prints it as one line, exit status 2
     grpc_server, grpc_port = build_server(runtime)
     grpc_server.start()
     app = create_app(runtime)

@@ -13,6 +13,8 @@ from typing import Annotated, Literal
 from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
+from service.state import redact_url
+
 __all__ = ["PLACEHOLDER_SECRETS", "ServiceSettings"]
 
 log = logging.getLogger("koopline.service")
@@ -132,4 +134,5 @@ class ServiceSettings(BaseSettings):
         d = self.model_dump(exclude={"api_tokens", "admin_token"}, mode="json")
         d["api_tokens"] = f"{len(self.api_tokens)} token(s)"
         d["admin_token"] = "set" if self.admin_token else "unset"
+        d["redis_url"] = redact_url(self.redis_url)
         return d

@@ -26,6 +26,7 @@ import time
 from abc import ABC, abstractmethod
 from collections import OrderedDict
 from dataclasses import dataclass
+from urllib.parse import urlsplit, urlunsplit
 
 from pydantic import BaseModel, ConfigDict
 
@@ -40,6 +41,7 @@ __all__ = [
     "StateStore",
     "StateStoreError",
     "make_store",
+    "redact_url",
 ]
 
 
@@ -294,6 +296,16 @@ class RedisStateStore(StateStore):
         self._r.close()
 
 
+def redact_url(url: str) -> str:
+    """`url` with any password replaced by ``***`` (for logs and error messages)."""
+    parts = urlsplit(url)
+    if parts.password is None:
+        return url
+    netloc = parts.netloc.rsplit("@", 1)
+    user = parts.username or ""
+    return urlunsplit(parts._replace(netloc=f"{user}:***@{netloc[-1]}"))
+
+
 def make_store(backend: str, *, ttl_s: float, redis_url: str = "", namespace: str = "koopline"
                ) -> StateStore:
     """The store a service's settings ask for."""
@@ -302,6 +314,7 @@ def make_store(backend: str, *, ttl_s: float, redis_url: str = "", namespace: st
     if backend == "redis":
         store = RedisStateStore(redis_url, ttl_s, namespace)
         if not store.ping():
-            raise StateStoreError(f"KOOPLINE_STATE_BACKEND=redis but {redis_url} does not answer")
+            raise StateStoreError(
+                f"KOOPLINE_STATE_BACKEND=redis but {redact_url(redis_url)} does not answer")
         return store
     raise ValueError(f"unknown state backend {backend!r}; use 'memory' or 'redis'")

@@ -41,9 +41,11 @@ def test_admin_token_must_differ_and_not_be_placeholder():
 
 
 def test_describe_hides_secrets():
-    s = ServiceSettings(api_tokens=[GOOD], admin_token=GOOD + "-admin")
+    s = ServiceSettings(api_tokens=[GOOD], admin_token=GOOD + "-admin",
+                        redis_url="redis://user:hunter2-secret@redis:6379/0")
     text = repr(s.describe()) + repr(s)
-    assert GOOD not in text
+    assert GOOD not in text and "hunter2" not in repr(s.describe())
+    assert s.describe()["redis_url"] == "redis://user:***@redis:6379/0"
     assert s.describe()["api_tokens"] == "1 token(s)"
 
 
