@@ -96,6 +96,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "KOOPLINE_API_TOKENS)")
     c.add_argument("--label", default="sdk",
                    help="name of the service's controller in the results (sdk, linear, ...)")
+    c.add_argument("--line-id", default="default", help="line id the service serves")
     c.add_argument("--controllers", default=None,
                    help="comma list of none, oracle, service (default: all that apply)")
     c.add_argument("--trials", default="1,2,3", type=_trial_list, help="e.g. 1,3")
@@ -173,7 +174,7 @@ def _closed_loop(args) -> int:
             post, close = (grpc_poster(args.grpc, token) if args.grpc
                            else http_poster(args.service, token))
             closers.append(close)
-            sups.append(ServiceSupervisor(args.label, post, line_id=f"closed-loop-{args.label}"))
+            sups.append(ServiceSupervisor(args.label, post, line_id=args.line_id))
     cfg = ClosedLoopConfig(cycle_s=args.cycle, lead_s=args.lead)
     try:
         outcomes = run_comparison(p, test_trials(p, args.test_data), sups,

@@ -107,6 +107,9 @@ class Supervisor:
     def plan(self, samples: list[StageSample]) -> list[PlannedSetpoint]:
         raise NotImplementedError
 
+    def observe(self, readings: list[dict[str, float]]) -> None:
+        """The line's instrument readings per stage at the cycle time (before :meth:`plan`)."""
+
     def close(self) -> None:
         """Release connections."""
 
@@ -176,18 +179,25 @@ class ServiceSupervisor(Supervisor):
     :class:`service.contracts.MeasurementResponse` (see :func:`http_poster`,
     :func:`grpc_poster`)."""
 
-    def __init__(self, name: str, post: Callable[[int, dict], dict], line_id: str):
+    def __init__(self, name: str, post: Callable[[int, dict], dict], line_id: str = "default"):
         super().__init__()
         self.name = name
         self._post = post
-        self._line_base = line_id
         self.line_id = line_id
+        self._run = ""
+        self._latest: dict[int, dict[str, float]] = {}
         self._posted: dict[str, int] = {}
 
     def start_trial(self, trial: int) -> None:
-        # a line id per run keeps the service's "latest reported settings" per run
-        self.line_id = f"{self._line_base}-{trial}-{int(time.time() * 1e3) % 10**9}"
+        # product ids are unique per run, so reruns never collide with stored product state
+        self._run = f"{int(time.time() * 1e3) % 10**10:010d}"
         self._posted.clear()
+        self._latest.clear()
+
+    def observe(self, readings: list[dict[str, float]]) -> None:
+        # what each stage's instruments read now: the downstream settings a gateway sends
+        # as the nominal of later stages
+        self._latest = {k: dict(r) for k, r in enumerate(readings, start=1)}
 
     def plan(self, samples: list[StageSample]) -> list[PlannedSetpoint]:
         out = []
@@ -195,8 +205,11 @@ class ServiceSupervisor(Supervisor):
             if self._posted.get(s.product_id, 0) != s.stage - 1:
                 self.stats.skipped += 1
                 continue
-            body = {"product_id": s.product_id, "line_id": self.line_id,
+            body = {"product_id": f"cl{self._run}-{s.product_id}", "line_id": self.line_id,
                     "measurements": s.inputs, "quality": s.qualities}
+            later = {k: v for k, v in self._latest.items() if k > s.stage}
+            if later:
+                body["downstream_nominal"] = later
             t0 = time.perf_counter()
             try:
                 ans = self._post(s.stage, body)
@@ -253,7 +266,10 @@ def grpc_poster(target: str, token: str | None, timeout_s: float = 5.0):
     def post(stage: int, body: dict) -> dict:
         msg = pb2.MeasurementRequest(stage=stage, product_id=body["product_id"],
                                      line_id=body["line_id"], measurements=body["measurements"],
-                                     quality=body.get("quality") or {})
+                                     quality=body.get("quality") or {},
+                                     downstream_nominal={
+                                         k: pb2.Values(values=v)
+                                         for k, v in body.get("downstream_nominal", {}).items()})
         r = stub.PostMeasurements(msg, timeout=timeout_s, metadata=md)
         return {
             "fallback": r.fallback,
@@ -340,6 +356,7 @@ def run_trial(
         everything += new
         if t >= next_cycle - 1e-9:
             next_cycle += config.cycle_s
+            supervisor.observe(plant.current_inputs())
             for cmd in supervisor.plan(collected):
                 due = plant.arrival_time_s(cmd.product_id, cmd.stage) - config.lead_s
                 pending.setdefault((cmd.stage, cmd.name), {})[cmd.product_id] = (due, cmd.value)

@@ -211,6 +211,13 @@ class R2RPlant:
             return math.inf
         return self.time_s + (pos - cnow) / rate
 
+    def current_inputs(self) -> list[dict[str, float]]:
+        """What each stage's instruments read now (X_k by schema name, stages 1..3), from
+        the latest record, whichever product is in the stage."""
+        _, vals = self._sim.recording()
+        last = {n: float(vals[-1, i, 0]) for i, n in enumerate(RECORD_NAMES)}
+        return [{n: last[n] for n in names} for names in STAGE_INPUTS]
+
     def recording(self) -> PlantRecording:
         """Every recorded variable so far."""
         times, vals = self._sim.recording()
