@@ -426,7 +426,10 @@ class Bundle:
 
     def casadi_functions(self) -> MeanPathFunctions:
         """The serialized mean-path functions (``Function.load``; MX, call ``.expand()`` for
-        SX), loaded once.  ``mean_path.casadi_functions()`` builds the same from the weights."""
+        SX), loaded once.  ``mean_path.casadi_functions()`` builds the same from the weights.
+
+        A CasADi Function keeps work memory per object: do not call one object from several
+        threads at once (give each worker its own, e.g. ``mean_path.build_casadi_functions``)."""
         if not self._fns:
             self._fns.append(_load_functions(self.path, self.mean_path.n_stages))
         return self._fns[0]

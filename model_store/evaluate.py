@@ -175,14 +175,23 @@ def write_report(report: EvaluationReport, out_dir: str | Path, *, extra: dict |
     jpath = out_dir / f"{name}.json"
     jpath.write_text(json.dumps(doc, indent=2) + "\n")
 
-    keys = report.keys
+    mpath = out_dir / f"{name}.md"
+    mpath.write_text(report_markdown(doc))
+    return jpath, mpath
+
+
+def report_markdown(doc: dict) -> str:
+    """The Table-1 style Markdown of a prediction report document (``prediction.json``)."""
+    s = doc
+    keys = list(next(iter(s["models"].values()))) if s["models"] else []
+    n_seeds = len(s["seeds"])
     data_models = [m for m in s["models"] if m != "hybrid"]
     best = {k: min(data_models, key=lambda m: s["models"][m][k]["rmse_mean"]) for k in keys} if data_models else {}
     lines = [
         "# Prediction accuracy (Table-1 style)",
         "",
         f"Normalised test RMSE (divided by the training std of each quality), mean ± std over "
-        f"{len(report.seeds)} seeds; **bold**: best data-driven model. {doc['timestamp']}, "
+        f"{n_seeds} seeds; **bold**: best data-driven model. {doc['timestamp']}, "
         f"{doc['machine']['cores']} cores, {doc['machine']['cpu']}.",
         "",
         "| model | " + " | ".join(keys) + " | fit s |",
@@ -208,13 +217,16 @@ def write_report(report: EvaluationReport, out_dir: str | Path, *, extra: dict |
             lines.append(f"| {m} | " + " | ".join(
                 f"{per[lab]['rmse_mean']:.2f} ± {per[lab]['rmse_std']:.2f} ({per[lab]['max_abs_mean']:.1f})"
                 for lab in labs) + " |")
+    if "sdk" in s["models"]:
+        behind = [f"{k} ({best[k]} {s['models'][best[k]][k]['rmse_mean']:.4f} vs sdk "
+                  f"{s['models']['sdk'][k]['rmse_mean']:.4f})" for k in keys if best.get(k) != "sdk"]
+        lines += ["", "The SDK is the best data-driven model on every quality." if not behind else
+                  "The SDK is **not** the best data-driven model on: " + "; ".join(behind) + "."]
     for m, why in s["skipped"].items():
         lines += ["", f"Skipped {m}: {why}"]
-    for section, body in (extra or {}).get("markdown", {}).items():
+    for section, body in doc.get("markdown", {}).items():
         lines += ["", f"## {section}", "", body]
-    mpath = out_dir / f"{name}.md"
-    mpath.write_text("\n".join(lines) + "\n")
-    return jpath, mpath
+    return "\n".join(lines) + "\n"
 
 
 def plot_predictions(test: LineDataset, preds: dict[str, list[np.ndarray]], path: str | Path,
