@@ -403,67 +403,56 @@ def _run_http(cfg: LoadtestConfig, seq: Sequencer, duration: float) -> ProtocolR
 # --------------------------------------------------------------------------------------
 
 def _run_grpc(cfg: LoadtestConfig, seq: Sequencer, duration: float) -> ProtocolResult:
+    """The gRPC run on one asyncio loop (grpc.aio): one thread, like the HTTP client."""
     import grpc
 
     from service.grpc_api.codegen import stubs
 
     pb2, pb2_grpc = stubs()
-    channel = grpc.insecure_channel(cfg.grpc)
-    grpc.channel_ready_future(channel).result(timeout=10)
-    stub = pb2_grpc.QualityControlStub(channel)
     md = (("authorization", f"Bearer {cfg.token}"),) if cfg.token else ()
     res = ProtocolResult("grpc", 0, 0, 0, [], [], 0, [], 0.0, 0)
-    lock = threading.Lock()
-    pending = threading.Semaphore(0)
-    outstanding = [0]
 
-    def callback(fut, t_send, pid, k, prod):
-        dt = (time.perf_counter() - t_send) * 1e3
-        try:
-            r = fut.result()
-            with lock:
-                res.latencies_ms.append(dt)
+    async def main() -> None:
+        async with grpc.aio.insecure_channel(cfg.grpc) as channel:
+            await asyncio.wait_for(channel.channel_ready(), 10)
+            stub = pb2_grpc.QualityControlStub(channel)
+            tasks: set[asyncio.Task] = set()
+
+            async def one(pid, k, item, prod):
+                msg = pb2.MeasurementRequest(stage=k, product_id=pid, line_id=cfg.line_id,
+                                             measurements=item["x"], quality=item["y"])
+                t_send = time.perf_counter()
+                try:
+                    r = await stub.PostMeasurements(msg, metadata=md, timeout=10.0)
+                except grpc.RpcError as e:
+                    res.errors += 1
+                    res.error_samples.append(f"{e.code().name}: {e.details()}")
+                    return
+                res.latencies_ms.append((time.perf_counter() - t_send) * 1e3)
                 if r.solver.status != "none":
                     res.solve_ms.append(r.solver.solve_ms)
                 res.fallbacks += bool(r.fallback)
-            seq.done(pid, k, prod, time.perf_counter())
-        except grpc.RpcError as e:
-            with lock:
-                res.errors += 1
-                res.error_samples.append(f"{e.code().name}: {e.details()}")
-        finally:
-            with lock:
-                outstanding[0] -= 1
-            pending.release()
+                seq.done(pid, k, prod, time.perf_counter())
 
-    t0 = time.perf_counter()
-    n = int(duration * cfg.rate_rps)
-    for i in range(n):
-        due = t0 + i / cfg.rate_rps
-        now = time.perf_counter()
-        if due > now:
-            time.sleep(due - now)
-            now = time.perf_counter()
-        res.max_lag_ms = max(res.max_lag_ms, (now - due) * 1e3)
-        pid, k, item, prod = seq.next(now)
-        msg = pb2.MeasurementRequest(stage=k, product_id=pid, line_id=cfg.line_id,
-                                     measurements=item["x"], quality=item["y"])
-        with lock:
-            outstanding[0] += 1
-        t_send = time.perf_counter()
-        fut = stub.PostMeasurements.future(msg, metadata=md, timeout=10.0)
-        fut.add_done_callback(lambda f, t=t_send, p=pid, kk=k, pr=prod: callback(f, t, p, kk, pr))
-    res.sent = n
-    deadline = time.perf_counter() + 30
-    while True:
-        with lock:
-            if outstanding[0] <= 0:
-                break
-        if time.perf_counter() > deadline:
-            break
-        pending.acquire(timeout=0.5)
-    res.duration_s = time.perf_counter() - t0
-    channel.close()
+            t0 = time.perf_counter()
+            n = int(duration * cfg.rate_rps)
+            for i in range(n):
+                due = t0 + i / cfg.rate_rps
+                now = time.perf_counter()
+                if due > now:
+                    await asyncio.sleep(due - now)
+                    now = time.perf_counter()
+                res.max_lag_ms = max(res.max_lag_ms, (now - due) * 1e3)
+                pid, k, item, prod = seq.next(now)
+                t = asyncio.ensure_future(one(pid, k, item, prod))
+                tasks.add(t)
+                t.add_done_callback(tasks.discard)
+            res.sent = n
+            if tasks:
+                await asyncio.wait(tasks, timeout=30)
+            res.duration_s = time.perf_counter() - t0
+
+    asyncio.run(main())
     res.rate_rps = len(res.latencies_ms) / res.duration_s if res.duration_s else 0.0
     return res
 
