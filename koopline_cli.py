@@ -17,6 +17,7 @@ class CliError(Exception):
 
 
 def build_parser() -> argparse.ArgumentParser:
+    import koopline_demo
     from model_store import cli as model_cli
     from service import cli as service_cli
     from simulator import cli as sim_cli
@@ -30,6 +31,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim_cli.register(sub)
     model_cli.register(sub)
     service_cli.register(sub)
+    koopline_demo.register(sub)
     return p
 
 
