@@ -140,10 +140,10 @@ def run(args) -> int:
         NoSupervisor,
         OracleSupervisor,
         ServiceSupervisor,
+        calibrated_test_trials,
         grpc_poster,
         http_poster,
         run_comparison,
-        test_trials,
     )
     from simulator.closed_loop_report import write_report
     from simulator.params import R2RParams
@@ -176,7 +176,7 @@ def run(args) -> int:
     p = R2RParams()
     schema = r2r_schema()
     bounds = {v.name: v.bounds for st in schema.stages for v in st.inputs if v.controllable}
-    scenarios = test_trials(p, str(test_dir))
+    scenarios = calibrated_test_trials(p, str(test_dir))
     cfg = ClosedLoopConfig()
     sups = [NoSupervisor(), OracleSupervisor(p, bounds)]
     with ExitStack() as stack:

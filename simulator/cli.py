@@ -142,10 +142,10 @@ def _closed_loop(args) -> int:
         NoSupervisor,
         OracleSupervisor,
         ServiceSupervisor,
+        calibrated_test_trials,
         grpc_poster,
         http_poster,
         run_comparison,
-        test_trials,
     )
     from simulator.closed_loop_report import write_report
     from simulator.params import R2RParams
@@ -177,7 +177,7 @@ def _closed_loop(args) -> int:
             sups.append(ServiceSupervisor(args.label, post, line_id=args.line_id))
     cfg = ClosedLoopConfig(cycle_s=args.cycle, lead_s=args.lead)
     try:
-        outcomes = run_comparison(p, test_trials(p, args.test_data), sups,
+        outcomes = run_comparison(p, calibrated_test_trials(p, args.test_data), sups,
                                   trials=[t - 1 for t in args.trials], config=cfg,
                                   duration_s=args.duration)
     finally:

@@ -47,7 +47,7 @@ __all__ = [
     "TrialOutcome",
     "run_comparison",
     "run_trial",
-    "test_trials",
+    "calibrated_test_trials",
 ]
 
 
@@ -378,7 +378,7 @@ def run_trial(
 TEST_SEED = 1
 
 
-def test_trials(params: R2RParams, test_dir: str | None = "data/r2r/test") -> list[Scenario]:
+def calibrated_test_trials(params: R2RParams, test_dir: str | None = "data/r2r/test") -> list[Scenario]:
     """The three Γ1-disturbance test trials: read from the test dataset's manifest when it
     was generated with these parameters (no recalibration), else calibrated anew."""
     import json
