@@ -319,5 +319,13 @@ def create_app(runtime: ServiceRuntime) -> FastAPI:
         return _error_response(exc.status_code, ErrorBody(error=code, message=str(exc.detail)),
                                getattr(exc, "headers", None))
 
+    @app.exception_handler(Exception)
+    async def _internal_error(request: Request, exc: Exception):
+        log.error("unhandled error on %s %s", request.method, request.url.path,
+                  exc_info=(type(exc), exc, exc.__traceback__))
+        return _error_response(500, ErrorBody(
+            error="internal_error", message="internal error (logged with this request's id); "
+            "nothing was stored"))
+
     app.add_middleware(_RequestContext, runtime=runtime)
     return app

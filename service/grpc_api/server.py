@@ -109,6 +109,13 @@ class QualityControlServicer(pb2_grpc.QualityControlServicer):
                 trailing.append(("koopline-expected-stage", str(e.body.expected_stage)))
             context.set_trailing_metadata(tuple(trailing))
             context.abort(code, e.body.message)
+        except Exception:
+            if code is not grpc.StatusCode.OK:  # context.abort above raised: pass it on
+                raise
+            code = grpc.StatusCode.INTERNAL
+            log.exception("unhandled error in PostMeasurements")
+            context.abort(code, "internal error (logged with this call's request id); "
+                          "nothing was stored")
         finally:
             dt = time.perf_counter() - t0
             self.rt.metrics.grpc_duration.labels("PostMeasurements", code.name).observe(dt)
