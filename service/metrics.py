@@ -69,6 +69,9 @@ class ServiceMetrics:
             registry=r)
         self.products = Gauge(
             "koopline_products_in_state", "Products whose state the store holds", registry=r)
+        self.evictions = Counter(
+            "koopline_state_evictions_total", "Products evicted from the memory store at its "
+            "size limit (before their TTL)", registry=r)
         self.ready = Gauge("koopline_ready", "1 when a model is loaded and warm", registry=r)
         self.model = Info("koopline_model", "The bundle being served", registry=r)
         self.activations = Counter(

@@ -7,6 +7,7 @@ is not draining.  Readiness changes are pushed to listeners (the gRPC health ser
 
 from __future__ import annotations
 
+import gc
 import logging
 import threading
 import time
@@ -33,6 +34,14 @@ __all__ = ["ServiceRuntime"]
 log = logging.getLogger("koopline.service")
 
 
+def _freeze_heap() -> None:
+    """Move everything allocated so far (libraries, the model, the compiled solver) out of
+    the cyclic collector's reach: full collections while serving then scan only request
+    garbage (measured: a 17 ms gen-2 pause otherwise)."""
+    gc.collect()
+    gc.freeze()
+
+
 class ServiceRuntime:
     """Settings, metrics, state store, model slot and engine of one process."""
 
@@ -42,7 +51,9 @@ class ServiceRuntime:
         self.api_tokens = settings.api_token_values()
         self.metrics = ServiceMetrics(registry)
         self.store = make_store(settings.state_backend, ttl_s=settings.state_ttl_s,
-                                redis_url=settings.redis_url, namespace=settings.state_namespace)
+                                redis_url=settings.redis_url, namespace=settings.state_namespace,
+                                max_products=settings.state_max_products,
+                                on_evict=self.metrics.evictions.inc)
         self.metrics.count_products_with(self.store.n_products)
         self.slot = ModelSlot(Registry(settings.model_store),
                               latency_budget_s=settings.latency_budget_ms / 1e3,
@@ -107,6 +118,7 @@ class ServiceRuntime:
                 self.slot.last_error = "model load failed (see the log)"
                 self._notify()
                 return
+            _freeze_heap()
             self.ready_at = time.monotonic()
             log.info("ready", extra={"model_version": m.version,
                                      "ready_s": round(self.ready_at - self.started_at, 3),
@@ -143,6 +155,7 @@ class ServiceRuntime:
             persisted = False
             log.warning("serving %s but could not record it as the registry's active "
                         "version: %s", version, e)
+        _freeze_heap()
         if self.ready_at is None:
             self.ready_at = time.monotonic()
         self._notify()

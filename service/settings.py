@@ -87,8 +87,11 @@ class ServiceSettings(BaseSettings):
         default="koopline", pattern=r"^[A-Za-z0-9_.:-]{1,64}$",
         description="prefix of every Redis key (several deployments can share one Redis)")
     state_ttl_s: float = Field(
-        default=24 * 3600.0, gt=0, description="seconds a product's state and idempotency "
+        default=3600.0, gt=0, description="seconds a product's state and idempotency "
         "records are kept after its last post")
+    state_max_products: int = Field(
+        default=50_000, ge=1, description="memory store: products kept at most (the least "
+        "recently updated is evicted beyond; ~2 KB each)")
 
     # --- process -------------------------------------------------------------------------
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"

@@ -25,6 +25,7 @@ import threading
 import time
 from abc import ABC, abstractmethod
 from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import dataclass
 from urllib.parse import urlsplit, urlunsplit
 
@@ -132,10 +133,18 @@ class StateStore(ABC):
 
 
 class MemoryStateStore(StateStore):
-    """In-process store with TTL; expired entries are dropped as new posts arrive."""
+    """In-process store with TTL; expired entries are dropped as new posts arrive.
 
-    def __init__(self, ttl_s: float) -> None:
+    At most `max_products` products (and as many idempotency records) are kept: beyond
+    that the least recently updated is evicted (`on_evict` is called), so memory stays
+    bounded at any post rate.  Use the Redis store for longer retention.
+    """
+
+    def __init__(self, ttl_s: float, max_products: int = 50_000,
+                 on_evict: Callable[[], None] | None = None) -> None:
         super().__init__(ttl_s)
+        self.max_products = int(max_products)
+        self._on_evict = on_evict
         self._lock = threading.Lock()
         # insertion order == expiry order, since every write moves the entry to the end
         self._products: OrderedDict[tuple[str, str], tuple[int, str, float]] = OrderedDict()
@@ -174,6 +183,15 @@ class MemoryStateStore(StateStore):
                 self._idem[ikey] = (c.idempotency.to_json(), now + self.ttl_s)
                 self._idem.move_to_end(ikey)
             self._lines.setdefault(c.state.line_id, {})[c.stage] = dict(c.stage_inputs)
+            evicted = 0
+            while len(self._products) > self.max_products:
+                self._products.popitem(last=False)
+                evicted += 1
+            while len(self._idem) > self.max_products:
+                self._idem.popitem(last=False)
+        if evicted and self._on_evict is not None:
+            for _ in range(evicted):
+                self._on_evict()
         return True
 
     def idempotent(self, line_id: str, key: str) -> IdempotencyRecord | None:
@@ -306,11 +324,12 @@ def redact_url(url: str) -> str:
     return urlunsplit(parts._replace(netloc=f"{user}:***@{netloc[-1]}"))
 
 
-def make_store(backend: str, *, ttl_s: float, redis_url: str = "", namespace: str = "koopline"
+def make_store(backend: str, *, ttl_s: float, redis_url: str = "", namespace: str = "koopline",
+               max_products: int = 50_000, on_evict: Callable[[], None] | None = None
                ) -> StateStore:
     """The store a service's settings ask for."""
     if backend == "memory":
-        return MemoryStateStore(ttl_s)
+        return MemoryStateStore(ttl_s, max_products, on_evict)
     if backend == "redis":
         store = RedisStateStore(redis_url, ttl_s, namespace)
         if not store.ping():

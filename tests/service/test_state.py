@@ -128,3 +128,13 @@ def test_unreachable_redis_is_a_clear_error():
         make_store("redis", ttl_s=1, redis_url="redis://127.0.0.1:1/0")
     with pytest.raises(ValueError, match="unknown state backend"):
         make_store("sqlite", ttl_s=1)
+
+
+def test_memory_store_is_bounded_and_evicts_the_oldest():
+    evicted = []
+    s = MemoryStateStore(60, max_products=3, on_evict=lambda: evicted.append(1))
+    for i in range(5):
+        assert s.commit(Commit(_state(f"p{i}", 1), 0, 1, {}, f"k{i}", IdempotencyRecord("f", "{}")))
+    assert s.n_products() == 3 and len(evicted) == 2
+    assert s.load("L", "p0") == (None, 0) and s.load("L", "p4")[0] is not None
+    assert s.idempotent("L", "k0") is None and s.idempotent("L", "k4") is not None
