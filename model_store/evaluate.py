@@ -9,11 +9,8 @@ because that is what the feed-forward controller acts on.
 
 from __future__ import annotations
 
-import datetime as _dt
 import json
 import logging
-import os
-import platform
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -22,10 +19,11 @@ from pathlib import Path
 import numpy as np
 
 from model_store.dataset import LineDataset
+from model_store.results import machine_info, timestamp
 from model_store.schema import StageSchema
 
 __all__ = ["MODELS", "EvaluationReport", "deviation_keys", "deviation_sensitivities", "evaluate",
-           "machine_info", "make_model", "r2r_physics_sensitivities",
+           "make_model", "r2r_physics_sensitivities",
            "normalised_rmse", "write_report"]
 
 log = logging.getLogger(__name__)
@@ -33,22 +31,8 @@ log = logging.getLogger(__name__)
 MODELS = ("sdk", "ann", "rf", "linear", "hybrid")
 
 
-def machine_info() -> dict:
-    """Cores and CPU model of this machine (for results files)."""
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    return {"cores": cores, "cpu": cpu, "platform": platform.platform()}
 
 
-def timestamp() -> str:
-    return _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
 
 
 def make_model(name: str, schema: StageSchema, seed: int, sdk_overrides: dict | None = None):

@@ -33,8 +33,13 @@ log = logging.getLogger(__name__)
 PROJECT = Path(__file__).resolve().parents[1]
 
 # The R2R reference settings: the paper's latent 40 and loss weights (SDKConfig defaults);
-# batch and epochs sized for the 5-minute / 2-core training budget.
-R2R_SDK_DEFAULTS: dict = {"batch_size": 512, "max_epochs": 300, "patience": 30}
+# batch and epochs sized for the 5-minute / 2-core training budget.  Selected on the 10 %
+# validation split of the training campaign (never the test trials), mean nRMSE over the six
+# qualities, splits of seeds 0 and 1: the linear skip path (the R2R physics is nearly linear;
+# 0.0297 vs 0.0300 alone), early-stopping patience 80 instead of 30 (0.0287) and a smaller
+# initial σ̂ (ln σ̂ = −6: 0.0286; seed-1 split 0.0272 vs 0.0277 for the plain SDK).
+R2R_SDK_DEFAULTS: dict = {"batch_size": 512, "max_epochs": 300, "patience": 80,
+                          "linear_skip": True, "init_log_sigma": -6.0}
 
 
 @dataclass(frozen=True)
@@ -131,7 +136,7 @@ def train_reference(train_dir: str | Path = PROJECT / "data/r2r/train",
                     registry: Registry | None = None, results_dir: str | Path | None = PROJECT / "bench/results",
                     overrides: dict | None = None) -> dict[str, str]:
     """Train, publish and activate the reference bundles; returns kind -> version."""
-    from model_store.evaluate import machine_info, timestamp
+    from model_store.results import machine_info, timestamp
 
     registry = registry or Registry()
     train = load_dataset(train_dir)

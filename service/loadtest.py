@@ -21,7 +21,6 @@ import json
 import logging
 import math
 import os
-import platform
 import re
 import signal
 import socket
@@ -37,9 +36,10 @@ from urllib.parse import urlsplit
 
 import numpy as np
 
+from model_store.results import machine_info
 from service.contracts import SchemaResponse
 
-__all__ = ["LoadtestConfig", "LoadtestReport", "ProtocolResult", "machine_info", "run_loadtest"]
+__all__ = ["LoadtestConfig", "LoadtestReport", "ProtocolResult", "run_loadtest"]
 
 log = logging.getLogger("koopline.loadtest")
 
@@ -183,18 +183,6 @@ class LoadtestReport:
         return "\n".join(out)
 
 
-def machine_info() -> dict:
-    model = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return {"cores": os.cpu_count(), "cpu_model": model, "python": platform.python_version(),
-            "platform": platform.platform(),
-            "load_average_1m": round(os.getloadavg()[0], 2)}
 
 
 # --------------------------------------------------------------------------------------

@@ -10,29 +10,17 @@ write.
 from __future__ import annotations
 
 import json
-import os
-import platform
 import resource
 import tempfile
 import time
 from dataclasses import asdict
 from pathlib import Path
 
-__all__ = ["machine_info", "run_benchmark"]
+from model_store.results import machine_info
+
+__all__ = ["run_benchmark"]
 
 
-def machine_info() -> dict:
-    """Cores and CPU model of this machine."""
-    model = platform.processor() or ""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    return {"cores": cores, "cpu_model": model, "python": platform.python_version()}
 
 
 def run_benchmark(trials: int = 200, duration_s: float = 100.0, workers: int | None = None,

@@ -3,12 +3,11 @@
 from __future__ import annotations
 
 import json
-from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
 
-from simulator.bench import machine_info
+from model_store.results import machine_info, timestamp
 from simulator.closed_loop import Supervisor, TrialOutcome
 
 __all__ = ["plot_deviations", "plot_actuators", "write_report"]
@@ -44,7 +43,7 @@ def results_payload(outcomes: list[TrialOutcome], supervisors: dict[str, Supervi
             sup[name]["request_ms"] = {"p50": float(np.percentile(a, 50)),
                                        "p99": float(np.percentile(a, 99)), "max": float(a.max())}
     return {"trials": trials, "supervisors": sup, "config": config,
-            "machine": machine_info(), "timestamp": datetime.now(UTC).isoformat(timespec="seconds")}
+            "machine": machine_info(), "timestamp": timestamp()}
 
 
 def markdown_table(payload: dict) -> str:

@@ -11,7 +11,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 # torch-free modules of model_store that the simulator/service may read
 MODEL_STORE_TORCH_FREE = {"model_store.schema", "model_store.mean_path", "model_store.bundle",
-                          "model_store.registry"}
+                          "model_store.registry", "model_store.results"}
 
 
 def _imports(pkg: str) -> list[tuple[Path, str]]:
@@ -35,7 +35,11 @@ def test_simulator_imports_neither_model_nor_controller():
         top = mod.split(".")[0]
         if top == "torch" or top == "sklearn":
             bad.append((path, mod))
-        if top == "model_store" and mod not in ("model_store", "model_store.schema") and not mod.startswith("model_store.schema"):
+        # the line-description format and the results-file helper only
+        allowed = ("model_store.schema", "model_store.results")
+        if top == "model_store" and mod != "model_store" and not any(
+            mod == m or mod.startswith(m + ".") for m in allowed
+        ):
             bad.append((path, mod))
         # the service's wire contracts only: JSON models and the generated gRPC stubs
         if top == "service" and not (mod == "service" or mod.startswith("service.contracts")

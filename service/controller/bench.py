@@ -162,7 +162,7 @@ def run_solver_bench(model, *, n: int = 1000, dataset_dir: Path | None = None,
             "status": status[v],
             "build": build[v],
         }
-    from service.loadtest import machine_info
+    from model_store.results import machine_info
 
     return {
         "n": len(cases),
