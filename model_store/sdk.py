@@ -32,12 +32,17 @@ from model_store.dataset import LineDataset
 from model_store.mean_path import Dense, MeanPath, StageWeights
 from model_store.schema import StageSchema
 
-__all__ = ["LatentState", "Normaliser", "SDKConfig", "SDKRegressor", "export_bundle", "load_from_bundle"]
+__all__ = ["LatentState", "Normaliser", "SDKConfig", "SDKRegressor", "export_bundle", "load_from_bundle",
+           "with_linear_skip"]
 
 log = logging.getLogger(__name__)
 
 _TORCH_ACT = {"tanh": nn.Tanh, "silu": nn.SiLU, "elu": nn.ELU, "relu": nn.ReLU,
               "sigmoid": nn.Sigmoid, "softplus": nn.Softplus}
+
+
+# activations with act(z) − act(−z) = z: a linear skip path is carried exactly through them
+_ODD_IDENTITY = frozenset({"silu", "relu"})
 
 
 class SDKConfig(BaseModel):
@@ -52,6 +57,10 @@ class SDKConfig(BaseModel):
     head_layers: int = Field(default=1, ge=1, description="hidden layers of MLP_k")
     activation: Literal["tanh", "silu", "elu", "softplus", "sigmoid", "relu"] = Field(
         default="silu", description="smooth by default: the controller differentiates the mean path")
+    linear_skip: bool = Field(
+        default=False, description="add a linear path to each encoder mean and head "
+        "(μ̂ = S x̄ + MLP(x̄), Ỹ = T H + MLP(H)), so the SDK contains the linear SoV model; "
+        "needs an odd-part-identity activation (silu or relu) to export exactly")
     rho: list[float] | None = Field(default=None, description="ρ_k; default 1 then 10 downstream")
     theta: float | list[float] = 0.01
     omega: float | list[float] = 5e-7
@@ -80,6 +89,9 @@ class SDKConfig(BaseModel):
         dims = [self.latent_dim] if isinstance(self.latent_dim, int) else self.latent_dim
         if not dims or min(dims) < 1:
             raise ValueError("latent_dim must be ≥ 1")
+        if self.linear_skip and self.activation not in _ODD_IDENTITY:
+            raise ValueError(f"linear_skip needs activation in {sorted(_ODD_IDENTITY)} (exact export "
+                             f"to the mean path), not {self.activation!r}")
         return self
 
     def per_stage(self, n: int) -> dict[str, list]:
@@ -136,6 +148,34 @@ class LatentState:
     sigma: np.ndarray
 
 
+def with_linear_skip(layers: list[Dense], S: np.ndarray) -> list[Dense]:
+    """The Dense chain computing ``chain(z) + S z`` exactly (S: out × in).
+
+    The input z is carried through every hidden layer as the pair (act(z), act(−z)) and
+    recovered as their difference, which is z for activations with act(z) − act(−z) = z
+    (silu: z·σ(z) + z·σ(−z) = z; relu).  Each hidden layer grows by 2·in units.
+    """
+    if len(layers) < 2:
+        return [Dense(layers[0].W + S, layers[0].b.copy(), layers[0].activation)]
+    acts = {L.activation for L in layers[:-1]}
+    if not acts <= _ODD_IDENTITY or layers[-1].activation != "identity":
+        raise ValueError(f"a linear skip can be carried only through {sorted(_ODD_IDENTITY)} "
+                         f"hidden layers into an identity output, not {[L.activation for L in layers]}")
+    n_in = layers[0].W.shape[1]
+    if S.shape != (layers[-1].W.shape[0], n_in):
+        raise ValueError(f"skip matrix {S.shape} does not map {n_in} inputs to {layers[-1].W.shape[0]} outputs")
+    eye, zero = np.eye(n_in), np.zeros
+    carry = np.block([[eye, -eye], [-eye, eye]])
+    out = [Dense(np.vstack([layers[0].W, eye, -eye]), np.concatenate([layers[0].b, zero(2 * n_in)]),
+                 layers[0].activation)]
+    for L in layers[1:-1]:
+        W = np.block([[L.W, zero((L.W.shape[0], 2 * n_in))], [zero((2 * n_in, L.W.shape[1])), carry]])
+        out.append(Dense(W, np.concatenate([L.b, zero(2 * n_in)]), L.activation))
+    last = layers[-1]
+    out.append(Dense(np.hstack([last.W, S, -S]), last.b.copy(), "identity"))
+    return out
+
+
 def _mlp(n_in: int, n_out: int, hidden: int, layers: int, act: str) -> nn.Sequential:
     mods: list[nn.Module] = []
     d = n_in
@@ -150,9 +190,11 @@ class SDKNet(nn.Module):
     """The SDK network on normalised data (see the module doc for the equations)."""
 
     def __init__(self, n_inputs: list[int], n_qualities: list[int], latent: list[int],
-                 hidden: int, encoder_layers: int, head_layers: int, activation: str) -> None:
+                 hidden: int, encoder_layers: int, head_layers: int, activation: str,
+                 linear_skip: bool = False) -> None:
         super().__init__()
         self.latent = latent
+        self.linear_skip = linear_skip
         self.encoders = nn.ModuleList(
             [_mlp(p, 2 * d, hidden, encoder_layers, activation) for p, d in zip(n_inputs, latent, strict=True)])
         self.decoders = nn.ModuleList(
@@ -164,12 +206,23 @@ class SDKNet(nn.Module):
             [nn.Parameter(torch.zeros(latent[k], latent[k - 1])) for k in range(1, len(latent))])
         self.K_sigma = nn.ParameterList(
             [nn.Parameter(torch.zeros(latent[k], latent[k - 1])) for k in range(1, len(latent))])
+        if linear_skip:  # S_k: x̄_k → μ̂_k and T_k: H_k → Ỹ_k, no bias (the MLPs carry it)
+            self.enc_skip = nn.ModuleList(
+                [nn.Linear(p, d, bias=False) for p, d in zip(n_inputs, latent, strict=True)])
+            self.head_skip = nn.ModuleList(
+                [nn.Linear(d, q, bias=False) for q, d in zip(n_qualities, latent, strict=True)])
+
+    def head(self, k: int, H: torch.Tensor) -> torch.Tensor:
+        """Ỹ_k of the quality indicator H_k (normalised)."""
+        y = self.heads[k](H)
+        return y + self.head_skip[k](H) if self.linear_skip else y
 
     def encode(self, k: int, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(μ̂_k, ln σ̂_k) of normalised inputs x."""
         out = self.encoders[k](x)
         d = self.latent[k]
-        return out[:, :d], out[:, d:]
+        mu_hat = out[:, :d] + self.enc_skip[k](x) if self.linear_skip else out[:, :d]
+        return mu_hat, out[:, d:]
 
     def forward(self, xs: list[torch.Tensor], eps: list[torch.Tensor] | None = None,
                 eps_hat: list[torch.Tensor] | None = None) -> dict[str, list[torch.Tensor]]:
@@ -189,7 +242,7 @@ class SDKNet(nn.Module):
             for name, v in (("mu_hat", mu_hat), ("logsig_hat", logsig_hat), ("mu", mu),
                             ("logsig", logsig), ("H", H)):
                 out[name].append(v)
-            out["y"].append(self.heads[k](H))
+            out["y"].append(self.head(k, H))
             out["x_rec"].append(self.decoders[k](H_hat))
         return out
 
@@ -232,7 +285,7 @@ class SDKRegressor:
         c = self.config
         net = SDKNet([len(s.inputs) for s in self.schema.stages],
                      [len(s.qualities) for s in self.schema.stages], self._dims["latent_dim"],
-                     c.hidden, c.encoder_layers, c.head_layers, c.activation)
+                     c.hidden, c.encoder_layers, c.head_layers, c.activation, c.linear_skip)
         with torch.no_grad():
             for enc, d in zip(net.encoders, self._dims["latent_dim"], strict=True):
                 enc[-1].bias[d:] = c.init_log_sigma
@@ -274,10 +327,15 @@ class SDKRegressor:
         else:
             # step 1: each stage alone (K = 0 frozen): encoders, decoders, heads
             net = self.net_
-            local = [p for m in (net.encoders, net.decoders, net.heads) for p in m.parameters()]
+            mods = (net.encoders, net.decoders, net.heads)
+            if net.linear_skip:
+                mods += (net.enc_skip, net.head_skip)
+            local = [p for m in mods for p in m.parameters()]
             self._train_phase(Xn, Yn, tr, val, local, "step 1 (stages)", rng)
             # step 2: encoders/decoders frozen; Koopman matrices and heads learn the propagation
             prop = [*net.K_mu.parameters(), *net.K_sigma.parameters(), *net.heads.parameters()]
+            if net.linear_skip:
+                prop += list(net.head_skip.parameters())
             self._train_phase(Xn, Yn, tr, val, prop, "step 2 (Koopman)", rng)
         self.fit_seconds_ = time.perf_counter() - t0
         return self
@@ -410,12 +468,19 @@ class SDKRegressor:
                 layers.append(Dense(W, b, act))
             return layers
 
+        def skip(lin: nn.Linear | None) -> np.ndarray | None:
+            return None if lin is None else lin.weight.detach().double().numpy().copy()
+
         stages = []
         for k in range(self.schema.n_stages):
             d = self._dims["latent_dim"][k]
             K = None if k == 0 else net.K_mu[k - 1].detach().double().numpy().copy()
+            enc, head = dense(net.encoders[k], slice(0, d)), dense(net.heads[k])
+            if net.linear_skip:
+                enc = with_linear_skip(enc, skip(net.enc_skip[k]))
+                head = with_linear_skip(head, skip(net.head_skip[k]))
             stages.append(StageWeights(
-                encoder=dense(net.encoders[k], slice(0, d)), head=dense(net.heads[k]), K=K,
+                encoder=enc, head=head, K=K,
                 x_mean=self.norm_.x_mean[k].copy(), x_std=self.norm_.x_std[k].copy(),
                 y_mean=self.norm_.y_mean[k].copy(), y_std=self.norm_.y_std[k].copy()))
         return MeanPath(stages)

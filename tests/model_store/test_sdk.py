@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import casadi as ca
 import numpy as np
 import pytest
 import torch
 
 from model_store.bundle import Bundle
-from model_store.sdk import SDKRegressor, export_bundle, load_from_bundle
+from model_store.mean_path import Dense, _mlp_ca, _mlp_np
+from model_store.sdk import SDKRegressor, export_bundle, load_from_bundle, with_linear_skip
 from model_store.toy_line import press_bake_data
 
 FAST = dict(latent_dim=[6, 8], hidden=24, max_epochs=60, patience=60, progress=False)
@@ -118,3 +120,63 @@ def test_bad_input_is_refused(fitted):
         SDKRegressor(test.schema).predict(test)
     with pytest.raises(ValueError, match="rho has 3 entries"):
         SDKRegressor(test.schema, rho=[1, 2, 3])
+
+
+@pytest.mark.parametrize("act,hidden_layers", [("silu", 1), ("silu", 3), ("relu", 2)])
+def test_with_linear_skip_is_exact(act, hidden_layers):
+    rng = np.random.default_rng(hidden_layers)
+    sizes = [5] + [7] * hidden_layers + [4]
+    layers = [Dense(rng.normal(size=(o, i)), rng.normal(size=o), act if j < hidden_layers else "identity")
+              for j, (i, o) in enumerate(zip(sizes[:-1], sizes[1:], strict=True))]
+    S = rng.normal(size=(4, 5))
+    wide = with_linear_skip(layers, S)
+    assert [L.W.shape[0] for L in wide[:-1]] == [7 + 10] * hidden_layers
+    for z in rng.normal(scale=3.0, size=(20, 5)):
+        want = _mlp_np(layers, z) + S @ z
+        assert np.allclose(_mlp_np(wide, z), want, rtol=1e-12, atol=1e-12)
+        assert np.allclose(np.asarray(_mlp_ca(wide, ca.DM(z))).ravel(), want, rtol=1e-12, atol=1e-12)
+
+
+def test_with_linear_skip_refuses_what_it_cannot_carry():
+    rng = np.random.default_rng(0)
+    tanh = [Dense(rng.normal(size=(3, 2)), np.zeros(3), "tanh"), Dense(rng.normal(size=(1, 3)), np.zeros(1))]
+    with pytest.raises(ValueError, match="skip can be carried only through"):
+        with_linear_skip(tanh, np.ones((1, 2)))
+    silu = [Dense(L.W, L.b, "silu" if L.activation == "tanh" else "identity") for L in tanh]
+    with pytest.raises(ValueError, match="does not map"):
+        with_linear_skip(silu, np.ones((2, 2)))
+    with pytest.raises(ValueError, match="linear_skip needs activation"):
+        SDKRegressor(press_bake_data().schema, linear_skip=True, activation="tanh")
+
+
+def test_linear_skip_sdk_exports_exactly_and_contains_the_linear_model(tmp_path):
+    data, test = press_bake_data(), press_bake_data(n_batches=4, seed=7)
+    for training in ("end_to_end", "two_step"):
+        m = SDKRegressor(data.schema, **{**FAST, "max_epochs": 8}, linear_skip=True, training=training).fit(data)
+        assert all(float(s.weight.detach().abs().max()) > 0 for s in [*m.net_.enc_skip, *m.net_.head_skip])
+        want = m.predict(test)
+        b = Bundle.open(export_bundle(m, tmp_path / training))
+        for mp in (m.to_mean_path(), b.mean_path):
+            for i in range(0, len(test), 41):
+                h = None
+                for k in range(2):
+                    h = mp.propagate_np(k, h, test.X[k][i])
+                    y = mp.predict_np(k, h)
+                    assert np.max(np.abs(y - want[k][i]) / m.norm_.y_std[k]) <= 1e-5
+        fns = b.casadi_functions()
+        h = fns.propagate[0](test.X[0][0])
+        y = np.asarray(fns.predict[1](fns.propagate[1](h, test.X[1][0]))).ravel()
+        assert np.max(np.abs(y - want[1][0]) / m.norm_.y_std[1]) <= 1e-5
+    # with the MLP outputs zeroed only the skip paths (and K) remain: the mean path is affine
+    with torch.no_grad():
+        for seq in [*m.net_.encoders, *m.net_.heads]:
+            seq[-1].weight.zero_()
+    mp = m.to_mean_path()
+    x0, dx = test.X[0][0], 0.5 * m.norm_.x_std[0]
+
+    def y_of(x):
+        return mp.predict_np(1, mp.propagate_np(1, mp.propagate_np(0, None, x), test.X[1][0]))
+
+    curvature = y_of(x0 + dx) - 2 * y_of(x0) + y_of(x0 - dx)
+    assert np.max(np.abs(curvature) / m.norm_.y_std[1]) <= 1e-9
+    assert np.max(np.abs(y_of(x0 + dx) - y_of(x0)) / m.norm_.y_std[1]) > 1e-4
