@@ -5,7 +5,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 
-.PHONY: venv test lint demo demo-full bench services proto clean
+.PHONY: venv test lint demo demo-full bench data services proto clean
 
 venv: $(STAMP)
 
@@ -40,8 +40,22 @@ demo: venv
 demo-full: venv
 	$(PY) -m koopline_cli demo --full
 
-bench: venv services
-	$(PY) -m koopline_cli bench all
+# The datasets (regenerated from their seeds; not in git).
+data: venv
+	@test -f data/r2r/train/dataset.parquet || $(PY) -m koopline_cli sim generate --out data/r2r/train
+	@test -f data/r2r/test/dataset.parquet || $(PY) -m koopline_cli sim scenarios --out data/r2r/test
+
+# Every benchmark of shared/design/benchmarks.md, one after the other (they time themselves:
+# run them on a quiet machine), each writing bench/results/<name>.{json,md}.
+BENCH_TOKENS := KOOPLINE_API_TOKENS=bench-$$($(PY) -c "import secrets; print(secrets.token_hex(16))") KOOPLINE_ADMIN_TOKEN=admin-$$($(PY) -c "import secrets; print(secrets.token_hex(16))")
+bench: venv services data
+	$(PY) -m koopline_cli sim bench
+	$(PY) -m koopline_cli model train-reference
+	$(PY) -m koopline_cli model evaluate
+	$(PY) -m koopline_cli controller bench -n 1000
+	$(BENCH_TOKENS) KOOPLINE_ACCESS_LOG=false $(PY) -m koopline_cli loadtest --spawn --rate 300 --duration 60 --out bench/results/service.json
+	$(PY) -m koopline_cli demo --results --out out/bench-closed-loop
+	-$(PY) ../shared/tools/check_results.py
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .ruff_cache
