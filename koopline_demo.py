@@ -141,13 +141,10 @@ def run(args) -> int:
         OracleSupervisor,
         ServiceSupervisor,
         calibrated_test_trials,
-        grpc_poster,
-        http_poster,
         run_comparison,
     )
     from simulator.closed_loop_report import write_report
     from simulator.params import R2RParams
-    from simulator.r2r_schema import r2r_schema
 
     try:
         trials = sorted({int(t) for t in args.trials.split(",") if t.strip()})
@@ -174,18 +171,16 @@ def run(args) -> int:
                          "`make demo-full` (or `koopline model train-reference`)")
 
     p = R2RParams()
-    schema = r2r_schema()
-    bounds = {v.name: v.bounds for st in schema.stages for v in st.inputs if v.controllable}
     scenarios = calibrated_test_trials(p, str(test_dir))
     cfg = ClosedLoopConfig()
-    sups = [NoSupervisor(), OracleSupervisor(p, bounds)]
+    sups = [NoSupervisor(), OracleSupervisor(p)]
     with ExitStack() as stack:
         for kind in ("sdk", "linear"):
             svc = stack.enter_context(running_service(kind, bundles[kind], store, out))
-            post, close = (grpc_poster(svc.grpc, svc.token) if args.grpc
-                           else http_poster(svc.url, svc.token))
-            stack.callback(close)
-            sups.append(ServiceSupervisor(kind, post))
+            sup = (ServiceSupervisor.connect(kind, grpc=svc.grpc, token=svc.token) if args.grpc
+                   else ServiceSupervisor.connect(kind, url=svc.url, token=svc.token))
+            stack.callback(sup.close)
+            sups.append(sup)
         outcomes = run_comparison(p, scenarios, sups, trials=[t - 1 for t in trials], config=cfg,
                                   duration_s=args.duration)
     payload = write_report(

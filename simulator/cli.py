@@ -143,13 +143,10 @@ def _closed_loop(args) -> int:
         OracleSupervisor,
         ServiceSupervisor,
         calibrated_test_trials,
-        grpc_poster,
-        http_poster,
         run_comparison,
     )
     from simulator.closed_loop_report import write_report
     from simulator.params import R2RParams
-    from simulator.r2r_schema import r2r_schema
 
     has_service = bool(args.service or args.grpc)
     wanted = (args.controllers.split(",") if args.controllers
@@ -162,27 +159,18 @@ def _closed_loop(args) -> int:
     token = args.token or os.environ.get("KOOPLINE_API_TOKEN") or (
         os.environ.get("KOOPLINE_API_TOKENS", "").split(",")[0] or None)
     p = R2RParams()
-    schema = r2r_schema()
-    bounds = {v.name: v.bounds for st in schema.stages for v in st.inputs if v.controllable}
-    sups, closers = [], []
-    for c in wanted:
-        if c == "none":
-            sups.append(NoSupervisor())
-        elif c == "oracle":
-            sups.append(OracleSupervisor(p, bounds))
-        else:
-            post, close = (grpc_poster(args.grpc, token) if args.grpc
-                           else http_poster(args.service, token))
-            closers.append(close)
-            sups.append(ServiceSupervisor(args.label, post, line_id=args.line_id))
+    make = {"none": NoSupervisor, "oracle": lambda: OracleSupervisor(p),
+            "service": lambda: ServiceSupervisor.connect(
+                args.label, url=args.service, grpc=args.grpc, token=token, line_id=args.line_id)}
+    sups = [make[c]() for c in wanted]
     cfg = ClosedLoopConfig(cycle_s=args.cycle, lead_s=args.lead)
     try:
         outcomes = run_comparison(p, calibrated_test_trials(p, args.test_data), sups,
                                   trials=[t - 1 for t in args.trials], config=cfg,
                                   duration_s=args.duration)
     finally:
-        for close in closers:
-            close()
+        for s in sups:
+            s.close()
     payload = write_report(
         outcomes, {s.name: s for s in sups},
         {"cycle_s": cfg.cycle_s, "lead_s": cfg.lead_s, "duration_s": args.duration,

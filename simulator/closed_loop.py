@@ -132,9 +132,14 @@ class OracleSupervisor(Supervisor):
 
     name = "oracle"
 
-    def __init__(self, params: R2RParams, bounds: dict[str, tuple[float, float]]):
+    def __init__(self, params: R2RParams, bounds: dict[str, tuple[float, float]] | None = None):
         super().__init__()
         self.p = params
+        if bounds is None:  # the admissible set points of the R2R schema
+            from simulator.r2r_schema import r2r_schema
+
+            bounds = {v.name: v.bounds for st in r2r_schema().stages for v in st.inputs
+                      if v.controllable}
         self.bounds = bounds
         self._l1: dict[str, tuple[float, float]] = {}
         self._chamber: dict[int, float] = {}
@@ -179,14 +184,30 @@ class ServiceSupervisor(Supervisor):
     :class:`service.contracts.MeasurementResponse` (see :func:`http_poster`,
     :func:`grpc_poster`)."""
 
-    def __init__(self, name: str, post: Callable[[int, dict], dict], line_id: str = "default"):
+    def __init__(self, name: str, post: Callable[[int, dict], dict], line_id: str = "default",
+                 close: Callable[[], None] | None = None):
         super().__init__()
         self.name = name
         self._post = post
+        self._close = close
         self.line_id = line_id
         self._run = ""
         self._latest: dict[int, dict[str, float]] = {}
         self._posted: dict[str, int] = {}
+
+    @classmethod
+    def connect(cls, name: str, *, url: str | None = None, grpc: str | None = None,
+                token: str | None = None, line_id: str = "default") -> ServiceSupervisor:
+        """A supervisor talking to the service at `url` (HTTP) or `grpc` (host:port)."""
+        if not (url or grpc):
+            raise ValueError("a service supervisor needs an HTTP URL or a gRPC address")
+        post, close = grpc_poster(grpc, token) if grpc else http_poster(url, token)
+        return cls(name, post, line_id=line_id, close=close)
+
+    def close(self) -> None:
+        if self._close:
+            self._close()
+            self._close = None
 
     def start_trial(self, trial: int) -> None:
         # product ids are unique per run, so reruns never collide with stored product state

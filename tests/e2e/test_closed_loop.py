@@ -16,8 +16,6 @@ from simulator.closed_loop import (
     NoSupervisor,
     ServiceSupervisor,
     calibrated_test_trials,
-    grpc_poster,
-    http_poster,
     run_comparison,
 )
 from simulator.closed_loop_report import write_report
@@ -33,17 +31,15 @@ def test_sdk_feedforward_removes_most_of_the_deviation_over_http_and_grpc(tmp_pa
     scenarios = calibrated_test_trials(p, str(ROOT / "data" / "r2r" / "test"))
     version = _bundles(STORE)["sdk"]
     with running_service("sdk", version, STORE, tmp_path) as svc:
-        http_post, http_close = http_poster(svc.url, svc.token)
-        grpc_post, grpc_close = grpc_poster(svc.grpc, svc.token)
-        sups = [NoSupervisor(), ServiceSupervisor("sdk", http_post),
-                ServiceSupervisor("sdk-grpc", grpc_post)]
+        sups = [NoSupervisor(), ServiceSupervisor.connect("sdk", url=svc.url, token=svc.token),
+                ServiceSupervisor.connect("sdk-grpc", grpc=svc.grpc, token=svc.token)]
         try:
             # trial 1: Γ1 step at 40 s; by 110 s the uncontrolled deviation is ≈ 50 µm
             outcomes = run_comparison(p, scenarios, sups, trials=[0], duration_s=110.0,
                                       config=ClosedLoopConfig(), progress=False)
         finally:
-            http_close()
-            grpc_close()
+            for sup in sups:
+                sup.close()
     by = {o.controller: o.summary() for o in outcomes}
     assert by["none"]["max_dev_um"] > 30.0
     for name in ("sdk", "sdk-grpc"):
