@@ -176,7 +176,7 @@ def report_markdown(doc: dict) -> str:
         "",
         f"Normalised test RMSE (divided by the training std of each quality), mean ± std over "
         f"{n_seeds} seeds; **bold**: best data-driven model. {doc['timestamp']}, "
-        f"{doc['machine']['cores']} cores, {doc['machine']['cpu']}.",
+        f"{doc['machine']['cores']} cores, {doc['machine']['cpu_model']}.",
         "",
         "| model | " + " | ".join(keys) + " | fit s |",
         "|---|" + "---|" * (len(keys) + 1),

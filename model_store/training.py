@@ -12,6 +12,7 @@ publishes them to the registry, makes the SDK bundle active and writes
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import resource
@@ -148,6 +149,8 @@ def train_reference(train_dir: str | Path = PROJECT / "data/r2r/train",
     with tempfile.TemporaryDirectory(prefix="koopline-staging-") as tmp:
         for kind in ("sdk", "linear"):
             version = f"{line}-{kind}-{train.fingerprint[:10]}"
+            if kind == "sdk":  # the settings are part of what a version names
+                version += "-" + hashlib.sha256(json.dumps(overrides, sort_keys=True).encode()).hexdigest()[:6]
             res = train_bundle(train, Path(tmp) / kind, kind=kind, seed=0,
                                overrides=overrides if kind == "sdk" else {}, test=test, version=version)
             size = sum(p.stat().st_size for p in res.bundle_path.rglob("*") if p.is_file())
@@ -177,7 +180,7 @@ def write_training_report(results_dir: str | Path, doc: dict, registry: Registry
         "# SDK training cost", "",
         f"`koopline model train-reference` on {doc['n_products']} products ({doc['dataset']}): "
         f"{doc['train_s']} s wall for {doc['epochs']} epochs (early stopping), peak RSS "
-        f"{doc['peak_rss_mb']} MB, {doc['machine']['cores']} cores ({doc['machine']['cpu']}), "
+        f"{doc['peak_rss_mb']} MB, {doc['machine']['cores']} cores ({doc['machine']['cpu_model']}), "
         f"{doc['timestamp']}. Target: ≤ 300 s, ≤ 4 GB.", "",
         f"Published bundles: {', '.join(versions.values())} (active: {versions['sdk']}).", "",
         "## Gains of the controllable inputs on the tracked deviations", "",
