@@ -151,9 +151,10 @@ class LatentState:
 def with_linear_skip(layers: list[Dense], S: np.ndarray) -> list[Dense]:
     """The Dense chain computing ``chain(z) + S z`` exactly (S: out × in).
 
-    The input z is carried through every hidden layer as the pair (act(z), act(−z)) and
-    recovered as their difference, which is z for activations with act(z) − act(−z) = z
-    (silu: z·σ(z) + z·σ(−z) = z; relu).  Each hidden layer grows by 2·in units.
+    A vector c (z itself, or S z when the output is narrower than the input) is carried
+    through every hidden layer as the pair (act(c), act(−c)) and recovered as their
+    difference, which is c for activations with act(c) − act(−c) = c (silu:
+    c·σ(c) + c·σ(−c) = c; relu).  Each hidden layer grows by 2·min(in, out) units.
     """
     if len(layers) < 2:
         return [Dense(layers[0].W + S, layers[0].b.copy(), layers[0].activation)]
@@ -161,18 +162,19 @@ def with_linear_skip(layers: list[Dense], S: np.ndarray) -> list[Dense]:
     if not acts <= _ODD_IDENTITY or layers[-1].activation != "identity":
         raise ValueError(f"a linear skip can be carried only through {sorted(_ODD_IDENTITY)} "
                          f"hidden layers into an identity output, not {[L.activation for L in layers]}")
-    n_in = layers[0].W.shape[1]
-    if S.shape != (layers[-1].W.shape[0], n_in):
-        raise ValueError(f"skip matrix {S.shape} does not map {n_in} inputs to {layers[-1].W.shape[0]} outputs")
-    eye, zero = np.eye(n_in), np.zeros
-    carry = np.block([[eye, -eye], [-eye, eye]])
-    out = [Dense(np.vstack([layers[0].W, eye, -eye]), np.concatenate([layers[0].b, zero(2 * n_in)]),
+    n_in, n_out = layers[0].W.shape[1], layers[-1].W.shape[0]
+    if S.shape != (n_out, n_in):
+        raise ValueError(f"skip matrix {S.shape} does not map {n_in} inputs to {n_out} outputs")
+    # carry z and apply S at the end, or apply S first and carry S z: whichever is narrower
+    first, last = (np.eye(n_in), S) if n_in <= n_out else (S, np.eye(n_out))
+    m, zero = first.shape[0], np.zeros
+    carry = np.block([[np.eye(m), -np.eye(m)], [-np.eye(m), np.eye(m)]])
+    out = [Dense(np.vstack([layers[0].W, first, -first]), np.concatenate([layers[0].b, zero(2 * m)]),
                  layers[0].activation)]
     for L in layers[1:-1]:
-        W = np.block([[L.W, zero((L.W.shape[0], 2 * n_in))], [zero((2 * n_in, L.W.shape[1])), carry]])
-        out.append(Dense(W, np.concatenate([L.b, zero(2 * n_in)]), L.activation))
-    last = layers[-1]
-    out.append(Dense(np.hstack([last.W, S, -S]), last.b.copy(), "identity"))
+        W = np.block([[L.W, zero((L.W.shape[0], 2 * m))], [zero((2 * m, L.W.shape[1])), carry]])
+        out.append(Dense(W, np.concatenate([L.b, zero(2 * m)]), L.activation))
+    out.append(Dense(np.hstack([layers[-1].W, last, -last]), layers[-1].b.copy(), "identity"))
     return out
 
 

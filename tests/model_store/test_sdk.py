@@ -122,16 +122,17 @@ def test_bad_input_is_refused(fitted):
         SDKRegressor(test.schema, rho=[1, 2, 3])
 
 
-@pytest.mark.parametrize("act,hidden_layers", [("silu", 1), ("silu", 3), ("relu", 2)])
-def test_with_linear_skip_is_exact(act, hidden_layers):
+@pytest.mark.parametrize("act,hidden_layers,n_in,n_out", [
+    ("silu", 1, 5, 4), ("silu", 3, 3, 6), ("relu", 2, 5, 4), ("silu", 2, 4, 4)])
+def test_with_linear_skip_is_exact(act, hidden_layers, n_in, n_out):
     rng = np.random.default_rng(hidden_layers)
-    sizes = [5] + [7] * hidden_layers + [4]
+    sizes = [n_in] + [7] * hidden_layers + [n_out]
     layers = [Dense(rng.normal(size=(o, i)), rng.normal(size=o), act if j < hidden_layers else "identity")
               for j, (i, o) in enumerate(zip(sizes[:-1], sizes[1:], strict=True))]
-    S = rng.normal(size=(4, 5))
+    S = rng.normal(size=(n_out, n_in))
     wide = with_linear_skip(layers, S)
-    assert [L.W.shape[0] for L in wide[:-1]] == [7 + 10] * hidden_layers
-    for z in rng.normal(scale=3.0, size=(20, 5)):
+    assert [L.W.shape[0] for L in wide[:-1]] == [7 + 2 * min(n_in, n_out)] * hidden_layers
+    for z in rng.normal(scale=3.0, size=(20, n_in)):
         want = _mlp_np(layers, z) + S @ z
         assert np.allclose(_mlp_np(wide, z), want, rtol=1e-12, atol=1e-12)
         assert np.allclose(np.asarray(_mlp_ca(wide, ca.DM(z))).ravel(), want, rtol=1e-12, atol=1e-12)
