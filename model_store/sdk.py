@@ -9,6 +9,11 @@ Per stage k (0-based here, 1-based in the paper):
 * Loss ``Σ_k ρ_k L_pred,k + θ_k L_recon,k + ω_k L_KLD,k`` with L_pred and L_recon the mean
   squared-error norms on normalised data and L_KLD = KL(N(μ̂_k, σ̂_k²) ‖ N(0, I)).
 
+Optionally (``linear_skip``, on in the R2R reference settings) each encoder mean and head gets a
+linear path, ``μ̂_k = S_k x̄_k + MLP(x̄_k)`` and ``Ỹ_k = T_k H_k + MLP(H_k)``, so the SDK contains
+the linear stream-of-variation model; it exports exactly as a plain Dense chain
+(:func:`with_linear_skip`).
+
 Inputs and qualities are normalised with training statistics computed in float64 (pitch
 lengths are ≈1e5 µm with deviations of tens of µm) and stored in the model.  The mean path
 (ε = 0) exports to :class:`model_store.mean_path.MeanPath`, which the controller uses.
