@@ -42,6 +42,8 @@ def main(argv: list[str] | None = None) -> int:
         level=logging.DEBUG if args.verbose else logging.INFO,
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
     )
+    if not args.verbose:  # one line per HTTP request drowns the progress bars
+        logging.getLogger("httpx").setLevel(logging.WARNING)
     try:
         rc = args.func(args)
     except (CliError, ValueError, FileNotFoundError) as e:
