@@ -359,25 +359,7 @@ def _run_http(cfg: LoadtestConfig, seq: Sequencer, duration: float) -> ProtocolR
             finally:
                 pool.put_nowait(conn)
 
-        t0 = time.perf_counter()
-        i = 0
-        n = int(duration * cfg.rate_rps)
-        while i < n:
-            due = t0 + i / cfg.rate_rps
-            now = time.perf_counter()
-            if due > now:
-                await asyncio.sleep(due - now)
-                now = time.perf_counter()
-            res.max_lag_ms = max(res.max_lag_ms, (now - due) * 1e3)
-            pid, k, item, prod = seq.next(now)
-            t = asyncio.ensure_future(one(pid, k, item, prod))
-            tasks.add(t)
-            t.add_done_callback(tasks.discard)
-            i += 1
-        res.sent = i
-        if tasks:
-            await asyncio.wait(tasks, timeout=30)
-        res.duration_s = time.perf_counter() - t0
+        await _fixed_rate(cfg, seq, res, duration, one, tasks)
         while not pool.empty():
             pool.get_nowait().close()
 
@@ -389,6 +371,29 @@ def _run_http(cfg: LoadtestConfig, seq: Sequencer, duration: float) -> ProtocolR
 # --------------------------------------------------------------------------------------
 # gRPC
 # --------------------------------------------------------------------------------------
+
+async def _fixed_rate(cfg: LoadtestConfig, seq: Sequencer, res: ProtocolResult,
+                      duration: float, one, tasks: set) -> None:
+    """Open-loop load: start `one(product, stage, item, prod)` at `cfg.rate_rps` for
+    `duration` seconds, whatever the answers' latency, then wait for the stragglers."""
+    t0 = time.perf_counter()
+    n = int(duration * cfg.rate_rps)
+    for i in range(n):
+        due = t0 + i / cfg.rate_rps
+        now = time.perf_counter()
+        if due > now:
+            await asyncio.sleep(due - now)
+            now = time.perf_counter()
+        res.max_lag_ms = max(res.max_lag_ms, (now - due) * 1e3)
+        pid, k, item, prod = seq.next(now)
+        t = asyncio.ensure_future(one(pid, k, item, prod))
+        tasks.add(t)
+        t.add_done_callback(tasks.discard)
+    res.sent = n
+    if tasks:
+        await asyncio.wait(tasks, timeout=30)
+    res.duration_s = time.perf_counter() - t0
+
 
 def _run_grpc(cfg: LoadtestConfig, seq: Sequencer, duration: float) -> ProtocolResult:
     """The gRPC run on one asyncio loop (grpc.aio): one thread, like the HTTP client."""
@@ -422,23 +427,7 @@ def _run_grpc(cfg: LoadtestConfig, seq: Sequencer, duration: float) -> ProtocolR
                 res.fallbacks += bool(r.fallback)
                 seq.done(pid, k, prod, time.perf_counter())
 
-            t0 = time.perf_counter()
-            n = int(duration * cfg.rate_rps)
-            for i in range(n):
-                due = t0 + i / cfg.rate_rps
-                now = time.perf_counter()
-                if due > now:
-                    await asyncio.sleep(due - now)
-                    now = time.perf_counter()
-                res.max_lag_ms = max(res.max_lag_ms, (now - due) * 1e3)
-                pid, k, item, prod = seq.next(now)
-                t = asyncio.ensure_future(one(pid, k, item, prod))
-                tasks.add(t)
-                t.add_done_callback(tasks.discard)
-            res.sent = n
-            if tasks:
-                await asyncio.wait(tasks, timeout=30)
-            res.duration_s = time.perf_counter() - t0
+            await _fixed_rate(cfg, seq, res, duration, one, tasks)
 
     asyncio.run(main())
     res.rate_rps = len(res.latencies_ms) / res.duration_s if res.duration_s else 0.0
