@@ -136,6 +136,20 @@ class FeedforwardProblem:
         """Parameter vector from h_k, per-stage nominal input vectors, τ, q and r."""
         return np.concatenate([h_k, *nominal, targets, q, r]).astype(float)
 
+    def unpack(self, p):
+        """The inverse of :meth:`pack` on a symbolic (or numeric) parameter vector:
+        ``(h_k, [nominal inputs per horizon stage], τ, q, r)``."""
+        off = self.latent_dim
+        h = p[:off]
+        x_nom = []
+        for n_in in self.n_inputs:
+            x_nom.append(p[off: off + n_in])
+            off += n_in
+        tau = p[off: off + self.n_q]
+        qw = p[off + self.n_q: off + 2 * self.n_q]
+        rw = p[off + 2 * self.n_q:]
+        return h, x_nom, tau, qw, rw
+
     # --- the formulation, for any CasADi symbol type ----------------------------------------
     def expressions(self, sym=ca.MX):
         """Symbols z, p and expressions (objective f, deviation vector d in physical units).
@@ -148,15 +162,7 @@ class FeedforwardProblem:
         fns = self._functions(sym)
         z = sym.sym("z", self.n_z)
         p = sym.sym("p", self.n_p)
-        h = p[: self.latent_dim]
-        off = self.latent_dim
-        x_nom = []
-        for n_in in self.n_inputs:
-            x_nom.append(p[off: off + n_in])
-            off += n_in
-        tau = p[off: off + self.n_q]
-        qw = p[off + self.n_q: off + 2 * self.n_q]
-        rw = p[off + 2 * self.n_q:]
+        h, x_nom, tau, qw, rw = self.unpack(p)
         ys = []
         for pos, ls in enumerate(self.stages):
             x = x_nom[pos]

@@ -104,15 +104,8 @@ def structured_functions(problem: FeedforwardProblem, prefix: str) -> list[ca.Fu
     pr = problem
     z = ca.MX.sym("z", pr.n_z)
     p = ca.MX.sym("p", pr.n_p)
-    off = pr.latent_dim
-    h = _Jet(p[:off], [("v",)])
-    x_nom = []
-    for n_in in pr.n_inputs:
-        x_nom.append(p[off: off + n_in])
-        off += n_in
-    tau = p[off: off + pr.n_q]
-    qw = p[off + pr.n_q: off + 2 * pr.n_q]
-    rw = p[off + 2 * pr.n_q:]
+    h_k, x_nom, tau, qw, rw = pr.unpack(p)
+    h = _Jet(h_k, [("v",)])
     ys: dict[int, _Jet] = {}
     for pos, ls in enumerate(pr.stages):
         w = pr.mean_path.stages[ls - 1]
