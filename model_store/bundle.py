@@ -41,6 +41,7 @@ import casadi as ca
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
+from model_store.dataset import sha256_file
 from model_store.mean_path import MeanPath, MeanPathFunctions
 from model_store.schema import StageSchema
 
@@ -117,14 +118,6 @@ def _check_relpath(p: str) -> None:
         raise ValueError(f"bundle file path {p!r} must be relative, normalised and inside the bundle")
     if pp.parts[0] == CACHE_DIR or p == MANIFEST:
         raise ValueError(f"bundle file path {p!r} is reserved")
-
-
-def _sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def _write_synced(path: Path, data: bytes) -> None:
@@ -332,7 +325,7 @@ def write_bundle(
             fns.propagate[k].save(str(tmp / CASADI_DIR / f"propagate_{k + 1}.casadi"))
             fns.predict[k].save(str(tmp / CASADI_DIR / f"predict_{k + 1}.casadi"))
         files = {
-            p.relative_to(tmp).as_posix(): _sha256_file(p)
+            p.relative_to(tmp).as_posix(): sha256_file(p)
             for p in sorted(tmp.rglob("*")) if p.is_file()
         }
         draft = dict(
@@ -471,7 +464,7 @@ class Bundle:
             if not fp.is_file():
                 raise BundleError(f"bundle {manifest.version}: file {name} is missing (partial bundle)")
             if verify:
-                got = _sha256_file(fp)
+                got = sha256_file(fp)
                 if got != want:
                     raise BundleError(
                         f"bundle {manifest.version}: {name} is corrupt (sha256 {got[:12]}…, "

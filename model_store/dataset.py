@@ -16,7 +16,7 @@ import numpy as np
 
 from model_store.schema import SchemaError, StageSchema
 
-__all__ = ["DatasetError", "LineDataset", "load_dataset"]
+__all__ = ["DatasetError", "LineDataset", "load_dataset", "sha256_file"]
 
 DATA_FILES = ("dataset.parquet", "dataset.csv")
 
@@ -107,7 +107,8 @@ class LineDataset:
         return cls(schema, X, Y, ids, groups, fingerprint, source)
 
 
-def _sha256(path: Path) -> str:
+def sha256_file(path: Path) -> str:
+    """Hex SHA-256 of a file's bytes (dataset fingerprints, bundle file hashes)."""
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for chunk in iter(lambda: f.read(1 << 20), b""):
@@ -173,4 +174,4 @@ def load_dataset(path: str | Path, schema: StageSchema | str | Path | None = Non
             )
     cols = _read_table(data_file)
     return LineDataset.from_columns(schema, cols, source=str(data_file),
-                                    fingerprint=_sha256(data_file), check_ranges=check_ranges)
+                                    fingerprint=sha256_file(data_file), check_ranges=check_ranges)
