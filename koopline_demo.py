@@ -122,14 +122,11 @@ def _bundles(store: Path) -> dict[str, str]:
     from model_store.registry import Registry
 
     reg = Registry(store)
-    out: dict[str, str] = {}
-    items = sorted(reg.list(), key=lambda b: (b.created or ""))
-    for b in items:
-        if b.kind:
-            out[b.kind] = b.version
     active = reg.active_version()
-    for b in items:
-        if b.version == active and b.kind:
+    out: dict[str, str] = {}
+    # newest last, the active bundle after everything: later entries win
+    for b in sorted(reg.list(), key=lambda b: (b.version == active, b.created or "")):
+        if b.kind:
             out[b.kind] = b.version
     return out
 

@@ -61,7 +61,7 @@ def markdown_table(payload: dict) -> str:
             bits.append("request p50/p99 {p50:.2f}/{p99:.2f} ms".format(**s["request_ms"]))
         lines.append(f"- `{name}`: " + ", ".join(bits))
     m = payload["machine"]
-    lines += ["", f"Machine: {m.get('cores')} cores, {m.get('cpu_model', m.get('cpu', '?'))}; "
+    lines += ["", f"Machine: {m['cores']} cores, {m['cpu_model']}; "
               f"{payload['timestamp']}.", ""]
     return "\n".join(lines)
 
