@@ -34,6 +34,11 @@ import numpy as np
 from simulator.params import R2RParams
 from simulator.r2r_plant import PlantRecording, R2RPlant, StageSample
 from simulator.scenarios import Scenario
+from simulator.steady_state import (
+    tension_for_pitch,
+    web_temperature_for_pitch,
+    web_temperature_next,
+)
 
 log = logging.getLogger(__name__)
 
@@ -150,9 +155,8 @@ class OracleSupervisor(Supervisor):
         self._chamber.clear()
 
     def _theta_next(self, theta_prev: float, k: int) -> float:
-        a = self._speed / self.p.span_length[k - 1]
         gamma = self._chamber.get(k, self.p.nominal_chamber)
-        return (a * theta_prev + gamma / self.p.tau_web) / (a + 1.0 / self.p.tau_web)
+        return web_temperature_next(self.p, k, theta_prev, gamma, self._speed)
 
     def plan(self, samples: list[StageSample]) -> list[PlannedSetpoint]:
         p = self.p
@@ -162,8 +166,7 @@ class OracleSupervisor(Supervisor):
             self._speed = s.inputs.get("v1", self._speed)
             if s.stage == 1:
                 l1 = s.qualities["l1"] * 1e-6  # um -> m
-                theta1 = ((l1 / p.pitch0 - 1.0) - s.qualities["t1"] / p.ae) / p.alpha + p.ambient
-                self._l1[s.product_id] = (l1, theta1)
+                self._l1[s.product_id] = (l1, web_temperature_for_pitch(p, l1, s.qualities["t1"]))
             if s.product_id not in self._l1 or s.stage >= 3:
                 continue
             l1, theta = self._l1[s.product_id]
@@ -171,7 +174,7 @@ class OracleSupervisor(Supervisor):
                 theta = self._theta_next(theta, k)
                 if k <= s.stage:
                     continue
-                t_sp = p.ae * (l1 / p.pitch0 - 1.0 - p.alpha * (theta - p.ambient))
+                t_sp = tension_for_pitch(p, l1, theta)
                 lo, hi = self.bounds[f"t{k}_sp"]
                 out.append(PlannedSetpoint(s.product_id, k, f"t{k}_sp", float(np.clip(t_sp, lo, hi))))
         self.stats.posts += len(samples)

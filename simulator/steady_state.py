@@ -32,6 +32,9 @@ __all__ = [
     "pitch",
     "registered_tensions",
     "steady_state",
+    "tension_for_pitch",
+    "web_temperature_for_pitch",
+    "web_temperature_next",
 ]
 
 
@@ -77,12 +80,32 @@ def pitch(p: R2RParams, tension, web_temperature):
     return (t / p.ae + 1.0) * p.pitch0 + p.alpha * (th - p.ambient) * p.pitch0
 
 
+def tension_for_pitch(p: R2RParams, pitch_m: float, web_temperature: float) -> float:
+    """The tension [N] that gives pitch `pitch_m` [m] at `web_temperature` [degC]
+    (:func:`pitch` solved for t)."""
+    return p.ae * (pitch_m / p.pitch0 - 1.0 - p.alpha * (web_temperature - p.ambient))
+
+
+def web_temperature_for_pitch(p: R2RParams, pitch_m: float, tension: float) -> float:
+    """The web temperature [degC] that gives pitch `pitch_m` [m] under `tension` [N]
+    (:func:`pitch` solved for θ)."""
+    return ((pitch_m / p.pitch0 - 1.0) - tension / p.ae) / p.alpha + p.ambient
+
+
+def web_temperature_next(p: R2RParams, span: int, theta_in: float, chamber: float,
+                         upstream_speed: float) -> float:
+    """Steady web temperature in `span` (1-based) [degC] for web entering at `theta_in`
+    [degC] at `upstream_speed` [m/s] through a chamber at `chamber` [degC]: advection
+    balances relaxation, θ = (a·θ_in + Γ/τ_w) / (a + 1/τ_w) with a = v/L."""
+    a = upstream_speed / p.span_length[span - 1]
+    return (a * theta_in + chamber / p.tau_web) / (a + 1.0 / p.tau_web)
+
+
 def _web_temperatures(p: R2RParams, chamber: np.ndarray, upstream_speed: np.ndarray) -> np.ndarray:
     th = np.empty(3)
     prev = p.ambient
     for k in range(3):
-        a = upstream_speed[k] / p.span_length[k]
-        prev = (a * prev + chamber[k] / p.tau_web) / (a + 1.0 / p.tau_web)
+        prev = web_temperature_next(p, k + 1, prev, chamber[k], upstream_speed[k])
         th[k] = prev
     return th
 

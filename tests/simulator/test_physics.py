@@ -196,3 +196,14 @@ def test_nominal_stage_values_are_what_the_plant_measures_at_rest(quiet):
             assert v == pytest.approx(xs[s.stage - 1][name], abs=1e-9), name
         for name, v in s.qualities.items():
             assert v == pytest.approx(ys[s.stage - 1][name], abs=1e-7), name
+
+
+def test_pitch_inverses_recover_tension_and_web_temperature():
+    from simulator.params import R2RParams
+    from simulator.steady_state import tension_for_pitch, web_temperature_for_pitch
+
+    p = R2RParams()
+    for t, th in [(30.0, 45.8), (12.5, 70.0), (80.0, 25.0)]:
+        lp = float(pitch(p, t, th))
+        assert tension_for_pitch(p, lp, th) == pytest.approx(t, rel=1e-9)
+        assert web_temperature_for_pitch(p, lp, t) == pytest.approx(th, rel=1e-9)
