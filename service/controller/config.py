@@ -70,10 +70,18 @@ class ControllerConfig(BaseModel):
     )
     compile: bool = Field(default=True, description="C-compile the problem functions (else uncompiled)")
     compiler: str = Field(default="gcc", description="C compiler command ($CC overrides when set)")
+    isa: Literal["auto", "baseline"] = Field(
+        default="auto", description="auto: compile for x86-64-v3 (AVX2/FMA) where this CPU and "
+        "the compiler have it, else the baseline; baseline: code for any CPU of the architecture")
     tolerance: float = Field(
         default=1e-9, gt=0, description="fast path: stop when the projected gradient (unit-free) is below"
     )
     max_iterations: int = Field(default=50, ge=1, description="fast path / IPOPT iteration cap")
+    hessian: Literal["gauss_newton", "exact"] = Field(
+        default="gauss_newton",
+        description="fast path Hessian: gauss_newton (2JᵀWJ of the least-squares residuals: "
+        "first derivatives only, positive semi-definite) or exact (structured second-order "
+        "forward mode); objective and gradient are exact either way")
     fast_starts: int = Field(
         default=1, ge=1, description="fast path: starts (ΔX=0, then deterministic box points); best kept"
     )

@@ -25,6 +25,7 @@ from model_store.schema import QualityTarget, SchemaError, StageSchema
 
 from .build import (
     CompilerUnavailable,
+    compiler_flags,
     compiler_version,
     ensure_library,
     ensure_source_library,
@@ -208,19 +209,23 @@ class FeedforwardController:
             cc = cfg.resolved_compiler()
             try:
                 cc_id = compiler_version(cc)
-                structure = {"problems": [pr.structure() for pr in problems.values()]}
+                flags = compiler_flags(cc, cfg.isa)
+                structure = {"problems": [pr.structure() for pr in problems.values()],
+                             "hessian": cfg.hessian}
                 key, manifest = formulation_key(self.mean_path.to_arrays(), self.schema.to_json(),
-                                                structure, cc_id)
+                                                structure, cc_id, flags)
                 directory = cfg.resolved_cache_dir() / key
                 if solver == "fast":
                     def fast_fns():
-                        return [fn for k, pr in problems.items() for fn in fast_functions(pr, f"ff_k{k}")]
+                        return [fn for k, pr in problems.items()
+                                for fn in fast_functions(pr, f"ff_k{k}", cfg.hessian)]
                     so, reused["fast"] = ensure_library(directory, "fast", fast_fns, cc, manifest)
                     self._protos = {k: FastEvaluator(pr, f"ff_k{k}", library=so)
                                     for k, pr in problems.items()}
                     try:
                         native = load_native_newton(ensure_source_library(
-                            cfg.resolved_cache_dir(), Path(__file__).with_name("newton.c"), cc))
+                            cfg.resolved_cache_dir(), Path(__file__).with_name("newton.c"), cc,
+                            flags))
                     except (CompilerUnavailable, OSError) as e:
                         log.warning("native Newton loop unavailable (%s): the compiled functions are "
                                     "driven from Python (slower, same results)", e)
@@ -243,7 +248,7 @@ class FeedforwardController:
         # deviations for IPOPT, and stages with nothing controllable downstream
         for k, pr in self.problems.items():
             if k not in self._protos:
-                self._protos[k] = FastEvaluator(pr, f"ff_k{k}", library=None)
+                self._protos[k] = FastEvaluator(pr, f"ff_k{k}", library=None, hessian=cfg.hessian)
         info = BuildInfo(key, directory, compiled, reused, time.perf_counter() - t0)
         log.info("controller built: solver=%s compiled=%s key=%s reused=%s in %.2f s",
                  solver, compiled, key, reused, info.build_s)

@@ -3,6 +3,11 @@
  * whole solve runs without returning to Python.  Reentrant: all state is on the stack or in
  * the caller's work arrays.  n ≤ FF_MAXN decision variables.
  *
+ * With a second f/∇f/∇²f function (`fghx`, may be NULL) the first is taken to be the
+ * Gauss-Newton one: once the active set holds still between two iterations and the projected
+ * gradient shrinks less than 1/SWITCH-fold, the loop switches to `fghx` (the exact Hessian)
+ * for good.
+ *
  * Status: 0 optimal, 1 deadline, 2 failed.  `reason` (0..6) says which stopping rule fired;
  * newton.py's messages list the same rules.
  */
@@ -15,6 +20,7 @@
 #define ARMIJO 1e-4
 #define DECREMENT 1e-13
 #define MAX_BACKTRACK 30
+#define SWITCH 0.25
 
 typedef long long ff_int;
 typedef int (*ff_fn)(const double** arg, double** res, ff_int* iw, double* w, int mem);
@@ -26,6 +32,8 @@ typedef struct {
   const double* p;
   int n;
 } ff_problem;
+
+static double proj_grad(int n, const double* z, const double* g, const double* lo, const double* hi);
 
 static double now_s(void) {
   struct timespec ts;
@@ -48,6 +56,26 @@ static int eval_f(const ff_problem* P, const double* z, double* f) {
 }
 
 static double clip(double v, double lo, double hi) { return v < lo ? lo : (v > hi ? hi : v); }
+
+/* the ε-active set (ε = min(1e-3, pg)): at a bound with the gradient pushing outward */
+static void active_set(int n, const double* z, const double* g, const double* lo, const double* hi,
+                       double pg, int* active) {
+  double eps = pg < 1e-3 ? pg : 1e-3;
+  int i;
+  for (i = 0; i < n; ++i)
+    active[i] = (z[i] <= lo[i] + eps && g[i] > 0) || (z[i] >= hi[i] - eps && g[i] < 0);
+}
+
+/* ‖z − P(z − g)‖∞: the optimality measure */
+static double proj_grad(int n, const double* z, const double* g, const double* lo, const double* hi) {
+  double pg = 0;
+  int i;
+  for (i = 0; i < n; ++i) {
+    double v = fabs(z[i] - clip(z[i] - g[i], lo[i], hi[i]));
+    if (v > pg) pg = v;
+  }
+  return pg;
+}
 
 /* Symmetric eigen-decomposition by cyclic Jacobi rotations: A (m×m, row-major, destroyed)
  * -> eigenvalues w, eigenvectors in the columns of V. */
@@ -101,10 +129,13 @@ static int all_finite(int n, const double* v) {
 }
 
 int ff_newton(ff_fn fgh, ff_int* iw_fgh, double* w_fgh, ff_fn fval, ff_int* iw_f, double* w_f,
+              ff_fn fghx, ff_int* iw_fghx, double* w_fghx,
               const double* p, int n, const double* lo, const double* hi, double* z, double tol,
               int max_iter, double budget_s, double* f_out, int* iter_out, int* reason) {
   ff_problem P = {fgh, fval, iw_fgh, iw_f, w_fgh, w_f, p, n};
   double t_end = budget_s >= 0 ? now_s() + budget_s : INFINITY;
+  double pg_prev = INFINITY;
+  int active_prev[FF_MAXN], have_prev = 0;
   double f, fn = 0, g[FF_MAXN], H[FF_MAXN * FF_MAXN], gn[FF_MAXN], Hn[FF_MAXN * FF_MAXN];
   double d[FF_MAXN], zn[FF_MAXN], A[FF_MAXN * FF_MAXN], V[FF_MAXN * FF_MAXN], w[FF_MAXN], c[FF_MAXN];
   int active[FF_MAXN], fr[FF_MAXN];
@@ -115,20 +146,30 @@ int ff_newton(ff_fn fgh, ff_int* iw_fgh, double* w_fgh, ff_fn fval, ff_int* iw_f
   for (i = 0; i < n; ++i) z[i] = clip(z[i], lo[i], hi[i]);
   if (eval_fgh(&P, z, &f, g, H) || !isfinite(f) || !all_finite(n, g)) { *f_out = f; *reason = 5; return 2; }
   for (it = 1; it <= max_iter; ++it) {
-    double pg = 0, eps, slope, floor, wmax = 0, dec = 0, alpha = 1;
-    int convex = 1, at_bound = 1, accepted = 0, have_new = 0, bt;
-    for (i = 0; i < n; ++i) {
-      double v = fabs(z[i] - clip(z[i] - g[i], lo[i], hi[i]));
-      if (v > pg) pg = v;
-    }
+    double pg = proj_grad(n, z, g, lo, hi), slope, floor, wmax = 0, dec = 0, alpha = 1;
+    int convex = 1, at_bound = 1, accepted = 0, have_new = 0, bt, same = have_prev;
     *f_out = f;
     *iter_out = it - 1;
     if (pg <= tol) { *reason = 0; return 0; }
     if (now_s() > t_end) { *reason = 0; return 1; }
-    eps = pg < 1e-3 ? pg : 1e-3;
+    active_set(n, z, g, lo, hi, pg, active);
+    for (i = 0; i < n && same; ++i) same = active[i] == active_prev[i];
+    if (fghx != NULL && same && pg > SWITCH * pg_prev) { /* Gauss-Newton too slow: exact from here */
+      P.fgh = fghx;
+      P.iw_fgh = iw_fghx;
+      P.w_fgh = w_fghx;
+      fghx = NULL;
+      if (eval_fgh(&P, z, &f, g, H) || !isfinite(f) || !all_finite(n, g)) { *f_out = f; *reason = 5; return 2; }
+      pg = proj_grad(n, z, g, lo, hi);
+      *f_out = f;
+      if (pg <= tol) { *reason = 0; return 0; }
+      active_set(n, z, g, lo, hi, pg, active);
+    }
+    pg_prev = pg;
+    memcpy(active_prev, active, sizeof(int) * n);
+    have_prev = 1;
     m = 0;
     for (i = 0; i < n; ++i) {
-      active[i] = (z[i] <= lo[i] + eps && g[i] > 0) || (z[i] >= hi[i] - eps && g[i] < 0);
       d[i] = -g[i];
       if (!active[i]) fr[m++] = i;
       else if (!(z[i] == lo[i] || z[i] == hi[i])) at_bound = 0;
@@ -205,16 +246,9 @@ int ff_newton(ff_fn fgh, ff_int* iw_fgh, double* w_fgh, ff_fn fval, ff_int* iw_f
     *f_out = f;
     if (!isfinite(f) || !all_finite(n, g)) { *iter_out = it; *reason = 5; return 2; }
   }
-  {
-    double pg = 0;
-    for (i = 0; i < n; ++i) {
-      double v = fabs(z[i] - clip(z[i] - g[i], lo[i], hi[i]));
-      if (v > pg) pg = v;
-    }
-    *iter_out = max_iter;
-    *f_out = f;
-    if (pg <= tol) { *reason = 0; return 0; }
-  }
+  *iter_out = max_iter;
+  *f_out = f;
+  if (proj_grad(n, z, g, lo, hi) <= tol) { *reason = 0; return 0; }
   *reason = 6;
   return 2;
 }

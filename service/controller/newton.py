@@ -6,6 +6,11 @@ exact Hessian, eigenvalues floored so that it is a descent direction), then back
 the projection arc until the Armijo condition holds.  Near a non-degenerate solution it
 identifies the active set and converges quadratically, which is what makes objective gaps of
 1e-12 relative reachable in a handful of iterations.
+
+With ``fgh_exact`` given, ``fgh``'s Hessian is an approximation (Gauss-Newton): it is used
+while the projected gradient shrinks at least ``1/_SWITCH``-fold per iteration (GN converges
+that fast where the deviations left at the optimum are small), then the exact Hessian for
+good (large-residual problems, where GN alone converges only linearly).
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ __all__ = ["NewtonOutcome", "projected_newton"]
 _ARMIJO = 1e-4
 _DECREMENT = 1e-13
 _MAX_BACKTRACK = 30
+_SWITCH = 0.25
 
 
 @dataclass(frozen=True)
@@ -42,26 +48,41 @@ def projected_newton(
     tol: float,
     max_iter: int,
     t_end: float = float("inf"),
+    fgh_exact: Callable[[np.ndarray], tuple[float, np.ndarray, np.ndarray]] | None = None,
 ) -> NewtonOutcome:
     """Minimise f on lo ≤ z ≤ hi from z0; stop when ‖z − P(z − ∇f)‖∞ ≤ tol.
 
-    ``fgh(z) -> (f, g, H)``; ``fval(z) -> f``.  ``t_end`` is a ``time.perf_counter()``
-    deadline checked once per iteration and per backtracking step.
+    ``fgh(z) -> (f, g, H)``; ``fval(z) -> f``; ``fgh_exact``: see the module docstring.
+    ``t_end`` is a ``time.perf_counter()`` deadline checked once per iteration and per
+    backtracking step.
     """
     z = np.clip(np.asarray(z0, float), lo, hi)
     f, g, H = fgh(z)
     f = float(f)
     if not np.isfinite(f) or not np.all(np.isfinite(g)):
         return NewtonOutcome(z, f, 0, "failed", "objective or gradient not finite at the start")
+    pg_prev, active_prev = float("inf"), None
     for it in range(1, max_iter + 1):
-        pg = z - np.clip(z - g, lo, hi)
-        pg_norm = float(np.max(np.abs(pg))) if pg.size else 0.0
+        pg_norm = _proj_grad(z, g, lo, hi)
         if pg_norm <= tol:
             return NewtonOutcome(z, f, it - 1, "optimal")
         if time.perf_counter() > t_end:
             return NewtonOutcome(z, f, it - 1, "deadline", "deadline reached")
-        eps = min(1e-3, pg_norm)
-        active = ((z <= lo + eps) & (g > 0)) | ((z >= hi - eps) & (g < 0))
+        active = _active(z, g, lo, hi, pg_norm)
+        # the local rate is GN's only once the active set has settled: switch when it holds
+        # still and the projected gradient shrinks less than 1/_SWITCH-fold
+        if (fgh_exact is not None and active_prev is not None
+                and np.array_equal(active, active_prev) and pg_norm > _SWITCH * pg_prev):
+            fgh, fgh_exact = fgh_exact, None
+            f, g, H = fgh(z)
+            f = float(f)
+            if not np.isfinite(f) or not np.all(np.isfinite(g)):
+                return NewtonOutcome(z, f, it - 1, "failed", "objective or gradient not finite")
+            pg_norm = _proj_grad(z, g, lo, hi)
+            if pg_norm <= tol:
+                return NewtonOutcome(z, f, it - 1, "optimal")
+            active = _active(z, g, lo, hi, pg_norm)
+        pg_prev, active_prev = pg_norm, active
         free = ~active
         d = -g.copy()
         convex = True
@@ -108,7 +129,18 @@ def projected_newton(
         f = float(f)
         if not np.isfinite(f) or not np.all(np.isfinite(g)):
             return NewtonOutcome(z, f, it, "failed", "objective or gradient not finite")
-    pg = z - np.clip(z - g, lo, hi)
-    if pg.size == 0 or float(np.max(np.abs(pg))) <= tol:
+    if _proj_grad(z, g, lo, hi) <= tol:
         return NewtonOutcome(z, f, max_iter, "optimal")
     return NewtonOutcome(z, f, max_iter, "failed", f"no convergence in {max_iter} iterations")
+
+
+def _active(z: np.ndarray, g: np.ndarray, lo: np.ndarray, hi: np.ndarray, pg_norm: float
+            ) -> np.ndarray:
+    """The ε-active set: at (within ε of) a bound with the gradient pushing outward."""
+    eps = min(1e-3, pg_norm)
+    return ((z <= lo + eps) & (g > 0)) | ((z >= hi - eps) & (g < 0))
+
+
+def _proj_grad(z: np.ndarray, g: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> float:
+    """‖z − P(z − g)‖∞, the optimality measure (0 for no variables)."""
+    return float(np.max(np.abs(z - np.clip(z - g, lo, hi)))) if z.size else 0.0

@@ -1,4 +1,11 @@
-"""Objective, gradient and exact Hessian of the OCP by structured second-order forward mode.
+"""Objective, gradient and Hessian of the OCP by structured forward mode.
+
+Two Hessians: ``exact`` (second-order forward mode, below) and ``gauss_newton``.  The OCP is a
+least-squares problem, f = Σ w_j d_j(z)² + Σ r_i z_i², so 2 Σ w_j ∇d_j ∇d_jᵀ + 2 diag(r) (the
+Gauss-Newton matrix) needs first derivatives only: the jets carry 1 + n_z columns instead
+of 1 + n_z + n_z(n_z+1)/2 (≈ 3× less work at n_z = 4), it is positive semi-definite, and
+near an optimum with small deviations it is the exact Hessian but for Σ w_j d_j ∇²d_j.
+Gradient and objective are exact in both, so both stop at the same optimality test.
 
 Generic reverse-then-forward AD (``jacobian(gradient(f))``) sweeps the whole mean path ~15
 times, one matrix-vector product per direction.  Here every intermediate vector carries its
@@ -21,7 +28,7 @@ from model_store.mean_path import ACTIVATIONS, Dense
 
 from .problem import FeedforwardProblem
 
-__all__ = ["structured_functions"]
+__all__ = ["HESSIANS", "structured_functions"]
 
 # a column label: ("v",) value, ("d", i) ∂/∂z_i, ("h", i, j) ∂²/∂z_i∂z_j with i ≤ j
 Label = tuple
@@ -72,13 +79,14 @@ def _activation_derivatives(name: str, n: int) -> ca.Function:
     return _ACT_CACHE[key]
 
 
-def _activate(name: str, a: _Jet) -> _Jet:
+def _activate(name: str, a: _Jet, second: bool) -> _Jet:
     if name == "identity":
         return a
     n = a.M.shape[0]
     s, d1, d2 = _activation_derivatives(name, n)(a.value)
     dirs = [lb[1] for lb in a.labels if lb[0] == "d"]
-    pairs = {(i, j) for i in dirs for j in dirs if i <= j} | {lb[1:] for lb in a.labels if lb[0] == "h"}
+    pairs = ({(i, j) for i in dirs for j in dirs if i <= j}
+             | {lb[1:] for lb in a.labels if lb[0] == "h"}) if second else set()
     labels: list[Label] = [("v",)] + [("d", i) for i in dirs] + [("h", i, j) for i, j in sorted(pairs)]
     cols = [s] + [d1 * a.col(("d", i)) for i in dirs]
     for i, j in sorted(pairs):
@@ -92,15 +100,23 @@ def _activate(name: str, a: _Jet) -> _Jet:
     return _Jet(ca.horzcat(*cols), labels)
 
 
-def _mlp(layers: list[Dense], x: _Jet) -> _Jet:
+def _mlp(layers: list[Dense], x: _Jet, second: bool) -> _Jet:
     for L in layers:
-        x = _activate(L.activation, _affine(L.W, L.b, x))
+        x = _activate(L.activation, _affine(L.W, L.b, x), second)
     return x
 
 
-def structured_functions(problem: FeedforwardProblem, prefix: str) -> list[ca.Function]:
-    """``<prefix>_fgh(z, p) -> (f, ∇f, ∇²f)`` by structured second-order forward mode
-    (dense outputs; the Hessian column-major n_z × n_z)."""
+HESSIANS = ("gauss_newton", "exact")
+
+
+def structured_functions(problem: FeedforwardProblem, prefix: str,
+                         hessian: str = "exact", *, name: str | None = None) -> list[ca.Function]:
+    """``<prefix>_fgh(z, p) -> (f, ∇f, H)`` (or ``name``) by structured forward mode (dense
+    outputs; H column-major n_z × n_z): H = ∇²f (``hessian="exact"``) or the Gauss-Newton
+    matrix (``"gauss_newton"``)."""
+    if hessian not in HESSIANS:
+        raise ValueError(f"hessian must be one of {HESSIANS}, got {hessian!r}")
+    second = hessian == "exact"
     pr = problem
     z = ca.MX.sym("z", pr.n_z)
     p = ca.MX.sym("p", pr.n_p)
@@ -121,10 +137,10 @@ def structured_functions(problem: FeedforwardProblem, prefix: str) -> list[ca.Fu
                 dx.append(ca.DM(e / w.x_std))
         xn = (x - ca.DM(w.x_mean)) / ca.DM(w.x_std)
         cols = [xn, *dx]
-        u = _mlp(w.encoder, _Jet(ca.horzcat(*cols), labels))
+        u = _mlp(w.encoder, _Jet(ca.horzcat(*cols), labels), second)
         kh = _Jet(ca.mtimes(ca.DM(w.K), h.M), h.labels)
         h = _add(u, kh)
-        y = _mlp(w.head, h)
+        y = _mlp(w.head, h, second)
         ys[ls] = _Jet(y.M * ca.repmat(ca.DM(w.y_std), 1, len(y.labels)), y.labels)
         ys[ls] = _Jet(ca.horzcat(ys[ls].M[:, 0] + ca.DM(w.y_mean), ys[ls].M[:, 1:]), y.labels) \
             if len(y.labels) > 1 else _Jet(ys[ls].M + ca.DM(w.y_mean), y.labels)
@@ -162,5 +178,5 @@ def structured_functions(problem: FeedforwardProblem, prefix: str) -> list[ca.Fu
         for j in range(i):
             H[i][j] = H[j][i]
     Hm = ca.vertcat(*[ca.horzcat(*row) for row in H]) if nz else ca.MX(0, 0)
-    return [ca.Function(f"{prefix}_fgh", [z, p], [f, ca.densify(ca.vertcat(*g)) if nz else ca.MX(0, 1),
+    return [ca.Function(name or f"{prefix}_fgh", [z, p], [f, ca.densify(ca.vertcat(*g)) if nz else ca.MX(0, 1),
                                                  ca.densify(Hm)], ["z", "p"], ["f", "g", "H"])]

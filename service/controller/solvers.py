@@ -32,36 +32,50 @@ class SolveOutcome:
     message: str = ""
 
 
-def fast_functions(problem: FeedforwardProblem, prefix: str) -> list[ca.Function]:
-    """The fast path's functions: ``<prefix>_fgh`` (structured exact Hessian), ``<prefix>_f``
-    and ``<prefix>_dev``."""
-    return structured_functions(problem, prefix) + problem.ad_functions(prefix)[1:]
+def fast_functions(problem: FeedforwardProblem, prefix: str,
+                   hessian: str = "gauss_newton") -> list[ca.Function]:
+    """The fast path's functions: ``<prefix>_fgh`` (structured forward mode; ``hessian``:
+    ``gauss_newton`` or ``exact``), ``<prefix>_f``, ``<prefix>_dev`` and, with Gauss-Newton,
+    ``<prefix>_fghx`` (the exact Hessian, for problems where GN converges slowly)."""
+    fns = structured_functions(problem, prefix, hessian) + problem.ad_functions(prefix)[1:]
+    if hessian == "gauss_newton":
+        fns += structured_functions(problem, prefix, "exact", name=f"{prefix}_fghx")
+    return fns
 
 
 class FastEvaluator:
-    """Objective, gradient, exact Hessian and deviations of one problem for one thread.
+    """Objective, gradient, Hessian and deviations of one problem for one thread: ``fgh``
+    (Gauss-Newton or exact, as built) and, with Gauss-Newton, ``fgh_exact``.
 
     Backed by a compiled library (ctypes, no CasADi objects at call time) or, when no
     compiler was available, by the uncompiled CasADi SX functions.
     """
 
     def __init__(self, problem: FeedforwardProblem, prefix: str, *, library: Path | None,
-                 functions: list[ca.Function] | None = None) -> None:
+                 functions: list[ca.Function] | None = None, hessian: str = "gauss_newton") -> None:
         self.problem, self.prefix, self.library = problem, prefix, library
         nz, npar, nq = problem.n_z, problem.n_p, problem.n_q
+        self._fghx: CompiledFunction | None = None
         if library is not None:
             lib = ctypes.CDLL(str(library))
             self._fgh = CompiledFunction(lib, f"{prefix}_fgh", [nz, npar], [1, nz, nz * nz])
             self._f = CompiledFunction(lib, f"{prefix}_f", [nz, npar], [1])
             self._dev = CompiledFunction(lib, f"{prefix}_dev", [nz, npar], [nq])
+            if hasattr(lib, f"{prefix}_fghx"):
+                self._fghx = CompiledFunction(lib, f"{prefix}_fghx", [nz, npar], [1, nz, nz * nz])
             self.compiled = True
         else:
-            fns = functions if functions is not None else fast_functions(problem, prefix)
+            fns = functions if functions is not None else fast_functions(problem, prefix, hessian)
             # a private copy: CasADi function objects are not shared across threads
             self._cfns = [ca.Function.deserialize(fn.serialize()) for fn in fns]
             self.compiled = False
 
     native: ctypes.CDLL | None = None  # the compiled Newton loop (newton.c), if available
+
+    @property
+    def has_exact_fallback(self) -> bool:
+        """True when ``fgh`` is Gauss-Newton and the exact Hessian is there to switch to."""
+        return self._fghx is not None if self.compiled else len(self._cfns) > 3
 
     def clone(self) -> FastEvaluator:
         if self.compiled:
@@ -69,14 +83,18 @@ class FastEvaluator:
             new.problem, new.prefix, new.library, new.compiled = (
                 self.problem, self.prefix, self.library, True)
             new._fgh, new._f, new._dev = self._fgh.clone(), self._f.clone(), self._dev.clone()
+            new._fghx = self._fghx.clone() if self._fghx is not None else None
             new.native = self.native
             return new
         return FastEvaluator(self.problem, self.prefix, library=None, functions=self._cfns)
 
+    def _compiled_fns(self) -> list[CompiledFunction]:
+        return [fn for fn in (self._fgh, self._f, self._fghx) if fn is not None]
+
     def native_capable(self) -> bool:
         """newton.c's limits: ≤ 32 decisions, ≤ 256 argument slots of the generated code."""
         return (self.compiled and self.problem.n_z <= 32
-                and max(self._fgh.n_arg, self._fgh.n_res, self._f.n_arg, self._f.n_res) <= 256)
+                and max(max(fn.n_arg, fn.n_res) for fn in self._compiled_fns()) <= 256)
 
     def newton_native(self, p: np.ndarray, z0: np.ndarray, lo: np.ndarray, hi: np.ndarray, *,
                       tol: float, max_iter: int, budget_s: float) -> NewtonOutcome:
@@ -84,6 +102,7 @@ class FastEvaluator:
         fn = self.native.ff_newton
         fgh, iw1, w1 = self._fgh.pointers
         fv, iw2, w2 = self._f.pointers
+        fx, iw3, w3 = self._fghx.pointers if self._fghx is not None else (None, None, None)
         p = np.ascontiguousarray(p, float)
         lo = np.ascontiguousarray(lo, float)
         hi = np.ascontiguousarray(hi, float)
@@ -91,18 +110,26 @@ class FastEvaluator:
         f = ctypes.c_double()
         it = ctypes.c_int()
         why = ctypes.c_int()
-        rc = fn(fgh, iw1, w1, fv, iw2, w2, p.ctypes.data, len(z), lo.ctypes.data, hi.ctypes.data,
-                z.ctypes.data, tol, max_iter, budget_s if np.isfinite(budget_s) else -1.0,
+        rc = fn(fgh, iw1, w1, fv, iw2, w2, fx, iw3, w3, p.ctypes.data, len(z), lo.ctypes.data,
+                hi.ctypes.data, z.ctypes.data, tol, max_iter,
+                budget_s if np.isfinite(budget_s) else -1.0,
                 ctypes.byref(f), ctypes.byref(it), ctypes.byref(why))
         status = {0: "optimal", 1: "deadline"}.get(rc, "failed")
         return NewtonOutcome(z, f.value, it.value, status, _NATIVE_REASONS.get((rc, why.value), ""))
 
     def fgh(self, z: np.ndarray, p: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+        return self._eval_fgh(self._fgh if self.compiled else self._cfns[0], z, p)
+
+    def fgh_exact(self, z: np.ndarray, p: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+        """The exact-Hessian fgh (only where :attr:`has_exact_fallback`)."""
+        return self._eval_fgh(self._fghx if self.compiled else self._cfns[3], z, p)
+
+    def _eval_fgh(self, fn, z: np.ndarray, p: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
         nz = self.problem.n_z
         if self.compiled:
-            f, g, H = self._fgh(z, p)
+            f, g, H = fn(z, p)
             return float(f[0]), g.copy(), H.reshape(nz, nz, order="F").copy()
-        f, g, H = self._cfns[0](z, p)
+        f, g, H = fn(z, p)
         return float(f), np.asarray(g, float).ravel(), np.asarray(H, float).reshape(nz, nz)
 
     def f(self, z: np.ndarray, p: np.ndarray) -> float:
@@ -127,7 +154,7 @@ _NATIVE_REASONS = {
 def load_native_newton(path: Path) -> ctypes.CDLL:
     lib = ctypes.CDLL(str(path))
     vp, ci, cd = ctypes.c_void_p, ctypes.c_int, ctypes.c_double
-    lib.ff_newton.argtypes = [vp, vp, vp, vp, vp, vp, vp, ci, vp, vp, vp, cd, ci, cd,
+    lib.ff_newton.argtypes = [vp, vp, vp, vp, vp, vp, vp, vp, vp, vp, ci, vp, vp, vp, cd, ci, cd,
                               ctypes.POINTER(cd), ctypes.POINTER(ci), ctypes.POINTER(ci)]
     lib.ff_newton.restype = ci
     return lib
@@ -153,8 +180,9 @@ def fast_solve(ev: FastEvaluator, p: np.ndarray, lo: np.ndarray, hi: np.ndarray,
             out = ev.newton_native(p, z0, lo, hi, tol=tol, max_iter=max_iter,
                                    budget_s=max(t_end - time.perf_counter(), 0.0))
         else:
+            exact = (lambda z: ev.fgh_exact(z, p)) if ev.has_exact_fallback else None
             out = projected_newton(lambda z: ev.fgh(z, p), lambda z: ev.f(z, p), z0, lo, hi,
-                                   tol=tol, max_iter=max_iter, t_end=t_end)
+                                   tol=tol, max_iter=max_iter, t_end=t_end, fgh_exact=exact)
         total += out.iterations
         cand = SolveOutcome(out.z, out.f, total, out.status, out.message)
         if s == 0 and out.status != "optimal":

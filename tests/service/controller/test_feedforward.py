@@ -287,6 +287,40 @@ def test_structured_hessian_equals_generic_ad(r2r, k, targets):
             assert np.max(np.abs(a - b)) <= 1e-12 * max(1.0, np.max(np.abs(b)))
 
 
+@pytest.mark.parametrize("k", [1, 2])
+def test_gauss_newton_matrix_is_two_jt_w_j(r2r, k):
+    """The Gauss-Newton fgh: f and ∇f exact (as generic AD), H = 2 JᵀWJ + 2 diag(r) from the
+    Jacobian J of the deviations (CasADi AD), and positive semi-definite."""
+    import casadi as ca
+
+    from service.controller.problem import FeedforwardProblem
+    from service.controller.second_order import structured_functions
+
+    schema, mp = r2r
+    pr = FeedforwardProblem(mp, schema, k, schema.n_stages - k, {}, {})
+    gn = structured_functions(pr, "g", "gauss_newton")[0]
+    ad = pr.ad_functions("a")[0]
+    z, p, _, d = pr.expressions(ca.MX)
+    jac = ca.Function("dev_jacobian", [z, p], [ca.densify(ca.jacobian(d, z))])
+    sy = np.array([q.scale for q in pr.qualities])
+    rng = np.random.default_rng(10 + k)
+    nom = np.concatenate([[NOMINAL[ls - 1][n] for n in schema.stage(ls).input_names] for ls in pr.stages])
+    for _ in range(3):
+        qw, rw = rng.random(pr.n_q), 1e-3 * np.ones(pr.n_z)
+        p_ = np.concatenate([rng.normal(size=pr.latent_dim), nom, 1e5 + 50 * rng.normal(size=pr.n_q),
+                             qw, rw])
+        z_ = rng.uniform(-0.7, 0.7, pr.n_z)
+        f, g, H = (np.asarray(v) for v in gn(z_, p_))
+        fa, ga, Ha = (np.asarray(v) for v in ad(z_, p_))
+        assert abs(f - fa).max() <= 1e-12 * max(1.0, abs(fa).max())
+        assert abs(g - ga).max() <= 1e-12 * max(1.0, abs(ga).max())
+        J = np.asarray(jac(z_, p_))
+        want = 2 * J.T @ np.diag(qw / sy**2) @ J + 2 * np.diag(rw)
+        assert abs(H - want).max() <= 1e-10 * max(1.0, abs(want).max())
+        assert abs(H - Ha).max() > 1e-9 * abs(Ha).max()  # not the exact Hessian
+        assert np.linalg.eigvalsh(H).min() >= -1e-12 * abs(H).max()
+
+
 def test_a_horizon_without_controllable_inputs_returns_predictions_only(cache_dir):
     schema, mp, nominal = linear_toy(fixed=(2,), track=True)
     short = _ctl(schema, mp, nominal, cache_dir, horizon=1)  # stage 2 only: nothing to decide
