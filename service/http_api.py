@@ -194,7 +194,7 @@ async def post_stage_measurements(
         body = MeasurementRequest.model_validate_json(raw)
     except ValidationError as e:
         raise ServiceError(422, **pydantic_error(e.errors(), where="body")) from None
-    if rt.offload_http:  # the store does blocking network I/O: keep it off the event loop
+    if rt.offload:  # the store does blocking network I/O: keep it off the event loop
         out = await run_in_threadpool(rt.engine.post, k, body,
                                       idempotency_key=idempotency_key, api="http")
     else:  # in-process store: the sub-millisecond CPU work is cheaper than a thread hop

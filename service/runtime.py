@@ -60,8 +60,8 @@ class ServiceRuntime:
                               controller_config_path=settings.controller_config,
                               metrics=self.metrics)
         self.engine = ControlEngine(self.slot, self.store, self.metrics, lines=settings.lines)
-        self.offload_http = settings.http_offload == "always" or (
-            settings.http_offload == "auto" and settings.state_backend != "memory")
+        self.offload = settings.offload == "always" or (
+            settings.offload == "auto" and settings.state_backend != "memory")
         self.draining = False
         self.started_at = time.monotonic()
         self.ready_at: float | None = None

@@ -31,7 +31,7 @@ log = logging.getLogger("koopline.service")
 
 def serve(settings: ServiceSettings) -> int:
     """Run both servers until a signal stops them; returns the exit status."""
-    from service.grpc_api.server import build_server
+    from service.grpc_api.server import GrpcServer
     from service.http_api import create_app
 
     configure_logging(settings.log_level)
@@ -47,8 +47,8 @@ def serve(settings: ServiceSettings) -> int:
         log.error("cannot start: %s", e)
         stop_logging()
         raise ValueError(str(e)) from None  # the CLI prints it as one line, exit status 2
-    grpc_server, grpc_port = build_server(runtime)
-    grpc_server.start()
+    grpc_server = GrpcServer(runtime)
+    grpc_port = grpc_server.start()
     app = create_app(runtime)
     config = uvicorn.Config(app, host=settings.host, port=settings.http_port, loop="uvloop",
                             http="httptools", lifespan="on", log_config=None, access_log=False,
@@ -60,7 +60,7 @@ def serve(settings: ServiceSettings) -> int:
         server.run()
     finally:
         runtime.begin_drain()
-        grpc_server.stop(grace=5.0).wait(10.0)
+        grpc_server.stop(grace=5.0)
         runtime.close()
         log.info("stopped")
         stop_logging()

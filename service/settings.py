@@ -51,10 +51,12 @@ class ServiceSettings(BaseSettings):
     host: str = Field(default="127.0.0.1", description="bind address of both servers")
     http_port: int = Field(default=8000, ge=0, le=65535)
     grpc_port: int = Field(default=50051, ge=0, le=65535)
-    http_offload: Literal["auto", "always", "never"] = Field(
-        default="auto", description="run stage posts in worker threads: 'auto' = when the "
-        "state store does network I/O (Redis); inline on the event loop otherwise")
-    grpc_workers: int = Field(default=4, ge=1, le=256, description="gRPC thread-pool size")
+    offload: Literal["auto", "always", "never"] = Field(
+        default="auto", description="run stage posts (HTTP and gRPC) in worker threads: "
+        "'auto' = when the state store does network I/O (Redis); inline on the servers' "
+        "event loops otherwise")
+    grpc_workers: int = Field(default=4, ge=1, le=256,
+                              description="gRPC worker threads for offloaded stage posts")
     switch_interval_ms: float = Field(
         default=1.0, gt=0, description="Python's thread switch interval, ms: the longest a "
         "CPU-bound thread (a solve) holds the GIL against the event loop or a gRPC worker "

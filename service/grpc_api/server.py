@@ -1,13 +1,21 @@
 """The gRPC server: ``koopline.v1.QualityControl`` + ``grpc.health.v1`` + reflection.
 
-A synchronous ``grpc.server`` with a thread pool, over the same
+A ``grpc.aio`` server on an asyncio loop of its own thread, over the same
 :class:`~service.runtime.ServiceRuntime` (and so the same engine, store and model) as the
-HTTP API.  Health reports NOT_SERVING until the model is warm and again while draining.
+HTTP API.  As on the HTTP side, a stage post runs inline on the loop when the state store is
+in-process (sub-millisecond CPU work: cheaper than a hop to a worker thread; measured: p99
+3.1-3.9 ms end to end with the thread-pool server) and on ``grpc_workers`` worker threads
+when the store does network I/O (Redis).  Health reports NOT_SERVING until the model is warm
+and again while draining.
 """
 
 from __future__ import annotations
 
+import asyncio
+import contextvars
+import functools
 import logging
+import threading
 import time
 from concurrent import futures
 
@@ -22,7 +30,7 @@ from service.grpc_api.codegen import stubs
 from service.logs import new_request_id, request_id_var
 from service.runtime import ServiceRuntime
 
-__all__ = ["SERVICE_NAME", "build_server", "request_from_proto", "response_to_proto"]
+__all__ = ["SERVICE_NAME", "GrpcServer", "request_from_proto", "response_to_proto"]
 
 log = logging.getLogger("koopline.service")
 
@@ -76,16 +84,17 @@ def response_to_proto(r: MeasurementResponse):
 
 
 class QualityControlServicer(pb2_grpc.QualityControlServicer):
-    def __init__(self, runtime: ServiceRuntime) -> None:
+    def __init__(self, runtime: ServiceRuntime, workers: futures.Executor | None) -> None:
         self.rt = runtime
+        self.workers = workers  # None: run the post inline on the loop
 
     def _authorise(self, md: dict) -> None:
         if self.rt.settings.auth != "off":
             check_bearer(md.get("authorization"), self.rt.api_tokens, field="authorization")
 
-    def PostMeasurements(self, request, context):  # noqa: N802 - gRPC method name
+    async def PostMeasurements(self, request, context):  # noqa: N802 - gRPC method name
         t0 = time.perf_counter()
-        md = {k: v for k, v in context.invocation_metadata() if isinstance(v, str)}
+        md = {k: v for k, v in (context.invocation_metadata() or ()) if isinstance(v, str)}
         token = request_id_var.set(new_request_id(md.get("x-request-id")))
         code = grpc.StatusCode.OK
         try:
@@ -95,8 +104,13 @@ class QualityControlServicer(pb2_grpc.QualityControlServicer):
                 req = MeasurementRequest.model_validate(body)
             except ValidationError as e:
                 raise ServiceError(422, **pydantic_error(e.errors())) from None
-            out = self.rt.engine.post(k, req, idempotency_key=md.get("idempotency-key"),
-                                      api="grpc")
+            post = functools.partial(self.rt.engine.post, k, req,
+                                     idempotency_key=md.get("idempotency-key"), api="grpc")
+            if self.workers is None:
+                out = post()
+            else:  # the worker sees this call's request id (log lines)
+                ctx = contextvars.copy_context()
+                out = await asyncio.get_running_loop().run_in_executor(self.workers, ctx.run, post)
             if out.replayed:
                 context.set_trailing_metadata((("idempotent-replayed", "true"),))
             return response_to_proto(out.response)
@@ -108,14 +122,14 @@ class QualityControlServicer(pb2_grpc.QualityControlServicer):
             if e.body.expected_stage is not None:
                 trailing.append(("koopline-expected-stage", str(e.body.expected_stage)))
             context.set_trailing_metadata(tuple(trailing))
-            context.abort(code, e.body.message)
+            await context.abort(code, e.body.message)
         except Exception:
             if code is not grpc.StatusCode.OK:  # context.abort above raised: pass it on
                 raise
             code = grpc.StatusCode.INTERNAL
             log.exception("unhandled error in PostMeasurements")
-            context.abort(code, "internal error (logged with this call's request id); "
-                          "nothing was stored")
+            await context.abort(code, "internal error (logged with this call's request id); "
+                                "nothing was stored")
         finally:
             dt = time.perf_counter() - t0
             self.rt.metrics.grpc_duration.labels("PostMeasurements", code.name).observe(dt)
@@ -126,29 +140,106 @@ class QualityControlServicer(pb2_grpc.QualityControlServicer):
             request_id_var.reset(token)
 
 
-def build_server(runtime: ServiceRuntime) -> tuple[grpc.Server, int]:
-    """A started-able gRPC server bound to the settings' host/port; returns (server, port)."""
-    s = runtime.settings
-    server = grpc.server(
-        futures.ThreadPoolExecutor(max_workers=s.grpc_workers, thread_name_prefix="koopline-grpc"),
-        options=[("grpc.max_receive_message_length", s.max_body_bytes),
-                 ("grpc.so_reuseport", 0)])
-    pb2_grpc.add_QualityControlServicer_to_server(QualityControlServicer(runtime), server)
-    health_servicer = health.HealthServicer(experimental_non_blocking=True)
-    health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
+class GrpcServer:
+    """The gRPC server of one process, on its own thread and asyncio loop.
 
-    def set_health(ready: bool) -> None:
-        st = health_pb2.HealthCheckResponse.SERVING if ready else \
-            health_pb2.HealthCheckResponse.NOT_SERVING
-        health_servicer.set("", st)
-        health_servicer.set(SERVICE_NAME, st)
+    :meth:`start` binds the port (raising OSError when it cannot) and serves, reporting
+    health NOT_SERVING until the runtime is ready; :meth:`stop` finishes in-flight calls
+    within a grace period and joins the thread.
+    """
 
-    runtime.on_readiness(set_health)
-    reflection.enable_server_reflection(
-        (SERVICE_NAME, health_pb2.DESCRIPTOR.services_by_name["Health"].full_name,
-         reflection.SERVICE_NAME), server)
-    host = s.host if ":" not in s.host else f"[{s.host}]"
-    port = server.add_insecure_port(f"{host}:{s.grpc_port}")
-    if port == 0:
-        raise OSError(f"cannot bind the gRPC port {s.host}:{s.grpc_port}")
-    return server, port
+    def __init__(self, runtime: ServiceRuntime) -> None:
+        self.rt = runtime
+        self.port: int | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._server: grpc.aio.Server | None = None
+        self._thread: threading.Thread | None = None
+        self._started = threading.Event()
+        self._error: BaseException | None = None
+        self._workers = (futures.ThreadPoolExecutor(runtime.settings.grpc_workers,
+                                                    thread_name_prefix="koopline-grpc")
+                         if runtime.offload else None)
+
+    def start(self) -> int:
+        """Bind and serve; returns the bound port."""
+        self._thread = threading.Thread(target=self._run, name="koopline-grpc-loop", daemon=True)
+        self._thread.start()
+        self._started.wait()
+        if self._error is not None:
+            self._thread.join()
+            raise self._error
+        assert self.port is not None
+        return self.port
+
+    def stop(self, grace: float = 5.0) -> None:
+        """Stop accepting calls, let in-flight ones finish for up to ``grace`` s, then stop."""
+        if self._loop is None or self._server is None or self._thread is None:
+            return
+        fut = asyncio.run_coroutine_threadsafe(self._server.stop(grace), self._loop)
+        try:
+            fut.result(grace + 5.0)
+        except (futures.TimeoutError, RuntimeError):
+            log.warning("gRPC server did not stop within %.0f s", grace + 5.0)
+        self._loop.call_soon_threadsafe(self._loop.stop)
+        self._thread.join(5.0)
+        if self._workers is not None:
+            self._workers.shutdown(wait=False, cancel_futures=True)
+
+    def _run(self) -> None:
+        loop = asyncio.new_event_loop()
+        asyncio.set_event_loop(loop)
+        try:
+            loop.run_until_complete(self._serve())
+        except BaseException as e:  # noqa: BLE001 - handed to start()'s caller
+            self._error = e
+            self._started.set()
+            loop.close()
+            return
+        self._loop = loop
+        self._started.set()
+        try:
+            loop.run_forever()
+        finally:
+            loop.close()
+
+    async def _serve(self) -> None:
+        s = self.rt.settings
+        server = grpc.aio.server(options=[("grpc.max_receive_message_length", s.max_body_bytes),
+                                          ("grpc.so_reuseport", 0)])
+        pb2_grpc.add_QualityControlServicer_to_server(
+            QualityControlServicer(self.rt, self._workers), server)
+        health_servicer = health.aio.HealthServicer()
+        health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
+        loop = asyncio.get_running_loop()
+
+        async def set_health(ready: bool) -> None:
+            st = health_pb2.HealthCheckResponse.SERVING if ready else \
+                health_pb2.HealthCheckResponse.NOT_SERVING
+            await health_servicer.set("", st)
+            await health_servicer.set(SERVICE_NAME, st)
+
+        await set_health(self.rt.is_ready())  # before the port opens: never a stale SERVING
+
+        def on_readiness(ready: bool) -> None:  # called from any thread
+            if loop.is_closed():
+                return
+            fut = asyncio.run_coroutine_threadsafe(set_health(ready), loop)
+            if threading.current_thread() is not self._thread:
+                try:
+                    fut.result(5.0)  # the change is visible when the caller goes on
+                except (futures.TimeoutError, RuntimeError):
+                    log.warning("gRPC health not updated to %s", "SERVING" if ready else "NOT_SERVING")
+
+        self.rt.on_readiness(on_readiness)
+        reflection.enable_server_reflection(
+            (SERVICE_NAME, health_pb2.DESCRIPTOR.services_by_name["Health"].full_name,
+             reflection.SERVICE_NAME), server)
+        host = s.host if ":" not in s.host else f"[{s.host}]"
+        try:
+            port = server.add_insecure_port(f"{host}:{s.grpc_port}")
+        except RuntimeError as e:  # grpc.aio raises where the sync server returned 0
+            raise OSError(f"cannot bind the gRPC port {s.host}:{s.grpc_port}: {e}") from None
+        if port == 0:
+            raise OSError(f"cannot bind the gRPC port {s.host}:{s.grpc_port}")
+        await server.start()
+        self._server, self.port = server, port
