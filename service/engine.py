@@ -230,13 +230,22 @@ def _smoke_test(m: ServedModel) -> None:
 # the stage post
 # --------------------------------------------------------------------------------------
 
-@dataclass(frozen=True)
+@dataclass
 class PostResult:
-    """An answer: the response, its JSON body (stored for replays), and whether replayed."""
+    """An answer: the response, its JSON body (stored for replays), and whether replayed.
+
+    The body is serialised on first use (HTTP answers, idempotency records): a gRPC post
+    without an Idempotency-Key never needs it."""
 
     response: MeasurementResponse
-    body: str
+    _body: str | None
     replayed: bool
+
+    @property
+    def body(self) -> str:
+        if self._body is None:
+            self._body = self.response.model_dump_json()
+        return self._body
 
 
 def _check_values(schema: StageSchema, k: int, values: dict[str, float], *, where: str,
@@ -305,10 +314,10 @@ class ControlEngine:
         try:
             out = self._post(k, req, idempotency_key)
         except ServiceError as e:
-            self.metrics.measurements.labels(api, stage_label, e.code).inc()
+            self.metrics.child(self.metrics.measurements, api, stage_label, e.code).inc()
             raise
-        self.metrics.measurements.labels(api, stage_label,
-                                         "replayed" if out.replayed else "ok").inc()
+        self.metrics.child(self.metrics.measurements, api, stage_label,
+                           "replayed" if out.replayed else "ok").inc()
         return out
 
     def _post(self, k: int, req: MeasurementRequest, idem_key: str | None) -> PostResult:
@@ -428,8 +437,9 @@ class ControlEngine:
                                     for name, d in deltas.items()}
             for j, without in res.predicted_without.items():
                 with_ = res.predicted_with.get(j, {})
-                deviation[int(j)] = {q: PredictedDeviation(without=float(v), with_=float(with_[q]))
-                                     for q, v in without.items()}
+                deviation[int(j)] = {
+                    q: PredictedDeviation(without=float(v), with_=float(with_[q]))
+                    for q, v in without.items()}
             solver = SolverReport(status=res.status, iterations=int(res.iterations),
                                   solve_ms=float(res.solve_s) * 1e3)
             deadline_met, fallback = bool(res.deadline_met), bool(res.fallback)
@@ -441,18 +451,18 @@ class ControlEngine:
             product_id=pid, line_id=req.line_id, stage=k, model_version=model.version,
             timestamp=ts, commands=commands, predicted_deviation=deviation, solver=solver,
             deadline_met=deadline_met, fallback=fallback)
-        body = resp.model_dump_json()
-        record = StageRecord(stage=k, timestamp=ts, model_version=model.version,
-                             measurements=dict(req.measurements), quality=measured,
-                             predicted_quality=predicted, commands=commands, solver=solver,
-                             fallback=fallback)
+        body = resp.model_dump_json() if idem_key is not None else None
+        record = StageRecord(
+            stage=k, timestamp=ts, model_version=model.version,
+            measurements=dict(req.measurements), quality=measured, predicted_quality=predicted,
+            commands=commands, solver=solver, fallback=fallback)
         new_state = ProductState(
             line_id=req.line_id, product_id=pid, model_version=model.version, last_stage=k,
             latent=[float(v) for v in h],
             stages=[*(state.stages if state is not None else []), record])
         commit = Commit(state=new_state, expected_rev=rev, stage=k,
                         stage_inputs=dict(req.measurements), idempotency_key=idem_key,
-                        idempotency=IdempotencyRecord(fp, body) if idem_key else None)
+                        idempotency=IdempotencyRecord(fp, body) if body is not None else None)
         return commit, PostResult(resp, body, False)
 
     def _nominal(self, model: ServedModel, req: MeasurementRequest, k: int
@@ -480,7 +490,7 @@ class ControlEngine:
             known.update(rec.quality)
         for q in schema.stage(k).qualities:
             if q.name in measured and q.target.kind == "track" and q.target.quality in known:
-                self.metrics.measured_deviation.labels(str(k), q.name).set(
+                self.metrics.child(self.metrics.measured_deviation, str(k), q.name).set(
                     measured[q.name] - known[q.target.quality])
 
     def _record_metrics(self, k: int, resp: MeasurementResponse) -> None:
@@ -488,17 +498,17 @@ class ControlEngine:
         if resp.solver.status == "none":
             return
         st = str(k)
-        m.solve_duration.labels(st).observe(resp.solver.solve_ms / 1e3)
-        m.solver_iterations.labels(st).observe(resp.solver.iterations)
-        m.solves.labels(st, resp.solver.status).inc()
+        m.child(m.solve_duration, st).observe(resp.solver.solve_ms / 1e3)
+        m.child(m.solver_iterations, st).observe(resp.solver.iterations)
+        m.child(m.solves, st, resp.solver.status).inc()
         if resp.fallback:
-            m.fallbacks.labels(st).inc()
+            m.child(m.fallbacks, st).inc()
         if not resp.deadline_met:
-            m.deadline_misses.labels(st).inc()
+            m.child(m.deadline_misses, st).inc()
         for j, qs in resp.predicted_deviation.items():
             for q, dev in qs.items():
-                m.predicted_deviation.labels(str(j), q, "without").set(dev.without)
-                m.predicted_deviation.labels(str(j), q, "with").set(dev.with_)
+                m.child(m.predicted_deviation, str(j), q, "without").set(dev.without)
+                m.child(m.predicted_deviation, str(j), q, "with").set(dev.with_)
 
     # --- GET /products/{id} -------------------------------------------------------------
     def product(self, line_id: str, product_id: str) -> ProductState:

@@ -113,8 +113,8 @@ class _RequestContext:
             dt = time.perf_counter() - t0
             route = scope.get("route")
             path = getattr(route, "path", "other")
-            self.runtime.metrics.http_duration.labels(
-                path, scope["method"], str(status_holder[0])).observe(dt)
+            m = self.runtime.metrics
+            m.child(m.http_duration, path, scope["method"], str(status_holder[0])).observe(dt)
             if self.access:
                 access_log.info("request", extra={
                     "method": scope["method"], "route": path, "path": scope["path"],

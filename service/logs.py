@@ -14,10 +14,10 @@ import datetime as _dt
 import json
 import logging
 import logging.handlers
+import os
 import queue
 import re
 import sys
-import uuid
 
 __all__ = ["JsonFormatter", "configure_logging", "new_request_id", "request_id_var", "stop_logging"]
 
@@ -33,7 +33,7 @@ def new_request_id(offered: str | None = None) -> str:
     """`offered` if it is a sane id (letters, digits, ``._:-``, ≤ 64 chars), else a new one."""
     if offered and _SANE_ID.match(offered):
         return offered
-    return uuid.uuid4().hex
+    return os.urandom(16).hex()  # as random as uuid4().hex, 32 hex digits, a fifth of the cost
 
 
 class JsonFormatter(logging.Formatter):

@@ -81,6 +81,17 @@ class ServiceMetrics:
             "koopline_model_warm_seconds", "Seconds the last model load and solver warm-up took",
             registry=r)
 
+        self._children: dict[tuple, object] = {}
+
+    def child(self, metric, *labels: str):
+        """``metric.labels(*labels)``, cached: the request path pays a dict lookup, not
+        prometheus_client's label validation (labels are low-cardinality by design)."""
+        key = (id(metric), labels)
+        c = self._children.get(key)
+        if c is None:
+            c = self._children[key] = metric.labels(*labels)
+        return c
+
     def count_products_with(self, fn: Callable[[], int]) -> None:
         """Read the product count from `fn` at every scrape."""
         def read() -> float:

@@ -312,7 +312,7 @@ class FeedforwardController:
         ev = self._thread_state()["fast"][k]
         zero = np.zeros(pr.n_z)
         t_end = t0 + deadline
-        if np.any(lo_d > hi_d):
+        if (lo_d > hi_d).any():
             bad = [d.name for d, a, b in zip(pr.decisions, lo_d, hi_d, strict=True) if a > b]
             out = SolveOutcome(zero, math.nan, 0, "infeasible",
                                f"no admissible adjustment for {bad} (bounds, max_delta and rate limits do not intersect)")
@@ -335,7 +335,7 @@ class FeedforwardController:
             except Exception as e:  # a solver must never take the service down
                 log.exception("feed-forward solve failed at stage %d", k)
                 out = SolveOutcome(zero, math.nan, 0, "failed", f"{type(e).__name__}: {e}")
-        ok = out.status == "optimal" and np.all(np.isfinite(out.z)) and math.isfinite(out.f)
+        ok = out.status == "optimal" and np.isfinite(out.z).all() and math.isfinite(out.f)
         if out.status == "optimal" and not ok:
             out = SolveOutcome(zero, math.nan, out.iterations, "failed", "solution not finite")
         if ok:
@@ -480,7 +480,7 @@ def _finite_vector(h, n: int, what: str) -> np.ndarray:
     a = np.asarray(h, dtype=float)
     if a.shape != (n,):
         raise ValueError(f"{what} has shape {a.shape}, expected ({n},)")
-    if not np.all(np.isfinite(a)):
+    if not np.isfinite(a).all():
         raise ValueError(f"{what} contains NaN or inf")
     return a
 

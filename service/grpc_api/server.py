@@ -64,23 +64,21 @@ def request_from_proto(msg) -> tuple[int, dict]:
 
 
 def response_to_proto(r: MeasurementResponse):
-    out = pb2.MeasurementResponse(
+    # one constructor call with nested dicts: the maps are filled in C, not item by item
+    Cmd, Dev = pb2.Command, pb2.Deviation
+    return pb2.MeasurementResponse(
         product_id=r.product_id, line_id=r.line_id, stage=r.stage, model_version=r.model_version,
         timestamp=r.timestamp.isoformat(),
+        commands={j: pb2.StageCommands(inputs={name: Cmd(delta=c.delta, setpoint=c.setpoint)
+                                               for name, c in cmds.items()})
+                  for j, cmds in r.commands.items()},
+        predicted_deviation={
+            j: pb2.StageDeviations(qualities={q: Dev(without=d.without, with_commands=d.with_)
+                                              for q, d in devs.items()})
+            for j, devs in r.predicted_deviation.items()},
         solver=pb2.SolverReport(status=r.solver.status, iterations=r.solver.iterations,
                                 solve_ms=r.solver.solve_ms),
         deadline_met=r.deadline_met, fallback=r.fallback)
-    for j, cmds in r.commands.items():
-        sc = out.commands[j]
-        for name, c in cmds.items():
-            sc.inputs[name].delta = c.delta
-            sc.inputs[name].setpoint = c.setpoint
-    for j, devs in r.predicted_deviation.items():
-        sd = out.predicted_deviation[j]
-        for q, d in devs.items():
-            sd.qualities[q].without = d.without
-            sd.qualities[q].with_commands = d.with_
-    return out
 
 
 class QualityControlServicer(pb2_grpc.QualityControlServicer):
@@ -132,7 +130,8 @@ class QualityControlServicer(pb2_grpc.QualityControlServicer):
                                 "nothing was stored")
         finally:
             dt = time.perf_counter() - t0
-            self.rt.metrics.grpc_duration.labels("PostMeasurements", code.name).observe(dt)
+            m = self.rt.metrics
+            m.child(m.grpc_duration, "PostMeasurements", code.name).observe(dt)
             if self.rt.settings.access_log:
                 logging.getLogger("koopline.access").info(
                     "rpc", extra={"method": "PostMeasurements", "code": code.name,

@@ -9,6 +9,8 @@ import httpx
 import pytest
 from servicekit import ADMIN, API_TOKEN, API_TOKEN_2, AUTH, post, stage_inputs, toy_schema
 
+from service.contracts import MeasurementResponse, ProductRecord
+
 pytestmark = [pytest.mark.e2e]
 
 
@@ -46,9 +48,16 @@ def test_full_stage_sequence(service):
     a3 = r3.json()
     assert a3["commands"] == {} and a3["solver"]["status"] == "none"
 
+    # the service builds its answers without re-validating them: every one must still pass
+    # the contract's models, strictly, and say the same after the round trip
+    for r in (r1, r2, r3):
+        again = MeasurementResponse.model_validate_json(r.content, strict=True)
+        assert again.model_dump(mode="json", by_alias=True) == r.json()
+
     m = httpx.get(f"{service.url}/metrics", timeout=10).text
     assert 'koopline_measured_deviation{quality="q3",stage="3"} -1.0' in m  # 54 - 55
     rec = _product(service, "seq-1").json()
+    ProductRecord.model_validate_json(_product(service, "seq-1").content, strict=True)
     assert rec["last_stage"] == 3 and rec["complete"] and rec["n_stages"] == 3
     assert [s["stage"] for s in rec["stages"]] == [1, 2, 3]
     assert rec["stages"][0]["quality"] == {"q1": 55.0}
