@@ -11,6 +11,7 @@ import pytest
 from controllerkit import linear_toy
 
 from service.controller import ControllerConfig, FeedforwardController
+from service.controller.build import CFLAGS, compiler_flags
 
 
 def _build(mp, schema, nominal, cache, **cfg):
@@ -47,6 +48,33 @@ def test_weights_do_not_change_the_key(tmp_path):
     _, a = _build(mp, schema, nominal, tmp_path)
     _, b = _build(mp, schema, nominal, tmp_path, r_default=0.5, q_weights={"y2": 3.0})
     assert b.key == a.key and b.reused == {"fast": True}
+
+
+def test_hessian_and_isa_are_in_the_key_and_both_hessians_agree(tmp_path):
+    """A changed Hessian or instruction-set choice builds its own library; the Gauss-Newton
+    library carries the exact Hessian to switch to; both reach the same optimum."""
+    schema, mp, nominal = linear_toy(seed=1, track=True)
+    gn, a = _build(mp, schema, nominal, tmp_path, hessian="gauss_newton")
+    ex, b = _build(mp, schema, nominal, tmp_path, hessian="exact")
+    _, c = _build(mp, schema, nominal, tmp_path, isa="baseline")
+    assert len({a.key, b.key, c.key}) == 3
+    assert json.loads((c.directory / "manifest.json").read_text())["cflags"] == list(CFLAGS)
+    ev_gn = gn._thread_state()["fast"][1]
+    assert ev_gn.has_exact_fallback and not ex._thread_state()["fast"][1].has_exact_fallback
+    h = mp.propagate_np(0, None, np.array([0.5]))
+    r_gn = gn.solve(1, h, tracked={"y1": 1.0}, deadline_s=10.0)
+    r_ex = ex.solve(1, h, tracked={"y1": 1.0}, deadline_s=10.0)
+    assert r_gn.status == r_ex.status == "optimal"
+    assert r_gn.objective == pytest.approx(r_ex.objective, rel=1e-9, abs=1e-15)
+
+
+def test_compiler_flags():
+    assert compiler_flags("gcc", "baseline") == CFLAGS
+    auto = compiler_flags("gcc", "auto")
+    assert auto[: len(CFLAGS)] == CFLAGS and set(auto[len(CFLAGS):]) <= {"-march=x86-64-v3"}
+    assert compiler_flags("no-such-cc-koopline", "auto") == CFLAGS  # never a guess
+    with pytest.raises(ValueError, match="isa"):
+        compiler_flags("gcc", "native")
 
 
 def test_no_compiler_falls_back_with_a_warning(tmp_path, caplog):
