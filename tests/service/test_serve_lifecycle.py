@@ -159,6 +159,26 @@ def test_two_replicas_share_product_state_through_redis(spawn):
         assert sorted(codes) == [200] + [409] * 7
         assert len(httpx.get(f"{a.url}/products/race-1", headers=AUTH).json()["stages"]) == 2
         assert httpx.get(f"{b.url}/readyz").json()["ready"] is True
+        # gRPC on a replica with a network store runs posts on worker threads: the same
+        # answers and errors as inline, and the product continues over HTTP on the other one
+        from service.grpc_api.codegen import stubs
+
+        pb2, pb2_grpc = stubs()
+        md = (("authorization", AUTH["Authorization"]),)
+        with grpc.insecure_channel(a.grpc) as ch:
+            stub = pb2_grpc.QualityControlStub(ch)
+            g1 = stub.PostMeasurements(pb2.MeasurementRequest(
+                stage=1, product_id="rep-g", measurements=stage_inputs(1)), metadata=md, timeout=10)
+            assert g1.stage == 1 and set(g1.commands) == {2, 3}
+            with pytest.raises(grpc.RpcError) as e:
+                stub.PostMeasurements(pb2.MeasurementRequest(
+                    stage=3, product_id="rep-g", measurements=stage_inputs(3)), metadata=md,
+                    timeout=10)
+            assert e.value.code() == grpc.StatusCode.FAILED_PRECONDITION
+        r = post(b, 2, {"product_id": "rep-g", "measurements": stage_inputs(2)})
+        post(a, 1, {"product_id": "rep-g-ref", "measurements": stage_inputs(1)})
+        ref_g = post(a, 2, {"product_id": "rep-g-ref", "measurements": stage_inputs(2)}).json()
+        assert r.status_code == 200 and r.json()["commands"] == ref_g["commands"]
         # without KOOPLINE_LINES any line id is served (e.g. one per closed-loop run)
         r = post(a, 1, {"product_id": pid, "line_id": "sim-run-17", "measurements": stage_inputs(1)})
         assert r.status_code == 200 and r.json()["line_id"] == "sim-run-17"
