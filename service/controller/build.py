@@ -278,12 +278,14 @@ class CompiledFunction:
             self._res[i] = a.ctypes.data
         self._iw = (_casadi_int * n_iw)()
         self._w = (ctypes.c_double * n_w)()
+        self._pointers = (ctypes.cast(self._fn, ctypes.c_void_p).value,
+                          ctypes.addressof(self._iw), ctypes.addressof(self._w))
 
     @property
     def pointers(self) -> tuple[int, int, int]:
-        """(function, iw, w) addresses, for native code calling this function directly."""
-        return (ctypes.cast(self._fn, ctypes.c_void_p).value, ctypes.addressof(self._iw),
-                ctypes.addressof(self._w))
+        """(function, iw, w) addresses, for native code calling this function directly
+        (fixed for the instance's life: its work arrays never move)."""
+        return self._pointers
 
     def __call__(self, *args: np.ndarray) -> list[np.ndarray]:
         """Evaluate; returns the output buffers (overwritten by the next call)."""
