@@ -33,8 +33,6 @@ typedef struct {
   int n;
 } ff_problem;
 
-static double proj_grad(int n, const double* z, const double* g, const double* lo, const double* hi);
-
 static double now_s(void) {
   struct timespec ts;
   clock_gettime(CLOCK_MONOTONIC, &ts);
