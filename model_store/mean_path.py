@@ -104,7 +104,7 @@ class MeanPathFunctions:
 @dataclass(frozen=True)
 class MeanPath:
     stages: list[StageWeights]
-    _fns: list = field(default_factory=list, repr=False, compare=False)
+    _fns: dict = field(default_factory=dict, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         for k, st in enumerate(self.stages):
@@ -140,11 +140,13 @@ class MeanPath:
         return _mlp_np(st.head, np.asarray(h, float)) * st.y_std + st.y_mean
 
     # --- CasADi ---------------------------------------------------------------------------
-    def casadi_functions(self) -> MeanPathFunctions:
-        """Build (once) SX functions of the mean path, natively from the weights."""
-        if not self._fns:
-            self._fns.append(self.build_casadi_functions(ca.SX))
-        return self._fns[0]
+    def casadi_functions(self, sym=ca.SX) -> MeanPathFunctions:
+        """Build (once per symbol type) the mean path's functions, natively from the weights.
+        Shared: use them symbolically (to build other functions); a thread that evaluates
+        needs its own (:meth:`build_casadi_functions`)."""
+        if sym not in self._fns:
+            self._fns[sym] = self.build_casadi_functions(sym)
+        return self._fns[sym]
 
     def build_casadi_functions(self, sym=ca.SX) -> MeanPathFunctions:
         """Build new functions with symbols of type `sym` (``ca.SX`` or ``ca.MX``).

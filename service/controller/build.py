@@ -34,6 +34,8 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
+from model_store import mean_path
+
 __all__ = ["CFLAGS", "CompilerUnavailable", "CompiledFunction", "compiler_flags",
            "compiler_version", "ensure_library", "ensure_source_library", "formulation_key"]
 
@@ -84,8 +86,10 @@ def _tune_source(path: Path) -> None:
 @functools.lru_cache(maxsize=1)
 def _generator_sha256() -> str:
     h = hashlib.sha256()
-    for name in _GENERATORS:
-        h.update((Path(__file__).parent / name).read_bytes())
+    # model_store.mean_path too: its activations and layer code shape the generated C
+    for path in [Path(__file__).parent / name for name in _GENERATORS] + [
+            Path(mean_path.__file__)]:
+        h.update(path.read_bytes())
     return h.hexdigest()
 
 

@@ -43,7 +43,7 @@ class ControllerConfig(BaseModel):
 
     solver: Literal["fast", "ipopt", "ipopt_compiled"] = Field(
         default="fast",
-        description="fast: compiled exact-Hessian projected Newton (the service path); "
+        description="fast: compiled projected Newton, Gauss-Newton or exact Hessian (the service path); "
         "ipopt: IPOPT on uncompiled CasADi MX (the paper's set-up); "
         "ipopt_compiled: IPOPT on C-compiled problem functions",
     )

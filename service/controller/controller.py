@@ -14,7 +14,7 @@ import logging
 import math
 import threading
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
@@ -79,9 +79,6 @@ class FeedforwardResult:
     predicted_with: StageValues = field(default_factory=dict)
     solver: str = ""
     message: str = ""
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
 
 
 @dataclass(frozen=True)
@@ -244,11 +241,13 @@ class FeedforwardController:
                             "(slower, same results)", e)
                 self._nlp_libs.clear()
                 self._protos.clear()
-        # uncompiled evaluators where none was compiled: the fast path without a compiler,
-        # deviations for IPOPT, and stages with nothing controllable downstream
+        # uncompiled evaluators where none was compiled: the fast path without a compiler and
+        # deviations for IPOPT (a call may ask for either solver); stages with nothing
+        # controllable downstream need only the deviations
         for k, pr in self.problems.items():
             if k not in self._protos:
-                self._protos[k] = FastEvaluator(pr, f"ff_k{k}", library=None, hessian=cfg.hessian)
+                self._protos[k] = FastEvaluator(pr, f"ff_k{k}", library=None,
+                                                hessian=cfg.hessian if pr.n_z > 0 else None)
         info = BuildInfo(key, directory, compiled, reused, time.perf_counter() - t0)
         log.info("controller built: solver=%s compiled=%s key=%s reused=%s in %.2f s",
                  solver, compiled, key, reused, info.build_s)
@@ -289,7 +288,7 @@ class FeedforwardController:
         (e.g. {"l1": ...}, physical units; a stage-k one is predicted from h_k if absent).
         ``previous``: the last commanded ΔX per stage (for rate limits).  ``deadline_s``:
         wall-time budget (default: the config's).  ``solver`` overrides the config's
-        (``fast`` | ``ipopt`` | ``ipopt_compiled`` | ``ipopt_mx``).
+        (``fast`` | ``ipopt`` | ``ipopt_compiled``).
         Bad arguments raise ValueError naming the field; solver trouble never raises.
         """
         t0 = time.perf_counter()
@@ -323,7 +322,7 @@ class FeedforwardController:
                     out = fast_solve(ev, p, lo, hi, tol=self.config.tolerance,
                                      max_iter=self.config.max_iterations,
                                      starts=self.config.fast_starts, t_end=t_end)
-                elif solver in ("ipopt", "ipopt_mx", "ipopt_compiled"):
+                elif solver in ("ipopt", "ipopt_compiled"):
                     mode = "compiled" if solver == "ipopt_compiled" else "mx"
                     out = self._ipopt(k, mode, deadline).solve(np.clip(zero, lo, hi), p, lo, hi)
                     if time.perf_counter() > t_end and out.status == "optimal":
@@ -358,7 +357,7 @@ class FeedforwardController:
             setpoints[dec.stage][dec.name] = float(sp)
         elapsed = time.perf_counter() - t0
         return FeedforwardResult(
-            stage=k, status=out.status if out.status != "optimal" or ok else "failed",
+            stage=k, status=out.status,
             fallback=not ok, deadline_met=elapsed <= deadline, iterations=int(out.iterations),
             solve_s=elapsed, objective=f if f is not None and math.isfinite(f) else None,
             delta=commands, setpoint=setpoints,

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from model_store.mean_path import MeanPath, MeanPathFunctions
+from model_store.mean_path import MeanPath
 from model_store.schema import QualityTarget, StageSchema
 
 __all__ = ["Decision", "FeedforwardProblem", "QualityTerm"]
@@ -112,12 +112,8 @@ class FeedforwardProblem:
         self.n_z = len(self.decisions)
         self.n_q = len(self.qualities)
         self.n_p = self.latent_dim + sum(self.n_inputs) + 2 * self.n_q + self.n_z
-        self._fns: dict = {}
-
-    def _functions(self, sym) -> MeanPathFunctions:
-        if sym not in self._fns:
-            self._fns[sym] = self.mean_path.build_casadi_functions(sym)
-        return self._fns[sym]
+        self.scales = np.array([d.scale for d in self.decisions])  # s_i, input units
+        self.scales.setflags(write=False)
 
     # --- structure, for cache keys -------------------------------------------------------
     def structure(self) -> dict:
@@ -159,7 +155,7 @@ class FeedforwardProblem:
         weights rather than ~10⁵ scalar statements (a second, not minutes, of gcc, and a
         faster library).
         """
-        fns = self._functions(sym)
+        fns = self.mean_path.casadi_functions(sym)
         z = sym.sym("z", self.n_z)
         p = sym.sym("p", self.n_p)
         h, x_nom, tau, qw, rw = self.unpack(p)
@@ -187,16 +183,18 @@ class FeedforwardProblem:
         return z, p, f, d
 
     def ad_functions(self, prefix: str) -> list[ca.Function]:
-        """``<prefix>_fgh`` by generic AD (the reference), ``<prefix>_f(z,p) -> f`` and
-        ``<prefix>_dev(z,p) -> d`` (physical deviations)."""
-        z, p, f, d = self.expressions(ca.MX)
+        """``<prefix>_fgh`` by generic AD (the reference), then :meth:`value_functions`."""
+        z, p, f, _ = self.expressions(ca.MX)
         g = ca.gradient(f, z)
         H = ca.jacobian(g, z)
-        return [
-            ca.Function(f"{prefix}_fgh", [z, p], [f, ca.densify(g), ca.densify(H)], ["z", "p"], ["f", "g", "H"]),
-            ca.Function(f"{prefix}_f", [z, p], [f], ["z", "p"], ["f"]),
-            ca.Function(f"{prefix}_dev", [z, p], [ca.densify(d)], ["z", "p"], ["d"]),
-        ]
+        return [ca.Function(f"{prefix}_fgh", [z, p], [f, ca.densify(g), ca.densify(H)],
+                            ["z", "p"], ["f", "g", "H"]), *self.value_functions(prefix)]
+
+    def value_functions(self, prefix: str) -> list[ca.Function]:
+        """``<prefix>_f(z,p) -> f`` and ``<prefix>_dev(z,p) -> d`` (physical deviations)."""
+        z, p, f, d = self.expressions(ca.MX)
+        return [ca.Function(f"{prefix}_f", [z, p], [f], ["z", "p"], ["f"]),
+                ca.Function(f"{prefix}_dev", [z, p], [ca.densify(d)], ["z", "p"], ["d"])]
 
     # --- bounds ----------------------------------------------------------------------------
     def delta_bounds(self, nominal: dict[int, np.ndarray],
@@ -219,6 +217,3 @@ class FeedforwardProblem:
             lo[i], hi[i] = a, b
         return lo, hi
 
-    @property
-    def scales(self) -> np.ndarray:
-        return np.array([d.scale for d in self.decisions])

@@ -33,11 +33,15 @@ class SolveOutcome:
 
 
 def fast_functions(problem: FeedforwardProblem, prefix: str,
-                   hessian: str = "gauss_newton") -> list[ca.Function]:
+                   hessian: str | None = "gauss_newton") -> list[ca.Function]:
     """The fast path's functions: ``<prefix>_fgh`` (structured forward mode; ``hessian``:
     ``gauss_newton`` or ``exact``), ``<prefix>_f``, ``<prefix>_dev`` and, with Gauss-Newton,
-    ``<prefix>_fghx`` (the exact Hessian, for problems where GN converges slowly)."""
-    fns = structured_functions(problem, prefix, hessian) + problem.ad_functions(prefix)[1:]
+    ``<prefix>_fghx`` (the exact Hessian, for problems where GN converges slowly).
+    ``hessian=None``: ``<prefix>_f`` and ``<prefix>_dev`` only (deviations for IPOPT, stages
+    with nothing to decide)."""
+    if hessian is None:
+        return problem.value_functions(prefix)
+    fns = structured_functions(problem, prefix, hessian) + problem.value_functions(prefix)
     if hessian == "gauss_newton":
         fns += structured_functions(problem, prefix, "exact", name=f"{prefix}_fghx")
     return fns
@@ -48,11 +52,13 @@ class FastEvaluator:
     (Gauss-Newton or exact, as built) and, with Gauss-Newton, ``fgh_exact``.
 
     Backed by a compiled library (ctypes, no CasADi objects at call time) or, when no
-    compiler was available, by the uncompiled CasADi SX functions.
+    compiler was available, by the uncompiled CasADi functions; ``hessian=None`` builds the
+    uncompiled ``f`` and ``dev`` only.
     """
 
     def __init__(self, problem: FeedforwardProblem, prefix: str, *, library: Path | None,
-                 functions: list[ca.Function] | None = None, hessian: str = "gauss_newton") -> None:
+                 functions: list[ca.Function] | None = None,
+                 hessian: str | None = "gauss_newton") -> None:
         self.problem, self.prefix, self.library = problem, prefix, library
         nz, npar, nq = problem.n_z, problem.n_p, problem.n_q
         self._fghx: CompiledFunction | None = None
@@ -66,8 +72,10 @@ class FastEvaluator:
             self.compiled = True
         else:
             fns = functions if functions is not None else fast_functions(problem, prefix, hessian)
-            # a private copy: CasADi function objects are not shared across threads
-            self._cfns = [ca.Function.deserialize(fn.serialize()) for fn in fns]
+            # a private copy: CasADi function objects are not shared across threads;
+            # by role: "fgh", "f", "dev", "fghx"
+            self._cfns = {fn.name().removeprefix(f"{prefix}_"): ca.Function.deserialize(fn.serialize())
+                          for fn in fns}
             self.compiled = False
 
     native: ctypes.CDLL | None = None  # the compiled Newton loop (newton.c), if available
@@ -75,7 +83,7 @@ class FastEvaluator:
     @property
     def has_exact_fallback(self) -> bool:
         """True when ``fgh`` is Gauss-Newton and the exact Hessian is there to switch to."""
-        return self._fghx is not None if self.compiled else len(self._cfns) > 3
+        return self._fghx is not None if self.compiled else "fghx" in self._cfns
 
     def clone(self) -> FastEvaluator:
         if self.compiled:
@@ -86,7 +94,8 @@ class FastEvaluator:
             new._fghx = self._fghx.clone() if self._fghx is not None else None
             new.native = self.native
             return new
-        return FastEvaluator(self.problem, self.prefix, library=None, functions=self._cfns)
+        return FastEvaluator(self.problem, self.prefix, library=None,
+                             functions=list(self._cfns.values()))
 
     def _compiled_fns(self) -> list[CompiledFunction]:
         return [fn for fn in (self._fgh, self._f, self._fghx) if fn is not None]
@@ -118,11 +127,11 @@ class FastEvaluator:
         return NewtonOutcome(z, f.value, it.value, status, _NATIVE_REASONS.get((rc, why.value), ""))
 
     def fgh(self, z: np.ndarray, p: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
-        return self._eval_fgh(self._fgh if self.compiled else self._cfns[0], z, p)
+        return self._eval_fgh(self._fgh if self.compiled else self._cfns["fgh"], z, p)
 
     def fgh_exact(self, z: np.ndarray, p: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
         """The exact-Hessian fgh (only where :attr:`has_exact_fallback`)."""
-        return self._eval_fgh(self._fghx if self.compiled else self._cfns[3], z, p)
+        return self._eval_fgh(self._fghx if self.compiled else self._cfns["fghx"], z, p)
 
     def _eval_fgh(self, fn, z: np.ndarray, p: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
         nz = self.problem.n_z
@@ -135,12 +144,12 @@ class FastEvaluator:
     def f(self, z: np.ndarray, p: np.ndarray) -> float:
         if self.compiled:
             return float(self._f(z, p)[0][0])
-        return float(self._cfns[1](z, p))
+        return float(self._cfns["f"](z, p))
 
     def dev(self, z: np.ndarray, p: np.ndarray) -> np.ndarray:
         if self.compiled:
             return self._dev(z, p)[0].copy()
-        return np.asarray(self._cfns[2](z, p), float).ravel()
+        return np.asarray(self._cfns["dev"](z, p), float).ravel()
 
 
 _NATIVE_REASONS = {
@@ -221,7 +230,7 @@ class IpoptSolver:
             raise ValueError(f"unknown IPOPT mode {mode!r}")
 
     @staticmethod
-    def sx_solver_for_codegen(problem: FeedforwardProblem) -> ca.Function:
+    def mx_solver_for_codegen(problem: FeedforwardProblem) -> ca.Function:
         z, p, f, _ = problem.expressions(ca.MX)
         return ca.nlpsol("nlp_codegen", "ipopt", {"x": z, "p": p, "f": f},
                          {"print_time": False, "ipopt.print_level": 0, "ipopt.sb": "yes"})
@@ -243,6 +252,6 @@ class IpoptSolver:
 
 def nlp_dependencies(problem: FeedforwardProblem) -> list[ca.Function]:
     """The oracle and derivative functions IPOPT needs, for code generation."""
-    s = IpoptSolver.sx_solver_for_codegen(problem)
+    s = IpoptSolver.mx_solver_for_codegen(problem)
     names = ["nlp_f", "nlp_g", "nlp_grad_f", "nlp_jac_g", "nlp_hess_l", "nlp_grad"]
     return [s.oracle()] + [s.get_function(n) for n in names if s.has_function(n)]
