@@ -297,6 +297,8 @@ class FeedforwardController:
             raise ValueError(f"deadline_s must be > 0, got {deadline_s}")
         self.schema.stage(k)
         solver = solver or self.config.solver
+        if solver not in ("fast", "ipopt", "ipopt_compiled"):
+            raise ValueError(f"unknown solver {solver!r}; use fast, ipopt or ipopt_compiled")
         if k == self.n_stages or self.problems[k].n_z == 0:
             h_k = _finite_vector(h_k, self.mean_path.stages[k - 1].latent_dim, f"latent state of stage {k}")
             res = self._no_decisions(k, h_k, nominal, tracked, t0, deadline, solver)
@@ -322,16 +324,13 @@ class FeedforwardController:
                     out = fast_solve(ev, p, lo, hi, tol=self.config.tolerance,
                                      max_iter=self.config.max_iterations,
                                      starts=self.config.fast_starts, t_end=t_end)
-                elif solver in ("ipopt", "ipopt_compiled"):
+                else:
                     mode = "compiled" if solver == "ipopt_compiled" else "mx"
                     out = self._ipopt(k, mode, deadline).solve(np.clip(zero, lo, hi), p, lo, hi)
                     if time.perf_counter() > t_end and out.status == "optimal":
                         out = SolveOutcome(out.z, out.f, out.iterations, "deadline", "finished after the deadline")
-                else:
-                    raise ValueError(f"unknown solver {solver!r}")
-            except ValueError:
-                raise
-            except Exception as e:  # a solver must never take the service down
+            except Exception as e:  # a solver must never take the service down (numpy's
+                # LinAlgError is a ValueError: argument errors are raised above, not here)
                 log.exception("feed-forward solve failed at stage %d", k)
                 out = SolveOutcome(zero, math.nan, 0, "failed", f"{type(e).__name__}: {e}")
         ok = out.status == "optimal" and np.isfinite(out.z).all() and math.isfinite(out.f)

@@ -116,8 +116,11 @@ def test_rate_limits_and_infeasible_boxes(cache_dir):
     assert "u2" in bad.message
 
 
+@pytest.mark.parametrize("error", [RuntimeError, np.linalg.LinAlgError])
 @pytest.mark.parametrize("solver", SOLVERS)
-def test_injected_failure_gives_the_flagged_zero_fallback(solver, cache_dir, monkeypatch):
+def test_injected_failure_gives_the_flagged_zero_fallback(solver, error, cache_dir, monkeypatch):
+    """Any error inside a solver, a ValueError subclass such as LinAlgError included, is the
+    flagged ΔX = 0 fallback; only bad arguments raise."""
     schema, mp, nominal = linear_toy(track=True)
     ctl = _ctl(schema, mp, nominal, cache_dir, solver=solver)
     ctl.warm()
@@ -125,7 +128,7 @@ def test_injected_failure_gives_the_flagged_zero_fallback(solver, cache_dir, mon
     from service.controller import solvers
 
     def boom(*a, **kw):
-        raise RuntimeError("injected")
+        raise error("injected")
 
     monkeypatch.setattr(solvers.IpoptSolver, "solve", boom)
     monkeypatch.setattr("service.controller.controller.fast_solve", boom)
@@ -133,6 +136,13 @@ def test_injected_failure_gives_the_flagged_zero_fallback(solver, cache_dir, mon
     assert res.status == "failed" and res.fallback and "injected" in res.message
     assert all(v == 0.0 for d in res.delta.values() for v in d.values())
     assert res.predicted_with == res.predicted_without
+
+
+def test_unknown_solver_is_refused_naming_it(cache_dir):
+    schema, mp, nominal = linear_toy(track=True)
+    ctl = _ctl(schema, mp, nominal, cache_dir)
+    with pytest.raises(ValueError, match="'simplex'"):
+        ctl.solve(1, _h(mp, schema, nominal, 1, 1.0), tracked={"y1": 1.0}, solver="simplex")
 
 
 def test_a_broken_model_never_yields_nan(cache_dir):
