@@ -43,7 +43,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from model_store.dataset import sha256_file
 from model_store.mean_path import MeanPath, MeanPathFunctions
-from model_store.schema import StageSchema
+from model_store.schema import StageSchema, validation_summary
 
 __all__ = [
     "BUNDLE_FORMAT_VERSION",
@@ -457,7 +457,7 @@ class Bundle:
         try:
             manifest = BundleManifest.model_validate(raw)
         except ValidationError as e:
-            raise BundleError(f"bundle {path}: invalid manifest: {_pretty(e)}") from None
+            raise BundleError(f"bundle {path}: invalid manifest: {validation_summary(e)}") from None
 
         for name, want in manifest.files.items():
             fp = path / name
@@ -534,10 +534,3 @@ def _load_functions(path: Path, n: int) -> MeanPathFunctions:
                 raise BundleError(f"bundle {path.name}: {fp.relative_to(path)} is missing")
             lst.append(ca.Function.load(str(fp)))
     return MeanPathFunctions(prop, pred)
-
-
-def _pretty(e: ValidationError) -> str:
-    return "; ".join(
-        (".".join(str(x) for x in err["loc"]) + ": " if err["loc"] else "") + err["msg"]
-        for err in e.errors()
-    )

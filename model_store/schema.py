@@ -30,6 +30,7 @@ __all__ = [
     "SchemaError",
     "Stage",
     "StageSchema",
+    "validation_summary",
 ]
 
 
@@ -245,7 +246,7 @@ class StageSchema(_Frozen):
         except json.JSONDecodeError as e:
             raise SchemaError(f"{source}: not valid JSON ({e})") from None
         except ValidationError as e:
-            raise SchemaError(f"{source}: invalid stage schema: {_pretty(e)}") from None
+            raise SchemaError(f"{source}: invalid stage schema: {validation_summary(e)}") from None
 
     @classmethod
     def load(cls, path: str | Path) -> StageSchema:
@@ -267,7 +268,8 @@ def _check_exact(variables: list[Variable], values: dict[str, float], what: str)
         v.check_value(values[v.name])
 
 
-def _pretty(e: ValidationError) -> str:
+def validation_summary(e: ValidationError) -> str:
+    """A pydantic error as one line: ``field.path: message; ...``."""
     parts = []
     for err in e.errors():
         loc = ".".join(str(x) for x in err["loc"])

@@ -15,14 +15,12 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 # --- koopline serve ---------------------------------------------------------------------
 
-# flag -> settings field; every flag also has a KOOPLINE_* env var (the flag wins)
-_SERVE_FLAGS = {
-    "host": "host", "http_port": "http_port", "grpc_port": "grpc_port",
-    "model_store": "model_store", "model_version": "model_version",
-    "state_backend": "state_backend", "redis_url": "redis_url",
-    "latency_budget_ms": "latency_budget_ms", "auth": "auth", "log_level": "log_level",
-    "controller_config": "controller_config", "drain_s": "drain_s",
-}
+# `koopline serve` flags, each named as its ServiceSettings field; every flag also has a
+# KOOPLINE_* env var (the flag wins)
+_SERVE_FLAGS = (
+    "host", "http_port", "grpc_port", "model_store", "model_version", "state_backend",
+    "redis_url", "latency_budget_ms", "auth", "log_level", "controller_config", "drain_s",
+)
 
 
 def _register_serve(sub: argparse._SubParsersAction) -> None:
@@ -50,18 +48,14 @@ def _register_serve(sub: argparse._SubParsersAction) -> None:
 def _settings_from(args: argparse.Namespace):
     from pydantic import ValidationError
 
+    from model_store.schema import validation_summary
     from service.settings import ServiceSettings
 
-    overrides = {f: getattr(args, a) for a, f in _SERVE_FLAGS.items()
-                 if getattr(args, a, None) is not None}
+    overrides = {f: getattr(args, f) for f in _SERVE_FLAGS if getattr(args, f, None) is not None}
     try:
         return ServiceSettings(**overrides)
     except ValidationError as e:
-        lines = []
-        for err in e.errors():
-            loc = ".".join(str(x) for x in err["loc"])
-            lines.append(f"{loc}: {err['msg']}" if loc else err["msg"])
-        raise ValueError("invalid service settings: " + "; ".join(lines)) from None
+        raise ValueError(f"invalid service settings: {validation_summary(e)}") from None
 
 
 def _serve(args: argparse.Namespace) -> int:

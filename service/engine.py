@@ -16,6 +16,7 @@ Every check happens before the commit, so no error changes stored state.
 from __future__ import annotations
 
 import datetime as _dt
+import functools
 import hashlib
 import logging
 import math
@@ -89,9 +90,9 @@ class ServedModel:
     def schema(self) -> StageSchema:
         return self.bundle.schema
 
-    @property
+    @functools.cached_property
     def nominal(self) -> dict[int, dict[str, float]]:
-        """X_nom per 1-based stage, schema units."""
+        """X_nom per 1-based stage, schema units (shared: copy before changing)."""
         return {k: dict(d) for k, d in enumerate(self.bundle.nominal_inputs, start=1)}
 
     def propagate(self, k: int, h_prev: np.ndarray | None, x: dict[str, float]) -> np.ndarray:
@@ -140,9 +141,9 @@ class ModelSlot:
             cfg = ControllerConfig(deadline_s=self.latency_budget_s)
         t0 = time.perf_counter()
         ctrl = FeedforwardController(bundle, cfg)
-        ctrl.warm()
+        ctrl.build()
         served = ServedModel(bundle, ctrl, 0.0)
-        _smoke_test(served)
+        _smoke_test(served)  # also the warm-up: solves every stage at the nominal point
         served.warm_s = time.perf_counter() - t0
         return served
 
@@ -198,7 +199,6 @@ class ModelSlot:
                 self.metrics.set_model(served.version, served.bundle.kind,
                                        served.bundle.content_hash)
                 self.metrics.model_warm.set(served.warm_s)
-                self.metrics.ready.set(1)
             log.info("serving model", extra={"model_version": served.version,
                                              "previous": old.version if old else None,
                                              "warm_s": round(served.warm_s, 4)})

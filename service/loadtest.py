@@ -16,7 +16,6 @@ streams, gRPC the sync stub's futures.  Each protocol runs separately for the du
 from __future__ import annotations
 
 import asyncio
-import datetime as _dt
 import json
 import logging
 import math
@@ -36,7 +35,7 @@ from urllib.parse import urlsplit
 
 import numpy as np
 
-from model_store.results import machine_info
+from model_store.results import machine_info, timestamp
 from service.contracts import SchemaResponse
 
 __all__ = ["LoadtestConfig", "LoadtestReport", "ProtocolResult", "run_loadtest"]
@@ -138,7 +137,7 @@ class LoadtestReport:
             "targets": {"rate_rps": 300, "duration_s": 60, "http_p99_ms": 5.0,
                         "grpc_p99_ms": 3.0, "errors": 0, "rss_mb": 300, "ready_s": 10.0},
             "machine": machine_info(),
-            "timestamp": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+            "timestamp": timestamp(),
         })
         return doc
 
@@ -266,7 +265,7 @@ class Sequencer:
                 self._next += 1
                 pid, k, prod = f"{self.prefix}-{j}", 1, self.source.product(j)
         x, y = prod[k]
-        return pid, k, {"x": x, "y": y, "product": prod}, prod
+        return pid, k, {"x": x, "y": y}, prod
 
     def done(self, pid: str, k: int, prod: dict, now: float) -> None:
         if k < self.source.n_stages:
@@ -274,7 +273,7 @@ class Sequencer:
                 self._due.append((now + _TRANSIT_S, pid, k + 1, prod))
 
 
-def _body(pid: str, k: int, item: dict, line_id: str) -> dict:
+def _body(pid: str, item: dict, line_id: str) -> dict:
     b = {"product_id": pid, "line_id": line_id, "measurements": item["x"]}
     if item["y"]:
         b["quality"] = item["y"]
@@ -341,7 +340,7 @@ def _run_http(cfg: LoadtestConfig, seq: Sequencer, duration: float) -> ProtocolR
             t_send = time.perf_counter()
             try:
                 status, data = await conn.request(
-                    f"/stages/{k}/measurements", orjson.dumps(_body(pid, k, item, cfg.line_id)))
+                    f"/stages/{k}/measurements", orjson.dumps(_body(pid, item, cfg.line_id)))
                 dt = (time.perf_counter() - t_send) * 1e3
                 if status != 200:
                     res.errors += 1

@@ -129,11 +129,6 @@ class ServiceRuntime:
         self._loader = threading.Thread(target=load, name="koopline-model-load", daemon=True)
         self._loader.start()
 
-    def wait_loaded(self, timeout: float | None = None) -> bool:
-        if self._loader is not None:
-            self._loader.join(timeout)
-        return self.slot.current is not None
-
     def begin_drain(self) -> None:
         """Report not ready from now on (SIGTERM: load balancers stop sending)."""
         if not self.draining:

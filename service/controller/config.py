@@ -17,7 +17,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from model_store.schema import QualityTarget
+from model_store.schema import QualityTarget, validation_summary
 
 __all__ = ["CACHE_ENV", "ControllerConfig", "default_cache_dir"]
 
@@ -106,7 +106,4 @@ class ControllerConfig(BaseModel):
         try:
             return cls.model_validate(data)
         except ValidationError as e:
-            msgs = "; ".join(
-                f"{'.'.join(str(x) for x in err['loc'])}: {err['msg']}" for err in e.errors()
-            )
-            raise ValueError(f"controller config {path}: {msgs}") from None
+            raise ValueError(f"controller config {path}: {validation_summary(e)}") from None

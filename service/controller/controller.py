@@ -176,7 +176,7 @@ class FeedforwardController:
     def warm(self) -> BuildInfo:
         """Build or load everything the configured solver needs, then solve once per stage
         (a product on the nominal path), so the first request pays no set-up cost."""
-        info = self._ensure_built()
+        info = self.build()
         if self._nominal is not None:
             h, tracked = None, {}
             for k in range(1, self.n_stages):
@@ -185,7 +185,8 @@ class FeedforwardController:
                 self.solve(k, h, tracked=tracked, deadline_s=math.inf)
         return info
 
-    def _ensure_built(self) -> BuildInfo:
+    def build(self) -> BuildInfo:
+        """Build or load (once) the compiled artefacts the configured solver needs."""
         if self.build_info is not None:
             return self.build_info
         with self._lock:
@@ -309,7 +310,7 @@ class FeedforwardController:
         p = self._parameters(pr, h_k, nom, tracked)
         lo_d, hi_d = pr.delta_bounds(nom, previous)
         s = pr.scales
-        self._ensure_built()
+        self.build()
         ev = self._thread_state()["fast"][k]
         zero = np.zeros(pr.n_z)
         t_end = t0 + deadline
@@ -370,7 +371,7 @@ class FeedforwardController:
             pr = self.problems[k]
             nom = self._nominal_for(pr, nominal)
             p = self._parameters(pr, h_k, nom, tracked)
-            self._ensure_built()
+            self.build()
             ev = self._thread_state()["fast"][k]
             pred = _by_stage(pr, _safe_vec(lambda: ev.dev(np.zeros(0), p), pr.n_q))
         elapsed = time.perf_counter() - t0

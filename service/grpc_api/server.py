@@ -33,6 +33,7 @@ from service.runtime import ServiceRuntime
 __all__ = ["SERVICE_NAME", "GrpcServer", "request_from_proto", "response_to_proto"]
 
 log = logging.getLogger("koopline.service")
+access_log = logging.getLogger("koopline.access")
 
 pb2, pb2_grpc = stubs()
 SERVICE_NAME = pb2.DESCRIPTOR.services_by_name["QualityControl"].full_name
@@ -133,7 +134,7 @@ class QualityControlServicer(pb2_grpc.QualityControlServicer):
             m = self.rt.metrics
             m.child(m.grpc_duration, "PostMeasurements", code.name).observe(dt)
             if self.rt.settings.access_log:
-                logging.getLogger("koopline.access").info(
+                access_log.info(
                     "rpc", extra={"method": "PostMeasurements", "code": code.name,
                                   "duration_ms": round(dt * 1e3, 3)})
             request_id_var.reset(token)
