@@ -28,6 +28,8 @@ from pathlib import Path
 
 import httpx
 
+from simulator.cli import duration, trial_list
+
 log = logging.getLogger("koopline.demo")
 
 ROOT = Path(__file__).resolve().parent
@@ -38,8 +40,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     d.add_argument("--full", action="store_true",
                    help="regenerate the data and retrain the bundles first")
     d.add_argument("--out", type=Path, default=Path("out/demo"), help="table, plots, logs")
-    d.add_argument("--trials", default="1,2,3", help="test trials to run, e.g. 1,3")
-    d.add_argument("--duration", type=float, default=None, help="shorten each trial [s]")
+    d.add_argument("--trials", default="1,2,3", type=trial_list,
+                   help="test trials to run, e.g. 1,3")
+    d.add_argument("--duration", type=duration, default=None, help="shorten each trial [s]")
     d.add_argument("--grpc", action="store_true", help="drive the services over gRPC")
     d.add_argument("--results", action="store_true",
                    help="also write bench/results/closed_loop.{json,md}")
@@ -138,17 +141,10 @@ def run(args) -> int:
         OracleSupervisor,
         ServiceSupervisor,
         calibrated_test_trials,
-        run_comparison,
     )
-    from simulator.closed_loop_report import write_report
+    from simulator.closed_loop_report import compare_and_report
     from simulator.params import R2RParams
 
-    try:
-        trials = sorted({int(t) for t in args.trials.split(",") if t.strip()})
-    except ValueError:
-        raise ValueError(f"--trials: expected numbers like 1,2,3, got {args.trials!r}") from None
-    if not trials or any(not 1 <= t <= 3 for t in trials):
-        raise ValueError(f"--trials: the test trials are numbered 1..3, got {args.trials!r}")
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
     store = Path(os.environ.get("KOOPLINE_MODEL_STORE") or ROOT / "model_store" / "bundles")
@@ -178,16 +174,12 @@ def run(args) -> int:
                    else ServiceSupervisor.connect(kind, url=svc.url, token=svc.token))
             stack.callback(sup.close)
             sups.append(sup)
-        outcomes = run_comparison(p, scenarios, sups, trials=[t - 1 for t in trials], config=cfg,
-                                  duration_s=args.duration)
-    payload = write_report(
-        outcomes, {s.name: s for s in sups},
-        {"cycle_s": cfg.cycle_s, "lead_s": cfg.lead_s, "duration_s": args.duration,
-         "transport": "grpc" if args.grpc else "http", "bundles": bundles},
-        out, results_dir=ROOT / "bench" / "results" if args.results else None)
+        payload, errors = compare_and_report(
+            p, scenarios, sups, trials=args.trials, config=cfg, duration_s=args.duration,
+            meta={"transport": "grpc" if args.grpc else "http", "bundles": bundles},
+            out_dir=out, results_dir=ROOT / "bench" / "results" if args.results else None)
     print(payload["markdown"])
     print(f"plots: {out / 'closed_loop_deviation.png'}, {out / 'closed_loop_actuators.png'}")
-    errors = sum(s.stats.errors for s in sups)
     if errors:
         log.error("%d requests failed; see %s", errors, out / "closed_loop.json")
     return 1 if errors else 0

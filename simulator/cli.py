@@ -34,7 +34,7 @@ _positive_int = _int_at_least(1, "a positive integer")
 _seed = _int_at_least(0, "a non-negative integer")
 
 
-def _duration(s: str) -> float:
+def duration(s: str) -> float:
     try:
         v = float(s)
     except ValueError:
@@ -52,7 +52,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     g = ss.add_parser("generate", help="simulate the training campaign into a dataset folder")
     g.add_argument("--out", default="data/r2r/train", help="dataset folder (created)")
     g.add_argument("--trials", type=_positive_int, default=200)
-    g.add_argument("--duration", type=_duration, default=100.0, help="seconds per trial")
+    g.add_argument("--duration", type=duration, default=100.0, help="seconds per trial")
     g.add_argument("--seed", type=_seed, default=0)
     g.add_argument("--workers", type=_positive_int, default=None,
                    help="parallel processes (default: available cores)")
@@ -76,7 +76,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     b = ss.add_parser("bench", help="time the training campaign, write bench/results")
     b.add_argument("--trials", type=_positive_int, default=200)
-    b.add_argument("--duration", type=_duration, default=100.0)
+    b.add_argument("--duration", type=duration, default=100.0)
     b.add_argument("--workers", type=_positive_int, default=None)
     b.add_argument("--out", default="bench/results", help="results folder")
     b.set_defaults(func=_bench)
@@ -99,8 +99,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--line-id", default="default", help="line id the service serves")
     c.add_argument("--controllers", default=None,
                    help="comma list of none, oracle, service (default: all that apply)")
-    c.add_argument("--trials", default="1,2,3", type=_trial_list, help="e.g. 1,3")
-    c.add_argument("--duration", type=_duration, default=None,
+    c.add_argument("--trials", default="1,2,3", type=trial_list, help="e.g. 1,3")
+    c.add_argument("--duration", type=duration, default=None,
                    help="shorten each trial to this many seconds")
     c.add_argument("--cycle", type=_seconds, default=10.0, help="supervisory cycle [s]")
     c.add_argument("--lead", type=_seconds, default=0.5,
@@ -113,7 +113,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.set_defaults(func=_closed_loop)
 
 
-def _trial_list(s: str) -> list[int]:
+def trial_list(s: str) -> list[int]:
     try:
         out = sorted({int(x) for x in s.split(",") if x.strip()})
     except ValueError:
@@ -143,9 +143,8 @@ def _closed_loop(args) -> int:
         OracleSupervisor,
         ServiceSupervisor,
         calibrated_test_trials,
-        run_comparison,
     )
-    from simulator.closed_loop_report import write_report
+    from simulator.closed_loop_report import compare_and_report
     from simulator.params import R2RParams
 
     has_service = bool(args.service or args.grpc)
@@ -165,19 +164,14 @@ def _closed_loop(args) -> int:
     sups = [make[c]() for c in wanted]
     cfg = ClosedLoopConfig(cycle_s=args.cycle, lead_s=args.lead)
     try:
-        outcomes = run_comparison(p, calibrated_test_trials(p, args.test_data), sups,
-                                  trials=[t - 1 for t in args.trials], config=cfg,
-                                  duration_s=args.duration)
+        payload, errors = compare_and_report(
+            p, calibrated_test_trials(p, args.test_data), sups, trials=args.trials, config=cfg,
+            duration_s=args.duration, meta={"transport": "grpc" if args.grpc else "http"},
+            out_dir=Path(args.out), results_dir=Path("bench/results") if args.results else None)
     finally:
         for s in sups:
             s.close()
-    payload = write_report(
-        outcomes, {s.name: s for s in sups},
-        {"cycle_s": cfg.cycle_s, "lead_s": cfg.lead_s, "duration_s": args.duration,
-         "transport": "grpc" if args.grpc else "http"},
-        Path(args.out), results_dir=Path("bench/results") if args.results else None)
     print(payload["markdown"])
-    errors = sum(s.stats.errors for s in sups)
     return 1 if errors else 0
 
 

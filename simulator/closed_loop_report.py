@@ -8,9 +8,11 @@ from pathlib import Path
 import numpy as np
 
 from model_store.results import machine_info, timestamp
-from simulator.closed_loop import Supervisor, TrialOutcome
+from simulator.closed_loop import ClosedLoopConfig, Supervisor, TrialOutcome, run_comparison
+from simulator.params import R2RParams
+from simulator.scenarios import Scenario
 
-__all__ = ["plot_deviations", "plot_actuators", "write_report"]
+__all__ = ["compare_and_report", "plot_deviations", "plot_actuators", "write_report"]
 
 _COLOURS = {"none": "tab:blue", "sdk": "tab:red", "linear": "tab:green", "oracle": "tab:gray"}
 
@@ -34,14 +36,11 @@ def results_payload(outcomes: list[TrialOutcome], supervisors: dict[str, Supervi
             "posts": st.posts, "errors": st.errors, "fallbacks": st.fallbacks,
             "skipped_entered_before_run": st.skipped, "error_samples": st.error_samples,
         }
-        if st.solve_ms:
-            a = np.asarray(st.solve_ms)
-            sup[name]["solve_ms"] = {"p50": float(np.percentile(a, 50)),
-                                     "p99": float(np.percentile(a, 99)), "max": float(a.max())}
-        if st.request_ms:
-            a = np.asarray(st.request_ms)
-            sup[name]["request_ms"] = {"p50": float(np.percentile(a, 50)),
-                                       "p99": float(np.percentile(a, 99)), "max": float(a.max())}
+        for key, values in (("solve_ms", st.solve_ms), ("request_ms", st.request_ms)):
+            if values:
+                a = np.asarray(values)
+                sup[name][key] = {"p50": float(np.percentile(a, 50)),
+                                  "p99": float(np.percentile(a, 99)), "max": float(a.max())}
     return {"trials": trials, "supervisors": sup, "config": config,
             "machine": machine_info(), "timestamp": timestamp()}
 
@@ -163,3 +162,18 @@ def write_report(outcomes: list[TrialOutcome], supervisors: dict[str, Supervisor
     plot_actuators(outcomes, out_dir / "closed_loop_actuators.png", controller=ctrl)
     payload["markdown"] = md
     return payload
+
+
+def compare_and_report(params: R2RParams, scenarios: list[Scenario], supervisors: list[Supervisor],
+                       *, trials: list[int], config: ClosedLoopConfig, duration_s: float | None,
+                       meta: dict, out_dir: Path, results_dir: Path | None = None
+                       ) -> tuple[dict, int]:
+    """Run test trials ``trials`` (numbered from 1) under every supervisor and write the
+    report (:func:`write_report`); returns the payload and the number of failed requests."""
+    outcomes = run_comparison(params, scenarios, supervisors, trials=[t - 1 for t in trials],
+                              config=config, duration_s=duration_s)
+    payload = write_report(
+        outcomes, {s.name: s for s in supervisors},
+        {"cycle_s": config.cycle_s, "lead_s": config.lead_s, "duration_s": duration_s, **meta},
+        out_dir, results_dir=results_dir)
+    return payload, sum(s.stats.errors for s in supervisors)

@@ -316,7 +316,7 @@ class ProcessNoise:
         for ch in range(NOISE_CHANNELS):
             phi = self.phi[ch]
             q = self.sd[ch] * np.sqrt(1.0 - phi * phi)
-            out[:, ch], zf = lfilter([q], [1.0, -phi], xi[:, ch], zi=[phi * self.state[ch]])
+            out[:, ch], _ = lfilter([q], [1.0, -phi], xi[:, ch], zi=[phi * self.state[ch]])
             self.state[ch] = out[-1, ch]
         return np.clip(out, -self.bound, self.bound)
 
