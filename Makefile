@@ -5,7 +5,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 
-.PHONY: venv test lint demo demo-full bench data services proto clean
+.PHONY: venv test lint demo demo-full bench data services proto loadgen clean
 
 venv: $(STAMP)
 
@@ -25,12 +25,17 @@ proto:
 services:
 	@bash tests/ensure_services.sh
 
+# The compiled gRPC load generator of `koopline loadtest` (Debian's gRPC C++ packages are
+# installed first when missing).
+loadgen: venv
+	@bash tests/ensure_loadgen.sh $(PY)
+
 lint: venv
 	$(VENV)/bin/ruff check .
 
-test: venv services
+test: venv services loadgen
 	$(VENV)/bin/ruff check .
-	$(PY) -m pytest -q
+	KOOPLINE_REQUIRE_LOADGEN=1 $(PY) -m pytest -q
 
 # The main job: the closed loop of simulator <-> service on the shipped reference bundle.
 demo: venv
@@ -48,12 +53,12 @@ data: venv
 # Every benchmark of shared/design/benchmarks.md, one after the other (they time themselves:
 # run them on a quiet machine), each writing bench/results/<name>.{json,md}.
 BENCH_TOKENS := KOOPLINE_API_TOKENS=bench-$$($(PY) -c "import secrets; print(secrets.token_hex(16))") KOOPLINE_ADMIN_TOKEN=admin-$$($(PY) -c "import secrets; print(secrets.token_hex(16))")
-bench: venv services data
+bench: venv services data loadgen
 	$(PY) -m koopline_cli sim bench
 	$(PY) -m koopline_cli model train-reference
 	$(PY) -m koopline_cli model evaluate
 	$(PY) -m koopline_cli controller bench -n 1000
-	$(BENCH_TOKENS) KOOPLINE_ACCESS_LOG=false $(PY) -m koopline_cli loadtest --spawn --rate 300 --duration 60 --out bench/results/service.json
+	$(BENCH_TOKENS) KOOPLINE_ACCESS_LOG=false $(PY) -m koopline_cli loadtest --spawn --rate 300 --duration 60 --grpc-client native --out bench/results/service.json
 	$(PY) -m koopline_cli demo --results --out out/bench-closed-loop
 	-$(PY) ../shared/tools/check_results.py
 

@@ -81,6 +81,10 @@ def _register_loadtest(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--duration", type=float, default=60.0, help="seconds per protocol")
     p.add_argument("--warmup", type=float, default=2.0, help="unrecorded seconds before each run")
     p.add_argument("--connections", type=int, default=16, help="HTTP keep-alive connections")
+    p.add_argument("--grpc-client", choices=("auto", "native", "python"), default="auto",
+                   help="gRPC load generator: the compiled one (C++; needs libgrpc++-dev, "
+                   "see `make loadgen-deps`), the Python grpc.aio client, or auto: the "
+                   "compiled one where it builds (default)")
     p.add_argument("--dataset", help="Parquet/CSV with the schema's columns (default: the "
                    "bundle's nominal operating point plus noise)")
     p.add_argument("--noise", type=float, default=0.01,
@@ -110,7 +114,8 @@ def _loadtest(args: argparse.Namespace) -> int:
         url=args.url, grpc=args.grpc, protocols=protocols, rate_rps=args.rate,
         duration_s=args.duration, warmup_s=args.warmup, connections=args.connections,
         dataset=args.dataset, noise=args.noise, seed=args.seed, line_id=args.line_id,
-        token=token, spawn=args.spawn, serve_pid=args.serve_pid, out=args.out)
+        token=token, spawn=args.spawn, serve_pid=args.serve_pid, out=args.out,
+        grpc_client=args.grpc_client)
     report = run_loadtest(cfg)
     print(report.summary())
     ok = True

@@ -95,11 +95,23 @@ class ServedModel:
         """X_nom per 1-based stage, schema units (shared: copy before changing)."""
         return {k: dict(d) for k, d in enumerate(self.bundle.nominal_inputs, start=1)}
 
-    def propagate(self, k: int, h_prev: np.ndarray | None, x: dict[str, float]) -> np.ndarray:
-        return np.asarray(self.controller.propagate(k, h_prev, x), float)
+    @functools.cached_property
+    def _names(self) -> list[tuple[list[str], list[str]]]:
+        return _layout(self.schema)
+
+    def propagate(self, k: int, h_prev: np.ndarray | None, x: dict[str, float], *,
+                  checked: bool = False) -> np.ndarray:
+        """Latent mean after stage k.  ``checked``: `x` is exactly stage k's inputs, each in
+        range, and `h_prev` came from this model (the engine's own checks): evaluate
+        without checking again."""
+        if not checked:
+            return np.asarray(self.controller.propagate(k, h_prev, x), float)
+        xv = np.array([x[n] for n in self._names[k - 1][0]], float)
+        return self.controller.mean_path.propagate_np(k - 1, h_prev, xv)
 
     def predict(self, k: int, h: np.ndarray) -> dict[str, float]:
-        return {n: float(v) for n, v in self.controller.predict(k, h).items()}
+        y = self.controller.mean_path.predict_np(k - 1, h)
+        return dict(zip(self._names[k - 1][1], y.tolist(), strict=True))
 
     def solve(self, k: int, h: np.ndarray, **kw) -> FeedforwardResult:
         return self.controller.solve(k, h, **kw)
@@ -410,7 +422,7 @@ class ControlEngine:
                 for rec in state.stages:
                     h_prev = model.propagate(rec.stage, h_prev, rec.measurements)
                     upstream_predicted.update(model.predict(rec.stage, h_prev))
-        h = model.propagate(k, h_prev, req.measurements)
+        h = model.propagate(k, h_prev, req.measurements, checked=True)
         predicted = model.predict(k, h)
         measured = dict(req.quality or {})
         ts = req.timestamp or _dt.datetime.now(_dt.UTC)
@@ -432,17 +444,16 @@ class ControlEngine:
             res = model.solve(k, h, nominal=nominal, tracked=tracked, previous=previous,
                               deadline_s=self.slot.latency_budget_s)
             for j, deltas in res.delta.items():
-                sp = res.setpoint.get(j, {})
-                commands[int(j)] = {name: Command(delta=float(d), setpoint=float(sp[name]))
-                                    for name, d in deltas.items()}
+                sp = res.setpoint[j]
+                commands[j] = {name: Command(delta=d, setpoint=sp[name])
+                               for name, d in deltas.items()}
             for j, without in res.predicted_without.items():
-                with_ = res.predicted_with.get(j, {})
-                deviation[int(j)] = {
-                    q: PredictedDeviation(without=float(v), with_=float(with_[q]))
-                    for q, v in without.items()}
-            solver = SolverReport(status=res.status, iterations=int(res.iterations),
-                                  solve_ms=float(res.solve_s) * 1e3)
-            deadline_met, fallback = bool(res.deadline_met), bool(res.fallback)
+                with_ = res.predicted_with[j]
+                deviation[j] = {q: PredictedDeviation(without=v, with_=with_[q])
+                                for q, v in without.items()}
+            solver = SolverReport(status=res.status, iterations=res.iterations,
+                                                  solve_ms=res.solve_s * 1e3)
+            deadline_met, fallback = res.deadline_met, res.fallback
         else:
             solver = SolverReport(status="none", iterations=0, solve_ms=0.0)
             deadline_met, fallback = True, False
@@ -458,11 +469,11 @@ class ControlEngine:
             commands=commands, solver=solver, fallback=fallback)
         new_state = ProductState(
             line_id=req.line_id, product_id=pid, model_version=model.version, last_stage=k,
-            latent=[float(v) for v in h],
-            stages=[*(state.stages if state is not None else []), record])
+            latent=h.tolist(), stages=[*(state.stages if state is not None else []), record])
         commit = Commit(state=new_state, expected_rev=rev, stage=k,
                         stage_inputs=dict(req.measurements), idempotency_key=idem_key,
-                        idempotency=IdempotencyRecord(fp, body) if body is not None else None)
+                        idempotency=IdempotencyRecord(fp, body) if body is not None else None,
+                        complete=k == n)
         return commit, PostResult(resp, body, False)
 
     def _nominal(self, model: ServedModel, req: MeasurementRequest, k: int

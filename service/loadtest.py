@@ -10,7 +10,11 @@ dataset with the schema's columns.
 
 Latency is measured by the client from writing the request to reading the whole answer
 (end to end over loopback).  HTTP uses a small keep-alive HTTP/1.1 client on asyncio
-streams, gRPC the sync stub's futures.  Each protocol runs separately for the duration.
+streams.  gRPC uses, by choice (``grpc_client``), the compiled generator of
+:mod:`service.loadgen` (C++ callback API: microseconds of client cost per call) or
+``grpc.aio`` (the Python client: a fraction of a millisecond of CPU and several thread
+hand-offs per call, on the same cores as the service, all booked as latency); ``auto``
+takes the compiled one where it builds.  Each protocol runs separately for the duration.
 """
 
 from __future__ import annotations
@@ -62,6 +66,7 @@ class LoadtestConfig:
     spawn: bool = False
     serve_pid: int | None = None
     out: str | None = None
+    grpc_client: str = "auto"  # native | python | auto (native where it builds)
 
 
 @dataclass
@@ -80,6 +85,7 @@ class ProtocolResult:
     fallbacks: int
     server_p50_ms: float | None = None
     server_p99_ms: float | None = None
+    client: str = "python"
 
     def summary(self) -> dict:
         lat = np.asarray(self.latencies_ms) if self.latencies_ms else np.array([math.nan])
@@ -101,6 +107,7 @@ class ProtocolResult:
             "server_p50_ms_le": self.server_p50_ms,
             "server_p99_ms_le": self.server_p99_ms,
             "error_samples": self.error_samples[:5],
+            "client": self.client,
         }
 
 
@@ -148,7 +155,7 @@ class LoadtestReport:
             lines.append(f"{name:5s} {s['rate_rps']:7.1f} req/s for {s['duration_s']:.1f} s: "
                          f"p50 {s['p50_ms']} ms, p99 {s['p99_ms']} ms, max {s['max_ms']} ms, "
                          f"errors {s['errors']}, solve p99 {s['solve_p99_ms']} ms, "
-                         f"server-side p99 ≤ {s['server_p99_ms_le']} ms")
+                         f"server-side p99 ≤ {s['server_p99_ms_le']} ms ({s['client']} client)")
             for e in s["error_samples"]:
                 lines.append(f"      error: {e}")
         if self.rss_mb is not None:
@@ -163,14 +170,14 @@ class LoadtestReport:
         out = ["# Service latency and footprint", "",
                f"`koopline loadtest` against `koopline serve` over loopback, model "
                f"`{self.model_version}`, {m['cores']} cores ({m['cpu_model']}), {doc['timestamp']}.",
-               "", "| protocol | rate (req/s) | duration (s) | p50 (ms) | p99 (ms) | max (ms) | "
-               "errors | solve p99 (ms) | server p99 (ms, bucket ≤) |",
-               "|---|---|---|---|---|---|---|---|---|"]
+               "", "| protocol | client | rate (req/s) | duration (s) | p50 (ms) | p99 (ms) | "
+               "max (ms) | errors | solve p99 (ms) | server p99 (ms, bucket ≤) |",
+               "|---|---|---|---|---|---|---|---|---|---|"]
         for name in self.results:
             s = doc[name]
-            out.append(f"| {name} | {s['rate_rps']} | {s['duration_s']} | {s['p50_ms']} | "
-                       f"{s['p99_ms']} | {s['max_ms']} | {s['errors']} | {s['solve_p99_ms']} | "
-                       f"{s['server_p99_ms_le']} |")
+            out.append(f"| {name} | {s['client']} | {s['rate_rps']} | {s['duration_s']} | "
+                       f"{s['p50_ms']} | {s['p99_ms']} | {s['max_ms']} | {s['errors']} | "
+                       f"{s['solve_p99_ms']} | {s['server_p99_ms_le']} |")
         out += ["", "Latencies are client-side, end to end over loopback; the server-side p99 is "
                 "the upper bound of the Prometheus bucket holding it.  Host load average (1 min) "
                 f"at the end: {m.get('load_average_1m')} on {m['cores']} cores.",
@@ -433,6 +440,93 @@ def _run_grpc(cfg: LoadtestConfig, seq: Sequencer, duration: float) -> ProtocolR
     return res
 
 
+def _plan_text(cfg: LoadtestConfig, source: ProductSource, prefix: str, n_products: int) -> str:
+    """The compiled generator's plan (see grpc_loadgen.cc): settings, names, products."""
+    lines = [f"rate {cfg.rate_rps!r}", f"warmup {cfg.warmup_s!r}", f"duration {cfg.duration_s!r}",
+             f"transit {_TRANSIT_S!r}", f"target {cfg.grpc}", f"line {cfg.line_id}",
+             f"prefix {prefix}", f"stages {source.n_stages}"]
+    if cfg.token:
+        lines.append(f"token {cfg.token}")
+    stages = source.schema.stages
+    for k, st in enumerate(stages, start=1):
+        lines.append(" ".join(["inputs", str(k), *st.input_names]))
+        lines.append(" ".join(["qualities", str(k), *st.quality_names]))
+    for j in range(n_products):
+        prod = source.product(j)
+        vals: list[str] = ["product"]
+        for k, st in enumerate(stages, start=1):
+            x, y = prod[k]
+            vals += [repr(float(x[n])) for n in st.input_names]
+            vals += [repr(float(y[n])) if n in y else "nan" for n in st.quality_names]
+        lines.append(" ".join(vals))
+    lines.append("end")
+    return "\n".join(lines) + "\n"
+
+
+def _run_grpc_native(cfg: LoadtestConfig, source: ProductSource, prefix: str, exe: Path,
+                     on_warm) -> ProtocolResult:
+    """The gRPC run with the compiled generator: the warm-up, `on_warm()`, the measured run
+    (same load and sequencing as the Python client, one process)."""
+    res = ProtocolResult("grpc", 0, 0, 0, [], [], 0, [], 0.0, 0, client="native")
+    # every request may start a new product: never more products than requests
+    n_products = int(math.ceil((cfg.warmup_s + cfg.duration_s) * cfg.rate_rps)) + 1
+    plan = _plan_text(cfg, source, prefix, n_products)
+    with tempfile.TemporaryFile("w+") as err:
+        proc = subprocess.Popen([str(exe)], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                stderr=err, text=True)
+        try:
+            proc.stdin.write(plan)
+            proc.stdin.flush()
+            first = proc.stdout.readline().strip()
+            if first != "warm":
+                proc.wait(10)
+                err.seek(0)
+                raise RuntimeError(f"{exe.name} exited with status {proc.returncode}: "
+                                   f"{err.read().strip()[-1000:]}")
+            on_warm()
+            out, _ = proc.communicate("go\n", timeout=cfg.duration_s + 60)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    for line in out.splitlines():
+        kind, _, rest = line.partition(" ")
+        if kind == "ok":
+            lat, solve, fallback = rest.split()
+            res.latencies_ms.append(float(lat))
+            if float(solve) >= 0:
+                res.solve_ms.append(float(solve))
+            res.fallbacks += fallback == "1"
+        elif kind == "err":
+            res.errors += 1
+            res.error_samples.append(rest)
+        elif kind == "summary":
+            sent, elapsed, lag = rest.split()
+            res.sent, res.duration_s, res.max_lag_ms = int(sent), float(elapsed), float(lag)
+    if res.duration_s == 0:
+        raise RuntimeError(f"{exe.name} reported no summary (exit status {proc.returncode})")
+    res.rate_rps = len(res.latencies_ms) / res.duration_s
+    return res
+
+
+def _grpc_generator(choice: str) -> Path | None:
+    """The compiled generator's path, or None for the Python client (``auto``: where the
+    compiled one cannot be built, with a warning saying why)."""
+    if choice not in ("auto", "native", "python"):
+        raise ValueError(f"unknown gRPC client {choice!r}; use auto, native or python")
+    if choice == "python":
+        return None
+    from service.loadgen import LoadgenUnavailable, ensure_built
+
+    try:
+        return ensure_built()
+    except LoadgenUnavailable as e:
+        if choice == "native":
+            raise ValueError(f"--grpc-client native: {e}") from None
+        log.warning("compiled gRPC load generator unavailable (%s): using the Python client", e)
+        return None
+
+
 # --------------------------------------------------------------------------------------
 # orchestration
 # --------------------------------------------------------------------------------------
@@ -552,6 +646,7 @@ def run_loadtest(cfg: LoadtestConfig) -> LoadtestReport:
             raise ValueError(f"unknown protocol {p!r}; use http and/or grpc")
     if not cfg.rate_rps > 0 or not cfg.duration_s > 0:
         raise ValueError("--rate and --duration must be > 0")
+    generator = _grpc_generator(cfg.grpc_client) if "grpc" in cfg.protocols else None
     spawned = None
     ready_s = None
     pid = cfg.serve_pid
@@ -575,13 +670,21 @@ def run_loadtest(cfg: LoadtestConfig) -> LoadtestReport:
         results = {}
         run_id = f"lt{int(time.time())}"
         for proto in cfg.protocols:
-            runner = _run_http if proto == "http" else _run_grpc
-            seq = Sequencer(source, f"{run_id}-{proto}")
-            if cfg.warmup_s > 0:
-                runner(cfg, seq, cfg.warmup_s)
             log.info("loadtest %s: %.0f req/s for %.0f s", proto, cfg.rate_rps, cfg.duration_s)
-            before = _server_buckets(cfg.url, proto)
-            res = runner(cfg, seq, cfg.duration_s)
+            before: dict[float, float] = {}
+
+            def snapshot(proto: str = proto, before: dict = before) -> None:
+                before.update(_server_buckets(cfg.url, proto))
+
+            if proto == "grpc" and generator is not None:
+                res = _run_grpc_native(cfg, source, f"{run_id}-{proto}", generator, snapshot)
+            else:
+                runner = _run_http if proto == "http" else _run_grpc
+                seq = Sequencer(source, f"{run_id}-{proto}")
+                if cfg.warmup_s > 0:
+                    runner(cfg, seq, cfg.warmup_s)
+                snapshot()
+                res = runner(cfg, seq, cfg.duration_s)
             after = _server_buckets(cfg.url, proto)
             res.server_p50_ms = _bucket_quantile(before, after, 0.5)
             res.server_p99_ms = _bucket_quantile(before, after, 0.99)

@@ -93,7 +93,8 @@ class ServiceSettings(BaseSettings):
         "records are kept after its last post")
     state_max_products: int = Field(
         default=50_000, ge=1, description="memory store: products kept at most (the least "
-        "recently updated is evicted beyond; ~2 KB each)")
+        "recently updated is evicted beyond; ~3 KB each once complete, as JSON; ~14 KB while "
+        "still in the line, as objects)")
 
     # --- process -------------------------------------------------------------------------
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"

@@ -53,7 +53,7 @@ class StateStoreError(RuntimeError):
 class ProductState(BaseModel):
     """One product's state after its last posted stage."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", frozen=True)
 
     line_id: str
     product_id: str
@@ -88,7 +88,10 @@ class IdempotencyRecord:
 
 @dataclass(frozen=True)
 class Commit:
-    """One accepted stage post: the new state, and what goes with it atomically."""
+    """One accepted stage post: the new state, and what goes with it atomically.
+
+    ``complete``: the product has passed its last stage (no further post will load it, so a
+    store may keep it compactly)."""
 
     state: ProductState
     expected_rev: int
@@ -96,6 +99,7 @@ class Commit:
     stage_inputs: dict[str, float]
     idempotency_key: str | None = None
     idempotency: IdempotencyRecord | None = None
+    complete: bool = False
 
 
 class StateStore(ABC):
@@ -135,9 +139,13 @@ class StateStore(ABC):
 class MemoryStateStore(StateStore):
     """In-process store with TTL; expired entries are dropped as new posts arrive.
 
-    At most `max_products` products (and as many idempotency records) are kept: beyond
-    that the least recently updated is evicted (`on_evict` is called), so memory stays
-    bounded at any post rate.  Use the Redis store for longer retention.
+    A product still in the line is kept as the :class:`ProductState` object itself (its
+    next post loads it without parsing; the store and its callers never mutate a state: a
+    post builds a new one), a complete product as JSON (about 2.7 KB instead of 13.6 KB
+    for the R2R line's three stages).  At most `max_products` products (and as many
+    idempotency records) are kept: beyond that the least recently updated is evicted
+    (`on_evict` is called), so memory stays bounded at any post rate.  Use the Redis store
+    for longer retention.
     """
 
     def __init__(self, ttl_s: float, max_products: int = 50_000,
@@ -146,8 +154,10 @@ class MemoryStateStore(StateStore):
         self.max_products = int(max_products)
         self._on_evict = on_evict
         self._lock = threading.Lock()
-        # insertion order == expiry order, since every write moves the entry to the end
-        self._products: OrderedDict[tuple[str, str], tuple[int, str, float]] = OrderedDict()
+        # insertion order == expiry order, since every write moves the entry to the end;
+        # (revision, state object or its JSON, expiry)
+        self._products: OrderedDict[tuple[str, str],
+                                    tuple[int, ProductState | str, float]] = OrderedDict()
         self._idem: OrderedDict[tuple[str, str], tuple[str, float]] = OrderedDict()
         self._lines: dict[str, dict[int, dict[str, float]]] = {}
 
@@ -164,11 +174,12 @@ class MemoryStateStore(StateStore):
             entry = self._products.get((line_id, product_id))
         if entry is None or entry[2] <= time.monotonic():
             return None, 0
-        return ProductState.from_json(entry[1]), entry[0]
+        data = entry[1]
+        return (ProductState.from_json(data) if isinstance(data, str) else data), entry[0]
 
     def commit(self, c: Commit) -> bool:
         key = (c.state.line_id, c.state.product_id)
-        data = c.state.to_json()
+        data = c.state.to_json() if c.complete else c.state
         now = time.monotonic()
         with self._lock:
             self._purge(now)

@@ -37,22 +37,39 @@ def test_sequencer_moves_each_product_through_the_stages_in_order():
     assert sum(len(ks) == 3 for ks in seen.values()) > 50
 
 
-@pytest.mark.e2e
-@pytest.mark.slow
-def test_ci_loadtest_zero_errors_and_solves_under_10_ms(toy_registry, solver_cache, tmp_path):
+@pytest.fixture(scope="module")
+def native_generator():
+    """The compiled gRPC load generator; `make test` (KOOPLINE_REQUIRE_LOADGEN=1) requires it."""
+    from service.loadgen import LoadgenUnavailable, ensure_built
+
+    try:
+        return ensure_built()
+    except LoadgenUnavailable as e:
+        if os.environ.get("KOOPLINE_REQUIRE_LOADGEN"):
+            pytest.fail(f"the compiled load generator must build here: {e}")
+        pytest.skip(f"compiled load generator unavailable: {e}")
+
+
+def _loadtest(toy_registry, solver_cache, tmp_path, *args: str, **serve_env: str):
     http, grpc_port = free_port(), free_port()
     out = tmp_path / "service.json"
     env = {**os.environ, "KOOPLINE_MODEL_STORE": str(toy_registry),
            "KOOPLINE_SOLVER_CACHE": str(solver_cache), "KOOPLINE_API_TOKENS": API_TOKEN,
-           "KOOPLINE_LOADTEST_SERVE_LOG": str(tmp_path / "serve.log")}
+           "KOOPLINE_LOADTEST_SERVE_LOG": str(tmp_path / "serve.log"), **serve_env}
     r = subprocess.run(
         [sys.executable, "-m", "koopline_cli", "loadtest", "--spawn",
          "--url", f"http://127.0.0.1:{http}", "--grpc", f"127.0.0.1:{grpc_port}",
          "--rate", "100", "--duration", "4", "--warmup", "0.5", "--out", str(out),
-         "--max-errors", "0", "--max-solve-p99-ms", "10"],
+         "--max-errors", "0", "--max-solve-p99-ms", "10", *args],
         cwd=ROOT, env=env, capture_output=True, text=True, timeout=180)
+    return r, (json.loads(out.read_text()) if out.is_file() else None)
+
+
+@pytest.mark.e2e
+@pytest.mark.slow
+def test_ci_loadtest_zero_errors_and_solves_under_10_ms(toy_registry, solver_cache, tmp_path):
+    r, doc = _loadtest(toy_registry, solver_cache, tmp_path, "--grpc-client", "python")
     assert r.returncode == 0, r.stdout + r.stderr
-    doc = json.loads(out.read_text())
     for proto in ("http", "grpc"):
         res = doc[proto]
         assert res["errors"] == 0
@@ -61,9 +78,57 @@ def test_ci_loadtest_zero_errors_and_solves_under_10_ms(toy_registry, solver_cac
         assert 0 < res["p50_ms"] <= res["p99_ms"] <= res["max_ms"]
         assert res["solve_p99_ms"] < 10
         assert 0 < res["server_p50_ms_le"] <= res["server_p99_ms_le"]
+    assert doc["grpc"]["client"] == "python"
     assert 0 < doc["rss_mb"] < 1000 and 0 < doc["ready_s"] < 60
     assert doc["machine"]["cores"] >= 1 and doc["timestamp"]
     assert (tmp_path / "service.md").read_text().startswith("# Service latency")
+
+
+@pytest.mark.e2e
+@pytest.mark.slow
+def test_native_grpc_generator_drives_the_same_product_sequences(
+        native_generator, toy_registry, solver_cache, tmp_path):
+    r, doc = _loadtest(toy_registry, solver_cache, tmp_path, "--protocols", "grpc",
+                       "--grpc-client", "native")
+    assert r.returncode == 0, r.stdout + r.stderr
+    res = doc["grpc"]
+    assert res["client"] == "native" and "(native client)" in r.stdout
+    # every post accepted: each product went 1, 2, 3 in order (else the service answers 409)
+    assert res["errors"] == 0 and res["requests"] == 400
+    assert res["rate_rps"] == pytest.approx(100, rel=0.15)
+    assert 0 < res["p50_ms"] <= res["p99_ms"] <= res["max_ms"]
+    assert 0 < res["solve_p50_ms"] <= res["solve_p99_ms"] < 10
+    # the server saw the measured run (its histogram moved by the run's posts)
+    assert 0 < res["server_p50_ms_le"] <= res["server_p99_ms_le"]
+
+
+@pytest.mark.e2e
+@pytest.mark.slow
+def test_native_grpc_generator_counts_refused_calls_as_errors(
+        native_generator, toy_registry, solver_cache, tmp_path):
+    # the service serves line "default" only: every post for line "other" is refused
+    r, doc = _loadtest(toy_registry, solver_cache, tmp_path, "--protocols", "grpc",
+                       "--grpc-client", "native", "--line-id", "other", KOOPLINE_LINES="default")
+    assert r.returncode == 1 and "FAIL: 400 errors > 0" in r.stdout, r.stdout + r.stderr
+    res = doc["grpc"]
+    assert res["errors"] == 400 and res["p50_ms"] is None
+    assert res["error_samples"][0].startswith("NOT_FOUND line_id 'other' is not a line served")
+
+
+def test_native_grpc_generator_refuses_a_bad_plan(native_generator):
+    r = subprocess.run([str(native_generator)], input="rate 0\nduration 5\ntarget x:1\nend\n",
+                       capture_output=True, text=True, timeout=30)
+    assert r.returncode == 2 and "rate and duration must be > 0" in r.stderr
+    r = subprocess.run([str(native_generator)], input="stages 2\ninputs 3 a\n",
+                       capture_output=True, text=True, timeout=30)
+    assert r.returncode == 2 and "names stage 3 outside 1..2" in r.stderr
+
+
+def test_unknown_grpc_client_is_refused_before_anything_starts():
+    from service.loadtest import run_loadtest
+
+    with pytest.raises(ValueError, match="unknown gRPC client 'java'"):
+        run_loadtest(LoadtestConfig(grpc_client="java", spawn=True))
 
 
 def test_dataset_rows_feed_the_products(tmp_path):

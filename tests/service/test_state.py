@@ -54,6 +54,29 @@ def make(request):
         s.close()
 
 
+def test_states_are_immutable_and_complete_products_round_trip(make):
+    s = make()
+    first = _state("p", 1)
+    assert s.commit(Commit(first, 0, 1, {"a": 1.0}))
+    loaded, rev = s.load("L", "p")
+    with pytest.raises(ValueError, match="frozen"):
+        loaded.last_stage = 5  # nobody can change a stored state in place
+    done = first.model_copy(update={"last_stage": 2, "stages": [*first.stages, first.stages[0]]})
+    assert s.commit(Commit(done, rev, 2, {"a": 1.0}, complete=True))
+    again, rev2 = s.load("L", "p")
+    assert rev2 == 2 and again == done and again.to_json() == done.to_json()
+    assert loaded == first  # the earlier answer of load is unchanged by the later commit
+
+
+def test_memory_store_keeps_complete_products_compactly():
+    s = MemoryStateStore(60.0)
+    s.commit(Commit(_state("open", 1), 0, 1, {}))
+    s.commit(Commit(_state("done", 1), 0, 1, {}, complete=True))
+    assert isinstance(s._products[("L", "open")][1], ProductState)
+    assert isinstance(s._products[("L", "done")][1], str)
+    assert s.load("L", "done")[0] == _state("done", 1)
+
+
 def test_commit_is_compare_and_set(make):
     s = make()
     assert s.load("L", "p") == (None, 0)

@@ -1,0 +1,19 @@
+#!/usr/bin/env bash
+# Build the compiled gRPC load generator (service/loadgen), installing Debian's gRPC C++
+# development packages first when they are missing (CI on a fresh machine).
+set -u
+PY=${1:-.venv/bin/python}
+PKGS="libgrpc++-dev protobuf-compiler-grpc libprotobuf-dev protobuf-compiler pkg-config g++"
+have() { command -v protoc >/dev/null && command -v grpc_cpp_plugin >/dev/null \
+         && command -v g++ >/dev/null && pkg-config --exists grpc++ protobuf 2>/dev/null; }
+if ! have; then
+  echo "gRPC C++ tools not found: installing Debian's $PKGS" >&2
+  if [ "$(id -u)" = 0 ]; then SUDO=""; else SUDO="sudo -n"; fi
+  ($SUDO apt-get install -y -qq $PKGS || ($SUDO apt-get update -qq && $SUDO apt-get install -y -qq $PKGS)) \
+    >/dev/null 2>&1 || true
+fi
+if ! have; then
+  echo "loadgen: NOT available (install $PKGS); koopline loadtest falls back to the Python gRPC client" >&2
+  exit 1
+fi
+exec "$PY" -c "from service.loadgen import ensure_built; print('loadgen:', ensure_built())"
