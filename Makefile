@@ -59,6 +59,7 @@ bench: venv services data loadgen
 	$(PY) -m koopline_cli model evaluate
 	$(PY) -m koopline_cli controller bench -n 1000
 	$(BENCH_TOKENS) KOOPLINE_ACCESS_LOG=false $(PY) -m koopline_cli loadtest --spawn --rate 300 --duration 60 --grpc-client native --out bench/results/service.json
+	$(PY) -m koopline_cli loadtest --floor --rate 300 --duration 60 --grpc 127.0.0.1:50061 --out bench/results/grpc_floor.json
 	$(PY) -m koopline_cli demo --results --out out/bench-closed-loop
 	-$(PY) ../shared/tools/check_results.py
 

@@ -94,6 +94,10 @@ def _register_loadtest(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--token-env", default="KOOPLINE_LOADTEST_TOKEN",
                    help="env var holding the bearer token (fallback: first of KOOPLINE_API_TOKENS)")
     p.add_argument("--spawn", action="store_true", help="start and stop `koopline serve` itself")
+    p.add_argument("--floor", action="store_true",
+                   help="instead of a service, measure the gRPC latency floor: the same load "
+                   "(compiled generator) against canned-answer servers, grpcio's Python one "
+                   "and a C++ one, on the --grpc address")
     p.add_argument("--serve-pid", type=int, help="pid of the serve process (for rss_mb)")
     p.add_argument("--out", help="write the results JSON here (and a .md next to it)")
     p.add_argument("--max-errors", type=int, default=None,
@@ -116,6 +120,16 @@ def _loadtest(args: argparse.Namespace) -> int:
         dataset=args.dataset, noise=args.noise, seed=args.seed, line_id=args.line_id,
         token=token, spawn=args.spawn, serve_pid=args.serve_pid, out=args.out,
         grpc_client=args.grpc_client)
+    if args.floor:
+        from service.loadtest import FLOOR_SERVERS, run_floor
+
+        doc = run_floor(cfg)
+        for name in FLOOR_SERVERS:
+            r = doc[f"{name}_canned"]
+            print(f"{name:6s} canned {r['rate_rps']:7.1f} req/s for {r['duration_s']:.1f} s: "
+                  f"p50 {r['p50_ms']} ms, p99 {r['p99_ms']} ms, max {r['max_ms']} ms, "
+                  f"errors {r['errors']}")
+        return 0 if all(doc[f"{n}_canned"]["errors"] == 0 for n in FLOOR_SERVERS) else 1
     report = run_loadtest(cfg)
     print(report.summary())
     ok = True

@@ -528,6 +528,83 @@ def _grpc_generator(choice: str) -> Path | None:
 
 
 # --------------------------------------------------------------------------------------
+# the floor: the same load against canned-answer servers
+# --------------------------------------------------------------------------------------
+
+FLOOR_SERVERS = ("python", "cxx")
+
+
+def run_floor(cfg: LoadtestConfig, model_store: str | None = None) -> dict:
+    """The gRPC latency floor on this machine: the compiled generator's load (rate, duration,
+    the served bundle's product sequences) against two servers that answer every post at
+    once with a fixed answer: grpcio's Python asyncio server (what the service's gRPC
+    server costs before any work) and a C++ gRPC server (transport and machine alone).
+    Writes ``cfg.out`` (JSON and .md) when set; returns the document."""
+    from model_store.registry import Registry
+    from service.loadgen import CANNED, ensure_built
+
+    generator = ensure_built()
+    canned_cxx = ensure_built(CANNED)
+    bundle = Registry(model_store).open_active(verify=False)
+    schema_resp = SchemaResponse(model_version=bundle.version,
+                                 schema_=bundle.schema.model_dump(mode="json"),
+                                 nominal_inputs={k: dict(d) for k, d in
+                                                 enumerate(bundle.nominal_inputs, start=1)})
+    source = ProductSource(schema_resp, cfg)
+    doc: dict = {}
+    for name in FLOOR_SERVERS:
+        cmd = ([str(canned_cxx), cfg.grpc] if name == "cxx" else
+               [sys.executable, "-m", "service.loadgen.canned", cfg.grpc])
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        try:
+            line = proc.stdout.readline().strip()
+            if line != "listening":
+                proc.wait(10)
+                raise RuntimeError(f"canned {name} server did not start: {line} "
+                                   f"{proc.stdout.read()[-1000:]}")
+            res = _run_grpc_native(cfg, source, f"floor{int(time.time())}-{name}", generator,
+                                   lambda: None)
+        finally:
+            proc.terminate()
+            try:
+                proc.wait(10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+        s = res.summary()
+        doc[f"{name}_canned"] = {k: s[k] for k in ("rate_rps", "duration_s", "requests", "p50_ms",
+                                                   "p99_ms", "max_ms", "errors", "client")}
+    doc.update({"target_rate_rps": cfg.rate_rps, "model_version": bundle.version,
+                "machine": machine_info(), "timestamp": timestamp()})
+    if cfg.out:
+        out = Path(cfg.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(doc, indent=2) + "\n")
+        out.with_suffix(".md").write_text(_floor_markdown(doc))
+    return doc
+
+
+def _floor_markdown(doc: dict) -> str:
+    m = doc["machine"]
+    rows = ["# gRPC latency floor", "",
+            f"The compiled generator's load ({doc['target_rate_rps']} req/s, the product "
+            f"sequences of `{doc['model_version']}`) against servers that answer at once with "
+            f"a fixed answer; {m['cores']} cores ({m['cpu_model']}), {doc['timestamp']}.", "",
+            "| server | rate (req/s) | duration (s) | p50 (ms) | p99 (ms) | max (ms) | errors |",
+            "|---|---|---|---|---|---|---|"]
+    labels = {"python": "grpcio asyncio server (Python), canned answer",
+              "cxx": "gRPC C++ server, canned answer"}
+    for name in FLOOR_SERVERS:
+        r = doc[f"{name}_canned"]
+        rows.append(f"| {labels[name]} | {r['rate_rps']} | {r['duration_s']} | {r['p50_ms']} | "
+                    f"{r['p99_ms']} | {r['max_ms']} | {r['errors']} |")
+    rows += ["", "What the service's own gRPC latency (`service.json`) adds above the first row "
+             "is its work; the first row above the second is grpcio's Python server; the second "
+             "is the transport and this machine's thread wake-ups.", ""]
+    return "\n".join(rows)
+
+
+# --------------------------------------------------------------------------------------
 # orchestration
 # --------------------------------------------------------------------------------------
 

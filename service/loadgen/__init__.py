@@ -1,10 +1,12 @@
-"""The compiled gRPC load generator (``grpc_loadgen.cc``) and its build.
+"""The compiled gRPC load generator (``grpc_loadgen.cc``), a canned-answer C++ server
+(``canned_server.cc``, for the latency floor), and their build.
 
 The Python gRPC client costs a fraction of a millisecond of CPU and several thread hand-offs
 per call on the same 2 cores as the service, which the benchmark then books as service
 latency.  ``koopline-grpc-loadgen`` drives the same load (open loop, product sequences)
-through gRPC's C++ callback API.  :func:`ensure_built` compiles it once per source, .proto
-and compiler into ``<project>/.cache/loadgen/<hash>/`` with ``protoc``, ``grpc_cpp_plugin``
+through gRPC's C++ callback API.  :func:`ensure_built` compiles both programs once per
+sources, .proto and compiler into ``<project>/.cache/loadgen/<hash>/`` with ``protoc``,
+``grpc_cpp_plugin``
 and ``pkg-config grpc++`` (Debian: ``make loadgen-deps``, or
 ``apt-get install libgrpc++-dev protobuf-compiler-grpc libprotobuf-dev protobuf-compiler
 pkg-config``).
@@ -19,10 +21,12 @@ import subprocess
 import uuid
 from pathlib import Path
 
-__all__ = ["SOURCE", "LoadgenUnavailable", "ensure_built"]
+__all__ = ["CANNED", "GENERATOR", "LoadgenUnavailable", "ensure_built"]
 
 HERE = Path(__file__).resolve().parent
-SOURCE = HERE / "grpc_loadgen.cc"
+GENERATOR = "koopline-grpc-loadgen"
+CANNED = "koopline-grpc-canned"
+_SOURCES = {GENERATOR: HERE / "grpc_loadgen.cc", CANNED: HERE / "canned_server.cc"}
 PROTO = HERE.parent / "grpc_api" / "koopline.proto"
 _ROOT = HERE.parents[1] / ".cache" / "loadgen"
 _DEBIAN = ("libgrpc++-dev protobuf-compiler-grpc libprotobuf-dev protobuf-compiler pkg-config")
@@ -57,29 +61,34 @@ def _tools() -> tuple[str, str, str, str]:
     return protoc, plugin, pkg, cxx
 
 
-def ensure_built(root: Path | None = None) -> Path:
-    """The path of the built generator, compiling it first when needed (about 30 s).
+def ensure_built(name: str = GENERATOR, root: Path | None = None) -> Path:
+    """The path of program `name` (:data:`GENERATOR` or :data:`CANNED`), compiling both
+    first when needed (about 30 s).
 
     Raises :class:`LoadgenUnavailable` naming what is missing or what failed."""
+    if name not in _SOURCES:
+        raise ValueError(f"unknown program {name!r}; known: {sorted(_SOURCES)}")
     protoc, plugin, pkg, cxx = _tools()
     versions = _run([protoc, "--version"], "protoc --version") + _run(
         [pkg, "--modversion", "grpc++", "protobuf"], "pkg-config --modversion") + _run(
         [cxx, "--version"], f"{cxx} --version").splitlines()[0]
-    h = hashlib.sha256(SOURCE.read_bytes() + PROTO.read_bytes() + versions.encode()).hexdigest()
+    h = hashlib.sha256(b"".join(src.read_bytes() for src in _SOURCES.values())
+                       + PROTO.read_bytes() + versions.encode()).hexdigest()
     directory = (root or _ROOT) / h[:20]
-    exe = directory / "koopline-grpc-loadgen"
-    if exe.is_file():
-        return exe
+    if all((directory / exe).is_file() for exe in _SOURCES):
+        return directory / name
     work = directory / f"tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
     work.mkdir(parents=True)
     try:
         _run([protoc, f"-I{PROTO.parent}", f"--cpp_out={work}", f"--grpc_out={work}",
               f"--plugin=protoc-gen-grpc={plugin}", str(PROTO)], "protoc (C++ code)")
         flags = _run([pkg, "--cflags", "--libs", "grpc++", "protobuf"], "pkg-config").split()
-        _run([cxx, "-std=c++17", "-O2", f"-I{work}", str(SOURCE), str(work / "koopline.pb.cc"),
-              str(work / "koopline.grpc.pb.cc"), "-o", str(work / exe.name), *flags,
-              "-lpthread"], f"compiling {SOURCE.name}")
-        os.replace(work / exe.name, exe)
+        for exe, src in _SOURCES.items():
+            _run([cxx, "-std=c++17", "-O2", f"-I{work}", str(src), str(work / "koopline.pb.cc"),
+                  str(work / "koopline.grpc.pb.cc"), "-o", str(work / exe), *flags,
+                  "-lpthread"], f"compiling {src.name}")
+        for exe in _SOURCES:
+            os.replace(work / exe, directory / exe)
     finally:
         shutil.rmtree(work, ignore_errors=True)
-    return exe
+    return directory / name

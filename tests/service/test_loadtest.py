@@ -146,3 +146,22 @@ def test_dataset_rows_feed_the_products(tmp_path):
     (tmp_path / "bad.csv").write_text("a1,b1\n1,2\n")
     with pytest.raises(ValueError, match="lacks the schema's input columns"):
         ProductSource(resp, LoadtestConfig(dataset=str(tmp_path / "bad.csv")))
+
+
+@pytest.mark.e2e
+@pytest.mark.slow
+def test_floor_measures_canned_python_and_cxx_servers(native_generator, toy_registry, tmp_path):
+    out = tmp_path / "floor.json"
+    env = {**os.environ, "KOOPLINE_MODEL_STORE": str(toy_registry)}
+    r = subprocess.run(
+        [sys.executable, "-m", "koopline_cli", "loadtest", "--floor", "--grpc",
+         f"127.0.0.1:{free_port()}", "--rate", "100", "--duration", "2", "--warmup", "0.5",
+         "--out", str(out)], cwd=ROOT, env=env, capture_output=True, text=True, timeout=180)
+    assert r.returncode == 0, r.stdout + r.stderr
+    doc = json.loads(out.read_text())
+    assert doc["model_version"] == "v1"
+    for name in ("python_canned", "cxx_canned"):
+        res = doc[name]
+        assert res["errors"] == 0 and res["requests"] == 200 and res["client"] == "native"
+        assert 0 < res["p50_ms"] <= res["p99_ms"] <= res["max_ms"]
+    assert out.with_suffix(".md").read_text().startswith("# gRPC latency floor")
