@@ -99,19 +99,14 @@ class ServedModel:
     def _names(self) -> list[tuple[list[str], list[str]]]:
         return _layout(self.schema)
 
-    def propagate(self, k: int, h_prev: np.ndarray | None, x: dict[str, float], *,
-                  checked: bool = False) -> np.ndarray:
-        """Latent mean after stage k.  ``checked``: `x` is exactly stage k's inputs, each in
-        range, and `h_prev` came from this model (the engine's own checks): evaluate
-        without checking again."""
-        if not checked:
-            return np.asarray(self.controller.propagate(k, h_prev, x), float)
-        xv = np.array([x[n] for n in self._names[k - 1][0]], float)
-        return self.controller.mean_path.propagate_np(k - 1, h_prev, xv)
-
-    def predict(self, k: int, h: np.ndarray) -> dict[str, float]:
-        y = self.controller.mean_path.predict_np(k - 1, h)
-        return dict(zip(self._names[k - 1][1], y.tolist(), strict=True))
+    def step(self, k: int, h_prev: np.ndarray | None, x: dict[str, float]
+             ) -> tuple[np.ndarray, dict[str, float]]:
+        """Latent mean and predicted qualities after stage k, for measurements the engine
+        has accepted (exactly stage k's inputs, each in range when posted) and `h_prev` of
+        this model: one evaluation, nothing checked again."""
+        names, qualities = self._names[k - 1]
+        h, y = self.controller.evaluate_stage(k, h_prev, np.array([x[n] for n in names], float))
+        return h, dict(zip(qualities, y.tolist(), strict=True))
 
     def solve(self, k: int, h: np.ndarray, **kw) -> FeedforwardResult:
         return self.controller.solve(k, h, **kw)
@@ -223,10 +218,9 @@ def _smoke_test(m: ServedModel) -> None:
     n = m.schema.n_stages
     tracked: dict[str, float] = {}
     for k in range(1, n + 1):
-        h = m.propagate(k, h, m.nominal[k])
+        h, y = m.step(k, h, m.nominal[k])
         if not np.all(np.isfinite(h)):
             raise BundleError(f"stage {k}: latent state is not finite at the nominal point")
-        y = m.predict(k, h)
         if not all(np.isfinite(v) for v in y.values()):
             raise BundleError(f"stage {k}: predicted qualities are not finite at the nominal point")
         tracked.update(y)
@@ -419,11 +413,10 @@ class ControlEngine:
                 for rec in state.stages:
                     upstream_predicted.update(rec.predicted_quality)
             else:  # recorded under another model: replay the measurements, predictions too
-                for rec in state.stages:
-                    h_prev = model.propagate(rec.stage, h_prev, rec.measurements)
-                    upstream_predicted.update(model.predict(rec.stage, h_prev))
-        h = model.propagate(k, h_prev, req.measurements, checked=True)
-        predicted = model.predict(k, h)
+                for rec in state.stages:  # (same line layout: activation refuses another)
+                    h_prev, pred = model.step(rec.stage, h_prev, rec.measurements)
+                    upstream_predicted.update(pred)
+        h, predicted = model.step(k, h_prev, req.measurements)
         measured = dict(req.quality or {})
         ts = req.timestamp or _dt.datetime.now(_dt.UTC)
 

@@ -36,10 +36,12 @@ from .problem import FeedforwardProblem
 from .solvers import (
     FastEvaluator,
     IpoptSolver,
+    MeanPathEvaluator,
     SolveOutcome,
     fast_functions,
     fast_solve,
     load_native_newton,
+    mean_path_functions,
     nlp_dependencies,
 )
 
@@ -144,6 +146,7 @@ class FeedforwardController:
         self._lock = threading.Lock()
         self._local = threading.local()
         self._protos: dict[int, FastEvaluator] = {}
+        self._mean: MeanPathEvaluator | None = None
         self._nlp_libs: dict[int, Path | None] = {}
         self.build_info: BuildInfo | None = None
 
@@ -164,6 +167,19 @@ class FeedforwardController:
         want = self.mean_path.stages[k - 2].latent_dim
         h_prev = _finite_vector(h_prev, want, f"latent state before stage {k}")
         return self.mean_path.propagate_np(k - 1, h_prev, xv)
+
+    def evaluate_stage(self, k: int, h_prev: np.ndarray | None, x: np.ndarray
+                       ) -> tuple[np.ndarray, np.ndarray]:
+        """(h_k, y_k): latent mean and predicted qualities after stage k, for inputs the
+        caller has checked (`x`: stage k's inputs in schema order, each in range; `h_prev`:
+        this model's latent after stage k−1, None for stage 1).  Nothing is checked here:
+        use :meth:`propagate` / :meth:`predict` for anything else.  Compiled with the fast
+        path's library where it was built, else numpy (same values to rounding)."""
+        mean = self._thread_state()["mean"] if self.build_info is not None else None
+        if mean is not None:
+            return mean(k, h_prev, x)
+        h = self.mean_path.propagate_np(k - 1, h_prev, x)
+        return h, self.mean_path.predict_np(k - 1, h)
 
     def predict(self, k: int, h: np.ndarray) -> dict[str, float]:
         """Predicted qualities of stage k (physical units) from its latent mean."""
@@ -231,6 +247,10 @@ class FeedforwardController:
                     for ev in self._protos.values():
                         if native is not None and ev.native_capable():
                             ev.native = native
+                    so_mean, reused["mean"] = ensure_library(
+                        directory, "mean", lambda: mean_path_functions(self.mean_path), cc,
+                        manifest)
+                    self._mean = MeanPathEvaluator(so_mean, self.mean_path)
                 else:
                     for k, pr in problems.items():
                         so, reused[f"nlp_k{k}"] = ensure_library(
@@ -242,6 +262,7 @@ class FeedforwardController:
                             "(slower, same results)", e)
                 self._nlp_libs.clear()
                 self._protos.clear()
+                self._mean = None
         # uncompiled evaluators where none was compiled: the fast path without a compiler and
         # deviations for IPOPT (a call may ask for either solver); stages with nothing
         # controllable downstream need only the deviations
@@ -257,7 +278,8 @@ class FeedforwardController:
     def _thread_state(self) -> dict:
         st = getattr(self._local, "state", None)
         if st is None:
-            st = {"fast": {k: ev.clone() for k, ev in self._protos.items()}, "ipopt": {}}
+            st = {"fast": {k: ev.clone() for k, ev in self._protos.items()}, "ipopt": {},
+                  "mean": self._mean.clone() if self._mean is not None else None}
             self._local.state = st
         return st
 

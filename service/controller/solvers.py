@@ -15,12 +15,15 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
+from model_store.mean_path import MeanPath
+
 from .build import CompiledFunction
 from .newton import NewtonOutcome, projected_newton
 from .problem import FeedforwardProblem
 from .second_order import structured_functions
 
-__all__ = ["FastEvaluator", "IpoptSolver", "SolveOutcome", "fast_functions", "fast_solve"]
+__all__ = ["FastEvaluator", "IpoptSolver", "MeanPathEvaluator", "SolveOutcome", "fast_functions",
+           "fast_solve", "mean_path_functions"]
 
 
 @dataclass(frozen=True)
@@ -45,6 +48,47 @@ def fast_functions(problem: FeedforwardProblem, prefix: str,
     if hessian == "gauss_newton":
         fns += structured_functions(problem, prefix, "exact", name=f"{prefix}_fghx")
     return fns
+
+
+def mean_path_functions(mp: MeanPath) -> list[ca.Function]:
+    """``mp_k<k>``: (h_{k-1}, x_k) -> (h_k, y_k) per stage k (stage 1: x_1 only), physical
+    units; MX, so the generated code is dense products over the constant weights."""
+    fns = mp.build_casadi_functions(ca.MX)
+    out = []
+    for k, (prop, pred) in enumerate(zip(fns.propagate, fns.predict, strict=True), start=1):
+        x = ca.MX.sym("x", mp.stages[k - 1].n_inputs)
+        if k == 1:
+            args, h = [x], prop(x)
+        else:
+            hp = ca.MX.sym("h_prev", mp.stages[k - 2].latent_dim)
+            args, h = [hp, x], prop(hp, x)
+        out.append(ca.Function(f"mp_k{k}", args, [h, pred(h)]))
+    return out
+
+
+class MeanPathEvaluator:
+    """The mean path of every stage from the compiled ``mp_k<k>`` functions: one call per
+    stage post instead of a dozen numpy operations.  Not thread-safe: :meth:`clone`."""
+
+    def __init__(self, library: Path, mp: MeanPath) -> None:
+        self.library, self.mean_path = library, mp
+        lib = ctypes.CDLL(str(library))
+        self._fns = {}
+        for k, st in enumerate(mp.stages, start=1):
+            ins = [st.n_inputs] if k == 1 else [mp.stages[k - 2].latent_dim, st.n_inputs]
+            self._fns[k] = CompiledFunction(lib, f"mp_k{k}", ins, [st.latent_dim, st.n_qualities])
+
+    def clone(self) -> MeanPathEvaluator:
+        new = object.__new__(MeanPathEvaluator)
+        new.library, new.mean_path = self.library, self.mean_path
+        new._fns = {k: fn.clone() for k, fn in self._fns.items()}
+        return new
+
+    def __call__(self, k: int, h_prev, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(h_k, y_k), fresh arrays."""
+        fn = self._fns[k]
+        h, y = fn(x) if k == 1 else fn(h_prev, x)
+        return h.copy(), y.copy()
 
 
 class FastEvaluator:

@@ -227,6 +227,28 @@ def test_every_solver_and_compiled_uncompiled_agree_on_the_r2r_sized_line(r2r, c
                 assert inp.bounds[0] <= res["fast"].setpoint[ls][n] <= inp.bounds[1]
 
 
+def test_compiled_mean_path_matches_the_numpy_reference(r2r, cache_dir):
+    schema, mp = r2r
+    compiled = _ctl(schema, mp, NOMINAL, cache_dir)
+    assert compiled.build().reused.get("mean") is not None  # the mean-path unit was built
+    plain = _ctl(schema, mp, NOMINAL, cache_dir, compile=False)
+    plain.build()
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        h = None
+        for k in range(1, schema.n_stages + 1):
+            names = schema.stage(k).input_names
+            x = np.array([NOMINAL[k - 1][n] for n in names]) * (1 + 0.02 * rng.normal(size=len(names)))
+            hc, yc = compiled.evaluate_stage(k, h, x)
+            hp, yp = plain.evaluate_stage(k, h, x)
+            h_ref = mp.propagate_np(k - 1, h, x)
+            np.testing.assert_allclose(hc, h_ref, rtol=1e-12, atol=1e-12)
+            np.testing.assert_allclose(yc, mp.predict_np(k - 1, h_ref), rtol=1e-12, atol=1e-12)
+            np.testing.assert_array_equal(hp, h_ref)  # no compiler: the numpy path itself
+            assert yp.shape == yc.shape
+            h = hc
+
+
 def test_one_controller_serves_many_threads(r2r, cache_dir):
     schema, mp = r2r
     ctl = _ctl(schema, mp, NOMINAL, cache_dir)
