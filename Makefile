@@ -33,9 +33,13 @@ loadgen: venv
 lint: venv
 	$(VENV)/bin/ruff check .
 
-test: venv services loadgen
+# The compiled load generator's tests need it built: required where its tools are (or can
+# be installed), skipped with the reason where they cannot; a failing build fails.
+test: venv services
 	$(VENV)/bin/ruff check .
-	KOOPLINE_REQUIRE_LOADGEN=1 $(PY) -m pytest -q
+	@bash tests/ensure_loadgen.sh $(PY); rc=$$?; \
+	  if [ $$rc -eq 0 ]; then export KOOPLINE_REQUIRE_LOADGEN=1; elif [ $$rc -ne 3 ]; then exit $$rc; fi; \
+	  echo "$(PY) -m pytest -q"; $(PY) -m pytest -q
 
 # The main job: the closed loop of simulator <-> service on the shipped reference bundle.
 demo: venv

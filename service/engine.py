@@ -99,6 +99,10 @@ class ServedModel:
     def _names(self) -> list[tuple[list[str], list[str]]]:
         return _layout(self.schema)
 
+    def latent_dim(self, k: int) -> int:
+        """Dimension of the latent state after stage k (0 before stage 1)."""
+        return self.controller.mean_path.stages[k - 1].latent_dim if k >= 1 else 0
+
     def step(self, k: int, h_prev: np.ndarray | None, x: dict[str, float]
              ) -> tuple[np.ndarray, dict[str, float]]:
         """Latent mean and predicted qualities after stage k, for measurements the engine
@@ -218,7 +222,16 @@ def _smoke_test(m: ServedModel) -> None:
     n = m.schema.n_stages
     tracked: dict[str, float] = {}
     for k in range(1, n + 1):
+        h_prev = h
         h, y = m.step(k, h, m.nominal[k])
+        # the compiled mean path must be the model: compare with the numpy reference
+        h_ref = m.controller.propagate(k, h_prev, m.nominal[k])
+        y_ref = m.controller.predict(k, h_ref)
+        if not (np.allclose(h, h_ref, rtol=1e-9, atol=1e-12, equal_nan=True) and
+                np.allclose(list(y.values()), list(y_ref.values()), rtol=1e-9, atol=1e-12,
+                            equal_nan=True)):
+            raise BundleError(f"stage {k}: the compiled mean path disagrees with the model's "
+                              "reference evaluation at the nominal point")
         if not np.all(np.isfinite(h)):
             raise BundleError(f"stage {k}: latent state is not finite at the nominal point")
         if not all(np.isfinite(v) for v in y.values()):
@@ -408,12 +421,20 @@ class ControlEngine:
         h_prev = None
         upstream_predicted: dict[str, float] = {}
         if state is not None:
-            if state.model_version == model.version and state.latent:
+            if state.model_version == model.version and len(state.latent) == model.latent_dim(k - 1):
                 h_prev = np.asarray(state.latent, float)
                 for rec in state.stages:
                     upstream_predicted.update(rec.predicted_quality)
             else:  # recorded under another model: replay the measurements, predictions too
                 for rec in state.stages:  # (same line layout: activation refuses another)
+                    try:  # the served bundle's ranges may be narrower than the old one's
+                        schema.check_inputs(rec.stage, rec.measurements)
+                    except SchemaError as e:
+                        raise ServiceError(
+                            409, "replay_out_of_range",
+                            f"product {pid!r} was recorded under {state.model_version or 'another model'} "
+                            f"and cannot be continued under {model.version}: its stage {rec.stage} "
+                            f"{e}", field="product_id", stage=k) from None
                     h_prev, pred = model.step(rec.stage, h_prev, rec.measurements)
                     upstream_predicted.update(pred)
         h, predicted = model.step(k, h_prev, req.measurements)

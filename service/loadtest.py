@@ -442,6 +442,9 @@ def _run_grpc(cfg: LoadtestConfig, seq: Sequencer, duration: float) -> ProtocolR
 
 def _plan_text(cfg: LoadtestConfig, source: ProductSource, prefix: str, n_products: int) -> str:
     """The compiled generator's plan (see grpc_loadgen.cc): settings, names, products."""
+    for what, v in (("line id", cfg.line_id), ("token", cfg.token or ""), ("address", cfg.grpc)):
+        if any(ch.isspace() for ch in v):
+            raise ValueError(f"the {what} {v[:4]!r}… contains white space")
     lines = [f"rate {cfg.rate_rps!r}", f"warmup {cfg.warmup_s!r}", f"duration {cfg.duration_s!r}",
              f"transit {_TRANSIT_S!r}", f"target {cfg.grpc}", f"line {cfg.line_id}",
              f"prefix {prefix}", f"stages {source.n_stages}"]
@@ -475,8 +478,11 @@ def _run_grpc_native(cfg: LoadtestConfig, source: ProductSource, prefix: str, ex
         proc = subprocess.Popen([str(exe)], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                 stderr=err, text=True)
         try:
-            proc.stdin.write(plan)
-            proc.stdin.flush()
+            try:
+                proc.stdin.write(plan)
+                proc.stdin.flush()
+            except BrokenPipeError:  # it refused the plan: its message says why
+                pass
             first = proc.stdout.readline().strip()
             if first != "warm":
                 proc.wait(10)
@@ -541,10 +547,14 @@ def run_floor(cfg: LoadtestConfig, model_store: str | None = None) -> dict:
     server costs before any work) and a C++ gRPC server (transport and machine alone).
     Writes ``cfg.out`` (JSON and .md) when set; returns the document."""
     from model_store.registry import Registry
-    from service.loadgen import CANNED, ensure_built
+    from service.loadgen import CANNED, LoadgenUnavailable, ensure_built
 
-    generator = ensure_built()
-    canned_cxx = ensure_built(CANNED)
+    _check_rates(cfg)
+    try:
+        generator = ensure_built()
+        canned_cxx = ensure_built(CANNED)
+    except LoadgenUnavailable as e:
+        raise ValueError(f"--floor needs the compiled gRPC programs: {e}") from None
     bundle = Registry(model_store).open_active(verify=False)
     schema_resp = SchemaResponse(model_version=bundle.version,
                                  schema_=bundle.schema.model_dump(mode="json"),
@@ -716,13 +726,20 @@ class _Spawned:
         self.log.close()
 
 
+def _check_rates(cfg: LoadtestConfig) -> None:
+    for name, v, positive in (("--rate", cfg.rate_rps, True), ("--duration", cfg.duration_s, True),
+                              ("--warmup", cfg.warmup_s, False)):
+        if not math.isfinite(v) or (v <= 0 if positive else v < 0):
+            raise ValueError(f"{name} must be a finite number {'> 0' if positive else '>= 0'}, "
+                             f"got {v}")
+
+
 def run_loadtest(cfg: LoadtestConfig) -> LoadtestReport:
     """Run the configured load (spawning the service if asked) and write the results."""
     for p in cfg.protocols:
         if p not in ("http", "grpc"):
             raise ValueError(f"unknown protocol {p!r}; use http and/or grpc")
-    if not cfg.rate_rps > 0 or not cfg.duration_s > 0:
-        raise ValueError("--rate and --duration must be > 0")
+    _check_rates(cfg)
     generator = _grpc_generator(cfg.grpc_client) if "grpc" in cfg.protocols else None
     spawned = None
     ready_s = None

@@ -93,8 +93,8 @@ class ServiceSettings(BaseSettings):
         "records are kept after its last post")
     state_max_products: int = Field(
         default=50_000, ge=1, description="memory store: products kept at most (the least "
-        "recently updated is evicted beyond; ~3 KB each once complete, as JSON; ~14 KB while "
-        "still in the line, as objects)")
+        "recently updated is evicted beyond; ~3 KB each as JSON; the 4096 most recently "
+        "updated products still in the line are kept as objects, ~14 KB each)")
 
     # --- process -------------------------------------------------------------------------
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"

@@ -139,19 +139,21 @@ class StateStore(ABC):
 class MemoryStateStore(StateStore):
     """In-process store with TTL; expired entries are dropped as new posts arrive.
 
-    A product still in the line is kept as the :class:`ProductState` object itself (its
-    next post loads it without parsing; the store and its callers never mutate a state: a
-    post builds a new one), a complete product as JSON (about 2.7 KB instead of 13.6 KB
-    for the R2R line's three stages).  At most `max_products` products (and as many
-    idempotency records) are kept: beyond that the least recently updated is evicted
-    (`on_evict` is called), so memory stays bounded at any post rate.  Use the Redis store
-    for longer retention.
+    The `max_objects` most recently updated products still in the line are kept as the
+    :class:`ProductState` object itself (their next post loads it without parsing; the store
+    and its callers never mutate a state: a post builds a new one); every other product as
+    JSON (about 2.7 KB instead of 13.6 KB for the R2R line's three stages).  At most
+    `max_products` products (and as many idempotency records) are kept: beyond that the
+    least recently updated is evicted (`on_evict` is called), so memory stays bounded at
+    any post rate.  Use the Redis store for longer retention.
     """
 
     def __init__(self, ttl_s: float, max_products: int = 50_000,
-                 on_evict: Callable[[], None] | None = None) -> None:
+                 on_evict: Callable[[], None] | None = None, max_objects: int = 4096) -> None:
         super().__init__(ttl_s)
         self.max_products = int(max_products)
+        self.max_objects = int(max_objects)
+        self._objects: OrderedDict[tuple[str, str], None] = OrderedDict()  # kept as objects
         self._on_evict = on_evict
         self._lock = threading.Lock()
         # insertion order == expiry order, since every write moves the entry to the end;
@@ -189,6 +191,16 @@ class MemoryStateStore(StateStore):
                 return False
             self._products[key] = (rev + 1, data, now + self.ttl_s)
             self._products.move_to_end(key)
+            if c.complete:
+                self._objects.pop(key, None)
+            else:
+                self._objects[key] = None
+                self._objects.move_to_end(key)
+                while len(self._objects) > self.max_objects:  # the oldest become JSON
+                    old, _ = self._objects.popitem(last=False)
+                    entry = self._products.get(old)
+                    if entry is not None and not isinstance(entry[1], str):
+                        self._products[old] = (entry[0], entry[1].to_json(), entry[2])
             if c.idempotency_key is not None and c.idempotency is not None:
                 ikey = (c.state.line_id, c.idempotency_key)
                 self._idem[ikey] = (c.idempotency.to_json(), now + self.ttl_s)

@@ -12,8 +12,8 @@ if ! have; then
   ($SUDO apt-get install -y -qq $PKGS || ($SUDO apt-get update -qq && $SUDO apt-get install -y -qq $PKGS)) \
     >/dev/null 2>&1 || true
 fi
-if ! have; then
+if ! have; then  # exit 3: unavailable here (2 and 1: the build itself failed)
   echo "loadgen: NOT available (install $PKGS); koopline loadtest falls back to the Python gRPC client" >&2
-  exit 1
+  exit 3
 fi
 exec "$PY" -c "from service.loadgen import ensure_built; print('loadgen:', ensure_built())"

@@ -24,15 +24,17 @@
 
 #include <grpcpp/grpcpp.h>
 
-#include <atomic>
+#include <cerrno>
 #include <chrono>
 #include <cmath>
 #include <condition_variable>
 #include <cstdio>
+#include <cstdlib>
 #include <deque>
 #include <iostream>
 #include <memory>
 #include <mutex>
+#include <set>
 #include <sstream>
 #include <string>
 #include <thread>
@@ -65,6 +67,25 @@ struct Plan {
   std::vector<std::vector<StageData>> products;             // product -> stage
 };
 
+// A plan number: the whole token must be a finite decimal ("nan" where `allow_nan`).
+double number(const std::string& tok, const std::string& what, bool allow_nan = false) {
+  if (allow_nan && tok == "nan") return NAN;
+  errno = 0;
+  char* end = nullptr;
+  double v = std::strtod(tok.c_str(), &end);
+  bool underflow = errno == ERANGE && std::fabs(v) < 1.0;
+  if (tok.empty() || end != tok.c_str() + tok.size() || !std::isfinite(v) ||
+      (errno == ERANGE && !underflow))
+    die("plan: " + what + ": '" + tok + "' is not a finite number");
+  return v;
+}
+
+double number_of(std::istringstream& ls, const std::string& what) {
+  std::string tok;
+  ls >> tok;
+  return number(tok, what);
+}
+
 Plan read_plan(std::istream& in) {
   Plan p;
   std::string line;
@@ -74,10 +95,10 @@ Plan read_plan(std::istream& in) {
     ls >> key;
     if (key.empty()) continue;
     if (key == "end") break;
-    if (key == "rate") ls >> p.rate;
-    else if (key == "warmup") ls >> p.warmup;
-    else if (key == "duration") ls >> p.duration;
-    else if (key == "transit") ls >> p.transit;
+    if (key == "rate") p.rate = number_of(ls, key);
+    else if (key == "warmup") p.warmup = number_of(ls, key);
+    else if (key == "duration") p.duration = number_of(ls, key);
+    else if (key == "transit") p.transit = number_of(ls, key);
     else if (key == "target") ls >> p.target;
     else if (key == "line") ls >> p.line;
     else if (key == "prefix") ls >> p.prefix;
@@ -102,12 +123,15 @@ Plan read_plan(std::istream& in) {
             std::string tok;
             if (!(ls >> tok)) die("plan: product " + std::to_string(p.products.size()) +
                                   " has too few values");
-            out.push_back(tok == "nan" ? NAN : std::stod(tok));
+            out.push_back(number(tok, "product " + std::to_string(p.products.size()), true));
           }
         };
         read(p.inputs[k].size(), prod[k].x);
         read(p.qualities[k].size(), prod[k].y);
       }
+      std::string extra;
+      if (ls >> extra) die("plan: product " + std::to_string(p.products.size()) +
+                           " has more values than the stages name");
       p.products.push_back(std::move(prod));
     } else {
       die("plan: unknown line '" + key + "'");
@@ -167,7 +191,6 @@ class Runner {
 
   // Runs one phase of `seconds`; returns the results and fills sent/elapsed/lag.
   std::vector<Result> phase(double seconds, long* sent, double* elapsed_s, double* max_lag_ms) {
-    results_.clear();
     const long n = static_cast<long>(seconds * plan_.rate);
     const auto t0 = Clock::now();
     double lag = 0;
@@ -180,15 +203,19 @@ class Runner {
       auto [product, stage] = seq_.next(now);
       issue(product, stage);
     }
-    {  // stragglers: at most 30 s, as the Python client
-      std::unique_lock<std::mutex> g(mu_);
-      cv_.wait_for(g, std::chrono::seconds(30), [&] { return in_flight_ == 0; });
+    std::unique_lock<std::mutex> g(mu_);
+    // stragglers: 30 s, as the Python client; then cancel them (each completes with
+    // CANCELLED, an error of the run) and wait for every callback before going on
+    if (!cv_.wait_for(g, std::chrono::seconds(30), [&] { return in_flight_.empty(); })) {
+      for (auto* c : in_flight_) c->ctx.TryCancel();
+      cv_.wait(g, [&] { return in_flight_.empty(); });
     }
     *sent = n;
     *elapsed_s = std::chrono::duration<double>(Clock::now() - t0).count();
     *max_lag_ms = lag;
-    std::lock_guard<std::mutex> g(mu_);
-    return results_;
+    std::vector<Result> out;
+    out.swap(results_);
+    return out;
   }
 
  private:
@@ -218,7 +245,7 @@ class Runner {
     c->ctx.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(10));
     {
       std::lock_guard<std::mutex> g(mu_);
-      ++in_flight_;
+      in_flight_.insert(c);
     }
     c->t_send = Clock::now();
     stub_->async()->PostMeasurements(&c->ctx, &c->req, &c->resp,
@@ -238,10 +265,11 @@ class Runner {
       r.ok = false;
       r.error = code_name(s.error_code()) + " " + s.error_message();
     }
-    delete c;
     std::lock_guard<std::mutex> g(mu_);
+    in_flight_.erase(c);
+    delete c;
     results_.push_back(std::move(r));
-    if (--in_flight_ == 0) cv_.notify_all();
+    if (in_flight_.empty()) cv_.notify_all();
   }
 
   static std::string code_name(grpc::StatusCode c) {
@@ -260,7 +288,7 @@ class Runner {
   Sequencer seq_;
   std::mutex mu_;
   std::condition_variable cv_;
-  long in_flight_ = 0;
+  std::set<Call*> in_flight_;  // issued, callback not yet run (guarded by mu_)
   std::vector<Result> results_;
 };
 

@@ -4,6 +4,7 @@ a service it spawns itself, and the product sequencing it relies on."""
 from __future__ import annotations
 
 import json
+import math
 import os
 import subprocess
 import sys
@@ -122,13 +123,24 @@ def test_native_grpc_generator_refuses_a_bad_plan(native_generator):
     r = subprocess.run([str(native_generator)], input="stages 2\ninputs 3 a\n",
                        capture_output=True, text=True, timeout=30)
     assert r.returncode == 2 and "names stage 3 outside 1..2" in r.stderr
+    r = subprocess.run([str(native_generator)], input="rate inf\n", capture_output=True,
+                       text=True, timeout=30)
+    assert r.returncode == 2 and "rate: 'inf' is not a finite number" in r.stderr
+    plan = "stages 1\ninputs 1 a b\nproduct 1.5 2e-310 7\n"  # one value too many
+    r = subprocess.run([str(native_generator)], input=plan, capture_output=True, text=True,
+                       timeout=30)
+    assert r.returncode == 2 and "product 0 has more values than the stages name" in r.stderr
 
 
-def test_unknown_grpc_client_is_refused_before_anything_starts():
+def test_unknown_grpc_client_and_bad_rates_are_refused_before_anything_starts():
     from service.loadtest import run_loadtest
 
     with pytest.raises(ValueError, match="unknown gRPC client 'java'"):
         run_loadtest(LoadtestConfig(grpc_client="java", spawn=True))
+    with pytest.raises(ValueError, match="--rate must be a finite number > 0, got inf"):
+        run_loadtest(LoadtestConfig(rate_rps=math.inf, spawn=True, grpc_client="python"))
+    with pytest.raises(ValueError, match="--warmup must be a finite number >= 0, got -1"):
+        run_loadtest(LoadtestConfig(warmup_s=-1, spawn=True, grpc_client="python"))
 
 
 def test_dataset_rows_feed_the_products(tmp_path):

@@ -217,3 +217,33 @@ def test_switch_mid_product_replays_its_state_under_the_new_model(spawn, registr
     r = httpx.post(f"{svc.url}/models/other-line/activate", headers=ADMIN, timeout=60)
     assert r.status_code == 409 and r.json()["error"] == "incompatible_schema"
     assert httpx.get(f"{svc.url}/readyz").json()["model_version"] == "v2"
+
+
+def test_replay_under_a_model_with_narrower_ranges_is_refused_and_changes_nothing(
+        spawn, registry_copy):
+    from servicekit import toy_schema
+
+    from model_store.bundle import write_bundle
+    from model_store.mean_path import random_mean_path
+    from model_store.schema import StageSchema
+
+    doc = toy_schema().model_dump(mode="json")
+    doc["stages"][0]["inputs"][0]["physical_range"] = [4.0, 10.0]  # a1: was [0, 10]
+    narrow = StageSchema.model_validate(doc)
+    staged = registry_copy.parent / "staged-v-narrow"
+    write_bundle(staged, schema=narrow, kind="sdk", version="v-narrow",
+                 mean_path=random_mean_path(narrow, seed=4, latent_dim=6, hidden=8))
+    Registry(registry_copy).publish(staged)
+    svc = spawn(registry=registry_copy)
+    svc.wait_ready()
+    x1 = {**stage_inputs(1), "a1": 1.0}  # inside v1's range, outside v-narrow's
+    assert post(svc, 1, {"product_id": "old-range", "measurements": x1}).status_code == 200
+    r = httpx.post(f"{svc.url}/models/v-narrow/activate", headers=ADMIN, timeout=60)
+    assert r.status_code == 200, r.text
+    r = post(svc, 2, {"product_id": "old-range", "measurements": stage_inputs(2)})
+    assert r.status_code == 409, r.text
+    body = r.json()
+    assert body["error"] == "replay_out_of_range" and body["field"] == "product_id"
+    assert "stage 1" in body["message"] and "a1" in body["message"] and "v-narrow" in body["message"]
+    state = httpx.get(f"{svc.url}/products/old-range", headers=AUTH, timeout=10).json()
+    assert state["last_stage"] == 1 and state["model_version"] == "v1"  # nothing changed

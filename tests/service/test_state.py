@@ -77,6 +77,16 @@ def test_memory_store_keeps_complete_products_compactly():
     assert s.load("L", "done")[0] == _state("done", 1)
 
 
+def test_memory_store_keeps_at_most_max_objects_as_objects():
+    s = MemoryStateStore(60.0, max_objects=3)
+    for i in range(6):
+        s.commit(Commit(_state(f"p{i}", 1), 0, 1, {}))
+    kinds = {k[1]: isinstance(v[1], ProductState) for k, v in s._products.items()}
+    assert kinds == {"p0": False, "p1": False, "p2": False, "p3": True, "p4": True, "p5": True}
+    assert [s.load("L", f"p{i}")[0] for i in range(6)] == [_state(f"p{i}", 1) for i in range(6)]
+    assert list(s._products) == [("L", f"p{i}") for i in range(6)]  # recency order unchanged
+
+
 def test_commit_is_compare_and_set(make):
     s = make()
     assert s.load("L", "p") == (None, 0)
