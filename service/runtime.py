@@ -53,6 +53,7 @@ class ServiceRuntime:
         self.store = make_store(settings.state_backend, ttl_s=settings.state_ttl_s,
                                 redis_url=settings.redis_url, namespace=settings.state_namespace,
                                 max_products=settings.state_max_products,
+                                max_objects=settings.state_max_objects,
                                 on_evict=self.metrics.evictions.inc)
         self.metrics.count_products_with(self.store.n_products)
         self.slot = ModelSlot(Registry(settings.model_store),

@@ -93,8 +93,11 @@ class ServiceSettings(BaseSettings):
         "records are kept after its last post")
     state_max_products: int = Field(
         default=50_000, ge=1, description="memory store: products kept at most (the least "
-        "recently updated is evicted beyond; ~3 KB each as JSON; the 4096 most recently "
-        "updated products still in the line are kept as objects, ~14 KB each)")
+        "recently updated is evicted beyond; ~3 KB each as JSON)")
+    state_max_objects: int = Field(
+        default=4096, ge=0, description="memory store: the most recently updated products "
+        "still in the line kept as objects (~14 KB each for the R2R line: their next post "
+        "reads them without parsing); the others as JSON")
 
     # --- process -------------------------------------------------------------------------
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"

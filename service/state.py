@@ -348,11 +348,11 @@ def redact_url(url: str) -> str:
 
 
 def make_store(backend: str, *, ttl_s: float, redis_url: str = "", namespace: str = "koopline",
-               max_products: int = 50_000, on_evict: Callable[[], None] | None = None
-               ) -> StateStore:
+               max_products: int = 50_000, on_evict: Callable[[], None] | None = None,
+               max_objects: int = 4096) -> StateStore:
     """The store a service's settings ask for."""
     if backend == "memory":
-        return MemoryStateStore(ttl_s, max_products, on_evict)
+        return MemoryStateStore(ttl_s, max_products, on_evict, max_objects)
     if backend == "redis":
         store = RedisStateStore(redis_url, ttl_s, namespace)
         if not store.ping():

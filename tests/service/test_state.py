@@ -85,6 +85,10 @@ def test_memory_store_keeps_at_most_max_objects_as_objects():
     assert kinds == {"p0": False, "p1": False, "p2": False, "p3": True, "p4": True, "p5": True}
     assert [s.load("L", f"p{i}")[0] for i in range(6)] == [_state(f"p{i}", 1) for i in range(6)]
     assert list(s._products) == [("L", f"p{i}") for i in range(6)]  # recency order unchanged
+    none = make_store("memory", ttl_s=60.0, max_objects=0)
+    none.commit(Commit(_state("p", 1), 0, 1, {}))
+    assert isinstance(none._products[("L", "p")][1], str)
+    assert none.load("L", "p")[0] == _state("p", 1)
 
 
 def test_commit_is_compare_and_set(make):
