@@ -230,12 +230,14 @@ class FeedforwardController:
                                                 structure, cc_id, flags)
                 directory = cfg.resolved_cache_dir() / key
                 if solver == "fast":
-                    def fast_fns():
+                    def fast_fns():  # the OCPs', and the mean path's for the stage posts
                         return [fn for k, pr in problems.items()
-                                for fn in fast_functions(pr, f"ff_k{k}", cfg.hessian)]
+                                for fn in fast_functions(pr, f"ff_k{k}", cfg.hessian)
+                                ] + mean_path_functions(self.mean_path)
                     so, reused["fast"] = ensure_library(directory, "fast", fast_fns, cc, manifest)
                     self._protos = {k: FastEvaluator(pr, f"ff_k{k}", library=so)
                                     for k, pr in problems.items()}
+                    self._mean = MeanPathEvaluator(so, self.mean_path)
                     try:
                         native = load_native_newton(ensure_source_library(
                             cfg.resolved_cache_dir(), Path(__file__).with_name("newton.c"), cc,
@@ -247,10 +249,6 @@ class FeedforwardController:
                     for ev in self._protos.values():
                         if native is not None and ev.native_capable():
                             ev.native = native
-                    so_mean, reused["mean"] = ensure_library(
-                        directory, "mean", lambda: mean_path_functions(self.mean_path), cc,
-                        manifest)
-                    self._mean = MeanPathEvaluator(so_mean, self.mean_path)
                 else:
                     for k, pr in problems.items():
                         so, reused[f"nlp_k{k}"] = ensure_library(

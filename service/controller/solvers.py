@@ -53,7 +53,7 @@ def fast_functions(problem: FeedforwardProblem, prefix: str,
 def mean_path_functions(mp: MeanPath) -> list[ca.Function]:
     """``mp_k<k>``: (h_{k-1}, x_k) -> (h_k, y_k) per stage k (stage 1: x_1 only), physical
     units; MX, so the generated code is dense products over the constant weights."""
-    fns = mp.build_casadi_functions(ca.MX)
+    fns = mp.casadi_functions(ca.MX)  # used symbolically only: the shared ones do
     out = []
     for k, (prop, pred) in enumerate(zip(fns.propagate, fns.predict, strict=True), start=1):
         x = ca.MX.sym("x", mp.stages[k - 1].n_inputs)
@@ -67,11 +67,11 @@ def mean_path_functions(mp: MeanPath) -> list[ca.Function]:
 
 
 class MeanPathEvaluator:
-    """The mean path of every stage from the compiled ``mp_k<k>`` functions: one call per
-    stage post instead of a dozen numpy operations.  Not thread-safe: :meth:`clone`."""
+    """The mean path of every stage from the compiled ``mp_k<k>`` functions (in the fast
+    path's library): one call per stage post instead of a dozen numpy operations.  Not
+    thread-safe: :meth:`clone`."""
 
     def __init__(self, library: Path, mp: MeanPath) -> None:
-        self.library, self.mean_path = library, mp
         lib = ctypes.CDLL(str(library))
         self._fns = {}
         for k, st in enumerate(mp.stages, start=1):
@@ -80,7 +80,6 @@ class MeanPathEvaluator:
 
     def clone(self) -> MeanPathEvaluator:
         new = object.__new__(MeanPathEvaluator)
-        new.library, new.mean_path = self.library, self.mean_path
         new._fns = {k: fn.clone() for k, fn in self._fns.items()}
         return new
 

@@ -20,8 +20,7 @@ def _build(mp, schema, nominal, cache, **cfg):
     return ctl, ctl.warm()
 
 
-@pytest.mark.parametrize("solver,units", [("fast", ["fast", "mean"]),
-                                         ("ipopt_compiled", ["nlp_k1", "nlp_k2"])])
+@pytest.mark.parametrize("solver,units", [("fast", ["fast"]), ("ipopt_compiled", ["nlp_k1", "nlp_k2"])])
 def test_unchanged_reuses_changed_rebuilds(tmp_path, solver, units):
     schema, mp, nominal = linear_toy(seed=1)
     _, a = _build(mp, schema, nominal, tmp_path, solver=solver)
@@ -48,7 +47,7 @@ def test_weights_do_not_change_the_key(tmp_path):
     schema, mp, nominal = linear_toy(seed=1)
     _, a = _build(mp, schema, nominal, tmp_path)
     _, b = _build(mp, schema, nominal, tmp_path, r_default=0.5, q_weights={"y2": 3.0})
-    assert b.key == a.key and b.reused == {"fast": True, "mean": True}
+    assert b.key == a.key and b.reused == {"fast": True}
 
 
 def test_hessian_and_isa_are_in_the_key_and_both_hessians_agree(tmp_path):

@@ -230,7 +230,8 @@ def test_every_solver_and_compiled_uncompiled_agree_on_the_r2r_sized_line(r2r, c
 def test_compiled_mean_path_matches_the_numpy_reference(r2r, cache_dir):
     schema, mp = r2r
     compiled = _ctl(schema, mp, NOMINAL, cache_dir)
-    assert compiled.build().reused.get("mean") is not None  # the mean-path unit was built
+    assert compiled.build().compiled
+    assert compiled._thread_state()["mean"] is not None  # evaluated from the compiled library
     plain = _ctl(schema, mp, NOMINAL, cache_dir, compile=False)
     plain.build()
     rng = np.random.default_rng(3)
