@@ -83,7 +83,7 @@ def _register_loadtest(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--connections", type=int, default=16, help="HTTP keep-alive connections")
     p.add_argument("--grpc-client", choices=("auto", "native", "python"), default="auto",
                    help="gRPC load generator: the compiled one (C++; needs libgrpc++-dev, "
-                   "see `make loadgen-deps`), the Python grpc.aio client, or auto: the "
+                   "see `make loadgen`), the Python grpc.aio client, or auto: the "
                    "compiled one where it builds (default)")
     p.add_argument("--dataset", help="Parquet/CSV with the schema's columns (default: the "
                    "bundle's nominal operating point plus noise)")

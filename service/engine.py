@@ -466,7 +466,7 @@ class ControlEngine:
                 deviation[j] = {q: PredictedDeviation(without=v, with_=with_[q])
                                 for q, v in without.items()}
             solver = SolverReport(status=res.status, iterations=res.iterations,
-                                                  solve_ms=res.solve_s * 1e3)
+                                  solve_ms=res.solve_s * 1e3)
             deadline_met, fallback = res.deadline_met, res.fallback
         else:
             solver = SolverReport(status="none", iterations=0, solve_ms=0.0)
@@ -476,7 +476,7 @@ class ControlEngine:
             product_id=pid, line_id=req.line_id, stage=k, model_version=model.version,
             timestamp=ts, commands=commands, predicted_deviation=deviation, solver=solver,
             deadline_met=deadline_met, fallback=fallback)
-        body = resp.model_dump_json() if idem_key is not None else None
+        result = PostResult(resp, None, False)
         record = StageRecord(
             stage=k, timestamp=ts, model_version=model.version,
             measurements=dict(req.measurements), quality=measured, predicted_quality=predicted,
@@ -486,9 +486,9 @@ class ControlEngine:
             latent=h.tolist(), stages=[*(state.stages if state is not None else []), record])
         commit = Commit(state=new_state, expected_rev=rev, stage=k,
                         stage_inputs=dict(req.measurements), idempotency_key=idem_key,
-                        idempotency=IdempotencyRecord(fp, body) if body is not None else None,
-                        complete=k == n)
-        return commit, PostResult(resp, body, False)
+                        idempotency=IdempotencyRecord(fp, result.body) if idem_key is not None
+                        else None, complete=k == n)
+        return commit, result
 
     def _nominal(self, model: ServedModel, req: MeasurementRequest, k: int
                  ) -> dict[int, dict[str, float]]:

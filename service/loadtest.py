@@ -25,7 +25,6 @@ import logging
 import math
 import os
 import re
-import signal
 import socket
 import subprocess
 import sys
@@ -74,18 +73,22 @@ class ProtocolResult:
     """One protocol's run: latencies in ms (client side, end to end)."""
 
     protocol: str
-    rate_rps: float
-    duration_s: float
-    sent: int
-    latencies_ms: list[float]
-    solve_ms: list[float]
-    errors: int
-    error_samples: list[str]
-    max_lag_ms: float
-    fallbacks: int
+    client: str = "python"
+    duration_s: float = 0.0
+    sent: int = 0
+    latencies_ms: list[float] = field(default_factory=list)
+    solve_ms: list[float] = field(default_factory=list)
+    errors: int = 0
+    error_samples: list[str] = field(default_factory=list)
+    max_lag_ms: float = 0.0
+    fallbacks: int = 0
     server_p50_ms: float | None = None
     server_p99_ms: float | None = None
-    client: str = "python"
+
+    @property
+    def rate_rps(self) -> float:
+        """Answered requests per second of the run."""
+        return len(self.latencies_ms) / self.duration_s if self.duration_s else 0.0
 
     def summary(self) -> dict:
         lat = np.asarray(self.latencies_ms) if self.latencies_ms else np.array([math.nan])
@@ -334,7 +337,7 @@ def _run_http(cfg: LoadtestConfig, seq: Sequencer, duration: float) -> ProtocolR
     hdr = b"Content-Type: application/json\r\n"
     if cfg.token:
         hdr += f"Authorization: Bearer {cfg.token}\r\n".encode()
-    res = ProtocolResult("http", 0, 0, 0, [], [], 0, [], 0.0, 0)
+    res = ProtocolResult("http")
 
     async def main() -> None:
         pool: asyncio.Queue[_HttpConn] = asyncio.Queue()
@@ -370,7 +373,6 @@ def _run_http(cfg: LoadtestConfig, seq: Sequencer, duration: float) -> ProtocolR
             pool.get_nowait().close()
 
     asyncio.run(main())
-    res.rate_rps = len(res.latencies_ms) / res.duration_s if res.duration_s else 0.0
     return res
 
 
@@ -409,7 +411,7 @@ def _run_grpc(cfg: LoadtestConfig, seq: Sequencer, duration: float) -> ProtocolR
 
     pb2, pb2_grpc = stubs()
     md = (("authorization", f"Bearer {cfg.token}"),) if cfg.token else ()
-    res = ProtocolResult("grpc", 0, 0, 0, [], [], 0, [], 0.0, 0)
+    res = ProtocolResult("grpc")
 
     async def main() -> None:
         async with grpc.aio.insecure_channel(cfg.grpc) as channel:
@@ -436,7 +438,6 @@ def _run_grpc(cfg: LoadtestConfig, seq: Sequencer, duration: float) -> ProtocolR
             await _fixed_rate(cfg, seq, res, duration, one, tasks)
 
     asyncio.run(main())
-    res.rate_rps = len(res.latencies_ms) / res.duration_s if res.duration_s else 0.0
     return res
 
 
@@ -470,7 +471,7 @@ def _run_grpc_native(cfg: LoadtestConfig, source: ProductSource, prefix: str, ex
                      on_warm) -> ProtocolResult:
     """The gRPC run with the compiled generator: the warm-up, `on_warm()`, the measured run
     (same load and sequencing as the Python client, one process)."""
-    res = ProtocolResult("grpc", 0, 0, 0, [], [], 0, [], 0.0, 0, client="native")
+    res = ProtocolResult("grpc", client="native")
     # every request may start a new product: never more products than requests
     n_products = int(math.ceil((cfg.warmup_s + cfg.duration_s) * cfg.rate_rps)) + 1
     plan = _plan_text(cfg, source, prefix, n_products)
@@ -492,9 +493,7 @@ def _run_grpc_native(cfg: LoadtestConfig, source: ProductSource, prefix: str, ex
             on_warm()
             out, _ = proc.communicate("go\n", timeout=cfg.duration_s + 60)
         finally:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait()
+            _stop(proc, 0)
     for line in out.splitlines():
         kind, _, rest = line.partition(" ")
         if kind == "ok":
@@ -511,7 +510,6 @@ def _run_grpc_native(cfg: LoadtestConfig, source: ProductSource, prefix: str, ex
             res.sent, res.duration_s, res.max_lag_ms = int(sent), float(elapsed), float(lag)
     if res.duration_s == 0:
         raise RuntimeError(f"{exe.name} reported no summary (exit status {proc.returncode})")
-    res.rate_rps = len(res.latencies_ms) / res.duration_s
     return res
 
 
@@ -575,22 +573,14 @@ def run_floor(cfg: LoadtestConfig, model_store: str | None = None) -> dict:
             res = _run_grpc_native(cfg, source, f"floor{int(time.time())}-{name}", generator,
                                    lambda: None)
         finally:
-            proc.terminate()
-            try:
-                proc.wait(10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+            _stop(proc, 10)
         s = res.summary()
         doc[f"{name}_canned"] = {k: s[k] for k in ("rate_rps", "duration_s", "requests", "p50_ms",
                                                    "p99_ms", "max_ms", "errors", "client")}
     doc.update({"target_rate_rps": cfg.rate_rps, "model_version": bundle.version,
                 "machine": machine_info(), "timestamp": timestamp()})
     if cfg.out:
-        out = Path(cfg.out)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(doc, indent=2) + "\n")
-        out.with_suffix(".md").write_text(_floor_markdown(doc))
+        _write_results(cfg.out, doc, _floor_markdown(doc))
     return doc
 
 
@@ -716,14 +706,27 @@ class _Spawned:
                                      stdout=self.log, stderr=subprocess.STDOUT)
 
     def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(30)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5)
+        _stop(self.proc, 30)
         self.log.close()
+
+
+def _stop(proc: subprocess.Popen, grace_s: float) -> None:
+    """SIGTERM, then SIGKILL after `grace_s` (nothing if it has exited)."""
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(grace_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
+
+
+def _write_results(out: str | Path, doc: dict, markdown: str) -> None:
+    """`out` (JSON) and the .md next to it."""
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(doc, indent=2) + "\n")
+    out.with_suffix(".md").write_text(markdown)
 
 
 def _check_rates(cfg: LoadtestConfig) -> None:
@@ -790,9 +793,6 @@ def run_loadtest(cfg: LoadtestConfig) -> LoadtestReport:
         if spawned is not None:
             spawned.stop()
     if cfg.out:
-        out = Path(cfg.out)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(report.to_json(), indent=2) + "\n")
-        out.with_suffix(".md").write_text(report.markdown())
+        _write_results(cfg.out, report.to_json(), report.markdown())
     return report
 

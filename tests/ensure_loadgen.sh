@@ -3,9 +3,8 @@
 # development packages first when they are missing (CI on a fresh machine).
 set -u
 PY=${1:-.venv/bin/python}
-PKGS="libgrpc++-dev protobuf-compiler-grpc libprotobuf-dev protobuf-compiler pkg-config g++"
-have() { command -v protoc >/dev/null && command -v grpc_cpp_plugin >/dev/null \
-         && command -v g++ >/dev/null && pkg-config --exists grpc++ protobuf 2>/dev/null; }
+PKGS=$("$PY" -c "from service.loadgen import DEBIAN_PACKAGES; print(DEBIAN_PACKAGES)") || exit 1
+have() { "$PY" -c "import sys; from service.loadgen import missing_tools; sys.exit(missing_tools() is not None)"; }
 if ! have; then
   echo "gRPC C++ tools not found: installing Debian's $PKGS" >&2
   if [ "$(id -u)" = 0 ]; then SUDO=""; else SUDO="sudo -n"; fi

@@ -7,13 +7,13 @@ latency.  ``koopline-grpc-loadgen`` drives the same load (open loop, product seq
 through gRPC's C++ callback API.  :func:`ensure_built` compiles both programs once per
 sources, .proto and compiler into ``<project>/.cache/loadgen/<hash>/`` with ``protoc``,
 ``grpc_cpp_plugin``
-and ``pkg-config grpc++`` (Debian: ``make loadgen-deps``, or
-``apt-get install libgrpc++-dev protobuf-compiler-grpc libprotobuf-dev protobuf-compiler
-pkg-config``).
+and ``pkg-config grpc++`` (Debian: ``make loadgen`` installs :data:`DEBIAN_PACKAGES` when
+missing, then builds).
 """
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import os
 import shutil
@@ -21,7 +21,8 @@ import subprocess
 import uuid
 from pathlib import Path
 
-__all__ = ["CANNED", "GENERATOR", "LoadgenUnavailable", "ensure_built"]
+__all__ = ["CANNED", "DEBIAN_PACKAGES", "GENERATOR", "LoadgenUnavailable", "ensure_built",
+           "missing_tools"]
 
 HERE = Path(__file__).resolve().parent
 GENERATOR = "koopline-grpc-loadgen"
@@ -29,7 +30,9 @@ CANNED = "koopline-grpc-canned"
 _SOURCES = {GENERATOR: HERE / "grpc_loadgen.cc", CANNED: HERE / "canned_server.cc"}
 PROTO = HERE.parent / "grpc_api" / "koopline.proto"
 _ROOT = HERE.parents[1] / ".cache" / "loadgen"
-_DEBIAN = ("libgrpc++-dev protobuf-compiler-grpc libprotobuf-dev protobuf-compiler pkg-config")
+#: what the build needs, as Debian packages
+DEBIAN_PACKAGES = ("libgrpc++-dev protobuf-compiler-grpc libprotobuf-dev protobuf-compiler "
+                   "pkg-config g++")
 
 
 class LoadgenUnavailable(RuntimeError):
@@ -53,30 +56,45 @@ def _tools() -> tuple[str, str, str, str]:
     missing = [n for n, t in (("protoc", protoc), ("grpc_cpp_plugin", plugin),
                               ("pkg-config", pkg), ("a C++ compiler", cxx)) if t is None]
     if missing:
-        raise LoadgenUnavailable(f"{', '.join(missing)} not found; install {_DEBIAN} "
-                                 "(make loadgen-deps)")
+        raise LoadgenUnavailable(f"{', '.join(missing)} not found; install {DEBIAN_PACKAGES} "
+                                 "(make loadgen)")
     if subprocess.run([pkg, "--exists", "grpc++", "protobuf"]).returncode != 0:
-        raise LoadgenUnavailable(f"pkg-config knows no grpc++/protobuf; install {_DEBIAN} "
-                                 "(make loadgen-deps)")
+        raise LoadgenUnavailable(f"pkg-config knows no grpc++/protobuf; install "
+                                 f"{DEBIAN_PACKAGES} (make loadgen)")
     return protoc, plugin, pkg, cxx
+
+
+def missing_tools() -> str | None:
+    """Why the programs cannot be built here, or None when the tools are all there."""
+    try:
+        _tools()
+    except LoadgenUnavailable as e:
+        return str(e)
+    return None
 
 
 def ensure_built(name: str = GENERATOR, root: Path | None = None) -> Path:
     """The path of program `name` (:data:`GENERATOR` or :data:`CANNED`), compiling both
-    first when needed (about 30 s).
+    first when needed (about 30 s; the tools are probed once per process and root).
 
     Raises :class:`LoadgenUnavailable` naming what is missing or what failed."""
     if name not in _SOURCES:
         raise ValueError(f"unknown program {name!r}; known: {sorted(_SOURCES)}")
+    return _built(root or _ROOT) / name
+
+
+@functools.cache
+def _built(root: Path) -> Path:
+    """The build directory holding every program, built now where it is not yet."""
     protoc, plugin, pkg, cxx = _tools()
     versions = _run([protoc, "--version"], "protoc --version") + _run(
         [pkg, "--modversion", "grpc++", "protobuf"], "pkg-config --modversion") + _run(
         [cxx, "--version"], f"{cxx} --version").splitlines()[0]
     h = hashlib.sha256(b"".join(src.read_bytes() for src in _SOURCES.values())
                        + PROTO.read_bytes() + versions.encode()).hexdigest()
-    directory = (root or _ROOT) / h[:20]
+    directory = root / h[:20]
     if all((directory / exe).is_file() for exe in _SOURCES):
-        return directory / name
+        return directory
     work = directory / f"tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
     work.mkdir(parents=True)
     try:
@@ -91,4 +109,4 @@ def ensure_built(name: str = GENERATOR, root: Path | None = None) -> Path:
             os.replace(work / exe, directory / exe)
     finally:
         shutil.rmtree(work, ignore_errors=True)
-    return directory / name
+    return directory
