@@ -41,7 +41,8 @@ import numpy as np
 from model_store.results import machine_info, timestamp
 from service.contracts import SchemaResponse
 
-__all__ = ["LoadtestConfig", "LoadtestReport", "ProtocolResult", "run_loadtest"]
+__all__ = ["FLOOR_SERVERS", "LoadtestConfig", "LoadtestReport", "ProtocolResult", "idle_wakeup_probe",
+           "run_floor", "run_loadtest", "wakeup_text"]
 
 log = logging.getLogger("koopline.loadtest")
 
@@ -125,6 +126,7 @@ class LoadtestReport:
     rss_mb: float | None = None
     ready_s: float | None = None
     model_version: str | None = None
+    idle_wakeup: dict | None = None  # idle_wakeup_probe() before the load
 
     @property
     def total_errors(self) -> int:
@@ -144,6 +146,7 @@ class LoadtestReport:
             doc[name] = s
         doc.update({
             "rss_mb": self.rss_mb, "ready_s": self.ready_s, "model_version": self.model_version,
+            "idle_wakeup": self.idle_wakeup,
             "targets": {"rate_rps": 300, "duration_s": 60, "http_p99_ms": 5.0,
                         "grpc_p99_ms": 3.0, "errors": 0, "rss_mb": 300, "ready_s": 10.0},
             "machine": machine_info(),
@@ -165,6 +168,8 @@ class LoadtestReport:
             lines.append(f"serve rss {self.rss_mb:.1f} MB")
         if self.ready_s is not None:
             lines.append(f"start-up to ready (cached solver) {self.ready_s:.2f} s")
+        if self.idle_wakeup is not None:
+            lines.append(wakeup_text(self.idle_wakeup))
         return "\n".join(lines)
 
     def markdown(self) -> str:
@@ -186,6 +191,7 @@ class LoadtestReport:
                 f"at the end: {m.get('load_average_1m')} on {m['cores']} cores.",
                 "", f"RSS of the serve process after the load: {self.rss_mb} MB; start-up to "
                 f"ready with a cached compiled solver: {self.ready_s} s.", "",
+                *([wakeup_text(self.idle_wakeup) + ".", ""] if self.idle_wakeup else []),
                 "Targets: ≥ 300 req/s for ≥ 60 s, p99 ≤ 5 ms (HTTP) and ≤ 3 ms (gRPC), 0 errors, "
                 "RSS ≤ 300 MB, ready ≤ 10 s.  Shared 2-core machines are noisy: rerun on a quiet "
                 "one before quoting.", ""]
@@ -536,6 +542,55 @@ def _grpc_generator(choice: str) -> Path | None:
 # --------------------------------------------------------------------------------------
 
 FLOOR_SERVERS = ("python", "cxx")
+_WAKEUP_SAMPLES = 200
+
+
+def idle_wakeup_probe(gap_s: float = 1 / 300, samples: int = 300) -> dict:
+    """How long this machine takes to run a thread woken after idling: a thread blocked on
+    a socket is sent one byte after ``gap_s`` of sleep (the gap between posts at 300 req/s)
+    and stamps the time it runs; p50/p99 of the delay in µs.  Every hop of a request
+    (client → server → handler → client) pays this once; on hosts that deschedule idle
+    vCPUs it grows from tens of µs to milliseconds, which is what moves this machine's
+    latency figures from one day to the next.  Takes ≈ samples × gap_s."""
+    if not (math.isfinite(gap_s) and gap_s >= 0) or samples < 1:
+        raise ValueError(f"idle_wakeup_probe: gap_s must be ≥ 0 and samples ≥ 1, got {gap_s}, {samples}")
+    ping_a, ping_b = socket.socketpair()
+    pong_a, pong_b = socket.socketpair()
+
+    def stamp() -> None:
+        while ping_b.recv(1) == b"x":
+            pong_b.sendall(time.perf_counter_ns().to_bytes(8, "little"))
+
+    thread = threading.Thread(target=stamp, name="koopline-wakeup-probe", daemon=True)
+    thread.start()
+    delays = []
+    try:
+        for i in range(samples + 5):  # the first few warm the path up
+            time.sleep(gap_s)
+            t0 = time.perf_counter_ns()
+            ping_a.sendall(b"x")
+            ran = b""
+            while len(ran) < 8:
+                chunk = pong_a.recv(8 - len(ran))
+                if not chunk:
+                    raise RuntimeError("idle_wakeup_probe: the probe thread stopped")
+                ran += chunk
+            if i >= 5:
+                delays.append((int.from_bytes(ran, "little") - t0) / 1e3)
+    finally:
+        ping_a.sendall(b"q")
+        thread.join(5.0)
+        for s in (ping_a, ping_b, pong_a, pong_b):
+            s.close()
+    d = np.asarray(delays)
+    return {"gap_ms": round(gap_s * 1e3, 2), "samples": samples,
+            "p50_us": round(float(np.percentile(d, 50)), 1),
+            "p99_us": round(float(np.percentile(d, 99)), 1)}
+
+
+def wakeup_text(w: dict) -> str:
+    return (f"machine: a thread woken after {w['gap_ms']} ms idle runs after p50 "
+            f"{w['p50_us']} µs, p99 {w['p99_us']} µs ({w['samples']} samples, before the load)")
 
 
 def run_floor(cfg: LoadtestConfig, model_store: str | None = None) -> dict:
@@ -559,7 +614,7 @@ def run_floor(cfg: LoadtestConfig, model_store: str | None = None) -> dict:
                                  nominal_inputs={k: dict(d) for k, d in
                                                  enumerate(bundle.nominal_inputs, start=1)})
     source = ProductSource(schema_resp, cfg)
-    doc: dict = {}
+    doc: dict = {"idle_wakeup": idle_wakeup_probe(1 / cfg.rate_rps, _WAKEUP_SAMPLES)}
     for name in FLOOR_SERVERS:
         cmd = ([str(canned_cxx), cfg.grpc] if name == "cxx" else
                [sys.executable, "-m", "service.loadgen.canned", cfg.grpc])
@@ -600,7 +655,8 @@ def _floor_markdown(doc: dict) -> str:
                     f"{r['p99_ms']} | {r['max_ms']} | {r['errors']} |")
     rows += ["", "What the service's own gRPC latency (`service.json`) adds above the first row "
              "is its work; the first row above the second is grpcio's Python server; the second "
-             "is the transport and this machine's thread wake-ups.", ""]
+             "is the transport and this machine's thread wake-ups.", "",
+             wakeup_text(doc["idle_wakeup"]) + ".", ""]
     return "\n".join(rows)
 
 
@@ -744,6 +800,7 @@ def run_loadtest(cfg: LoadtestConfig) -> LoadtestReport:
             raise ValueError(f"unknown protocol {p!r}; use http and/or grpc")
     _check_rates(cfg)
     generator = _grpc_generator(cfg.grpc_client) if "grpc" in cfg.protocols else None
+    wakeup = idle_wakeup_probe(1 / cfg.rate_rps, _WAKEUP_SAMPLES)  # before anything runs
     spawned = None
     ready_s = None
     pid = cfg.serve_pid
@@ -788,7 +845,7 @@ def run_loadtest(cfg: LoadtestConfig) -> LoadtestReport:
             results[proto] = res
         rss = _rss_mb(pid) if pid else _rss_from_metrics(cfg.url)
         report = LoadtestReport(results, cfg, rss_mb=rss, ready_s=ready_s,
-                                model_version=schema_resp.model_version)
+                                model_version=schema_resp.model_version, idle_wakeup=wakeup)
     finally:
         if spawned is not None:
             spawned.stop()

@@ -90,71 +90,75 @@ class MeanPathEvaluator:
         return h.copy(), y.copy()
 
 
+class _CasadiFunction:
+    """An uncompiled CasADi function with :class:`CompiledFunction`'s calling convention:
+    dense outputs as flat arrays, column-major (where no compiler was available)."""
+
+    def __init__(self, fn: ca.Function) -> None:
+        self._fn = fn
+
+    def __call__(self, *args: np.ndarray) -> list[np.ndarray]:
+        return [np.asarray(r, float).ravel(order="F") for r in self._fn.call(list(args))]
+
+    def clone(self) -> _CasadiFunction:
+        # a private copy: CasADi function objects are not shared across threads
+        return _CasadiFunction(ca.Function.deserialize(self._fn.serialize()))
+
+
 class FastEvaluator:
-    """Objective, gradient, Hessian and deviations of one problem for one thread: ``fgh``
-    (Gauss-Newton or exact, as built) and, with Gauss-Newton, ``fgh_exact``.
+    """Objective, gradient, Hessian and deviations of one problem for one thread, by role:
+    ``fgh`` (f, ∇f, H: Gauss-Newton or exact, as built), ``f``, ``dev`` and, with
+    Gauss-Newton, ``fghx`` (the exact Hessian).
 
     Backed by a compiled library (ctypes, no CasADi objects at call time) or, when no
-    compiler was available, by the uncompiled CasADi functions; ``hessian=None`` builds the
-    uncompiled ``f`` and ``dev`` only.
+    compiler was available, by the uncompiled CasADi functions; ``hessian=None`` builds
+    ``f`` and ``dev`` only (deviations for IPOPT, stages with nothing to decide).
     """
 
     def __init__(self, problem: FeedforwardProblem, prefix: str, *, library: Path | None,
-                 functions: list[ca.Function] | None = None,
                  hessian: str | None = "gauss_newton") -> None:
-        self.problem, self.prefix, self.library = problem, prefix, library
+        self.problem, self.prefix = problem, prefix
         nz, npar, nq = problem.n_z, problem.n_p, problem.n_q
-        self._fghx: CompiledFunction | None = None
         if library is not None:
             lib = ctypes.CDLL(str(library))
-            self._fgh = CompiledFunction(lib, f"{prefix}_fgh", [nz, npar], [1, nz, nz * nz])
-            self._f = CompiledFunction(lib, f"{prefix}_f", [nz, npar], [1])
-            self._dev = CompiledFunction(lib, f"{prefix}_dev", [nz, npar], [nq])
-            if hasattr(lib, f"{prefix}_fghx"):
-                self._fghx = CompiledFunction(lib, f"{prefix}_fghx", [nz, npar], [1, nz, nz * nz])
-            self.compiled = True
+            outputs = {"fgh": [1, nz, nz * nz], "f": [1], "dev": [nq], "fghx": [1, nz, nz * nz]}
+            self._fns = {role: CompiledFunction(lib, f"{prefix}_{role}", [nz, npar], out)
+                         for role, out in outputs.items() if hasattr(lib, f"{prefix}_{role}")}
         else:
-            fns = functions if functions is not None else fast_functions(problem, prefix, hessian)
-            # a private copy: CasADi function objects are not shared across threads;
-            # by role: "fgh", "f", "dev", "fghx"
-            self._cfns = {fn.name().removeprefix(f"{prefix}_"): ca.Function.deserialize(fn.serialize())
-                          for fn in fns}
-            self.compiled = False
+            self._fns = {fn.name().removeprefix(f"{prefix}_"): _CasadiFunction(fn)
+                         for fn in fast_functions(problem, prefix, hessian)}
 
     native: ctypes.CDLL | None = None  # the compiled Newton loop (newton.c), if available
 
     @property
+    def compiled(self) -> bool:
+        return all(isinstance(fn, CompiledFunction) for fn in self._fns.values())
+
+    @property
     def has_exact_fallback(self) -> bool:
         """True when ``fgh`` is Gauss-Newton and the exact Hessian is there to switch to."""
-        return self._fghx is not None if self.compiled else "fghx" in self._cfns
+        return "fghx" in self._fns
 
     def clone(self) -> FastEvaluator:
-        if self.compiled:
-            new = object.__new__(FastEvaluator)
-            new.problem, new.prefix, new.library, new.compiled = (
-                self.problem, self.prefix, self.library, True)
-            new._fgh, new._f, new._dev = self._fgh.clone(), self._f.clone(), self._dev.clone()
-            new._fghx = self._fghx.clone() if self._fghx is not None else None
-            new.native = self.native
-            return new
-        return FastEvaluator(self.problem, self.prefix, library=None,
-                             functions=list(self._cfns.values()))
-
-    def _compiled_fns(self) -> list[CompiledFunction]:
-        return [fn for fn in (self._fgh, self._f, self._fghx) if fn is not None]
+        new = object.__new__(FastEvaluator)
+        new.problem, new.prefix = self.problem, self.prefix
+        new._fns = {role: fn.clone() for role, fn in self._fns.items()}
+        new.native = self.native
+        return new
 
     def native_capable(self) -> bool:
         """newton.c's limits: ≤ 32 decisions, ≤ 256 argument slots of the generated code."""
-        return (self.compiled and self.problem.n_z <= 32
-                and max(max(fn.n_arg, fn.n_res) for fn in self._compiled_fns()) <= 256)
+        return (self.compiled and "fgh" in self._fns and self.problem.n_z <= 32
+                and max(max(fn.n_arg, fn.n_res) for role, fn in self._fns.items()
+                        if role != "dev") <= 256)
 
     def newton_native(self, p: np.ndarray, z0: np.ndarray, lo: np.ndarray, hi: np.ndarray, *,
                       tol: float, max_iter: int, budget_s: float) -> NewtonOutcome:
         """The whole projected Newton solve in C (newton.c), GIL released."""
         fn = self.native.ff_newton
-        fgh, iw1, w1 = self._fgh.pointers
-        fv, iw2, w2 = self._f.pointers
-        fx, iw3, w3 = self._fghx.pointers if self._fghx is not None else (None, None, None)
+        fgh, iw1, w1 = self._fns["fgh"].pointers
+        fv, iw2, w2 = self._fns["f"].pointers
+        fx, iw3, w3 = self._fns["fghx"].pointers if "fghx" in self._fns else (None, None, None)
         p = np.ascontiguousarray(p, float)
         lo = np.ascontiguousarray(lo, float)
         hi = np.ascontiguousarray(hi, float)
@@ -170,29 +174,22 @@ class FastEvaluator:
         return NewtonOutcome(z, f.value, it.value, status, _NATIVE_REASONS.get((rc, why.value), ""))
 
     def fgh(self, z: np.ndarray, p: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
-        return self._eval_fgh(self._fgh if self.compiled else self._cfns["fgh"], z, p)
+        return self._eval_fgh("fgh", z, p)
 
     def fgh_exact(self, z: np.ndarray, p: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
         """The exact-Hessian fgh (only where :attr:`has_exact_fallback`)."""
-        return self._eval_fgh(self._fghx if self.compiled else self._cfns["fghx"], z, p)
+        return self._eval_fgh("fghx", z, p)
 
-    def _eval_fgh(self, fn, z: np.ndarray, p: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    def _eval_fgh(self, role: str, z: np.ndarray, p: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
         nz = self.problem.n_z
-        if self.compiled:
-            f, g, H = fn(z, p)
-            return float(f[0]), g.copy(), H.reshape(nz, nz, order="F").copy()
-        f, g, H = fn(z, p)
-        return float(f), np.asarray(g, float).ravel(), np.asarray(H, float).reshape(nz, nz)
+        f, g, H = self._fns[role](z, p)
+        return float(f[0]), g.copy(), H.reshape(nz, nz, order="F").copy()
 
     def f(self, z: np.ndarray, p: np.ndarray) -> float:
-        if self.compiled:
-            return float(self._f(z, p)[0][0])
-        return float(self._cfns["f"](z, p))
+        return float(self._fns["f"](z, p)[0][0])
 
     def dev(self, z: np.ndarray, p: np.ndarray) -> np.ndarray:
-        if self.compiled:
-            return self._dev(z, p)[0].copy()
-        return np.asarray(self._cfns["dev"](z, p), float).ravel()
+        return self._fns["dev"](z, p)[0].copy()
 
 
 _NATIVE_REASONS = {

@@ -82,6 +82,10 @@ def test_ci_loadtest_zero_errors_and_solves_under_10_ms(toy_registry, solver_cac
     assert doc["grpc"]["client"] == "python"
     assert 0 < doc["rss_mb"] < 1000 and 0 < doc["ready_s"] < 60
     assert doc["machine"]["cores"] >= 1 and doc["timestamp"]
+    wake = doc["idle_wakeup"]
+    assert wake["gap_ms"] == 10.0 and wake["samples"] == 200  # the gap between posts at 100/s
+    assert 0 < wake["p50_us"] <= wake["p99_us"]
+    assert "a thread woken after 10.0 ms idle runs after" in r.stdout
     assert (tmp_path / "service.md").read_text().startswith("# Service latency")
 
 
@@ -143,6 +147,18 @@ def test_unknown_grpc_client_and_bad_rates_are_refused_before_anything_starts():
         run_loadtest(LoadtestConfig(warmup_s=-1, spawn=True, grpc_client="python"))
 
 
+def test_idle_wakeup_probe_times_a_thread_woken_after_a_sleep():
+    from service.loadtest import idle_wakeup_probe
+
+    w = idle_wakeup_probe(0.002, 30)
+    assert w["gap_ms"] == 2.0 and w["samples"] == 30
+    # a wake-up costs something and, on any machine that runs this suite, well under 0.5 s
+    assert 0 < w["p50_us"] <= w["p99_us"] < 5e5
+    for gap, n in ((-1.0, 10), (math.nan, 10), (0.001, 0)):
+        with pytest.raises(ValueError, match="gap_s must be ≥ 0 and samples ≥ 1"):
+            idle_wakeup_probe(gap, n)
+
+
 def test_dataset_rows_feed_the_products(tmp_path):
     schema = toy_schema()
     csv = tmp_path / "rows.csv"
@@ -176,4 +192,6 @@ def test_floor_measures_canned_python_and_cxx_servers(native_generator, toy_regi
         res = doc[name]
         assert res["errors"] == 0 and res["requests"] == 200 and res["client"] == "native"
         assert 0 < res["p50_ms"] <= res["p99_ms"] <= res["max_ms"]
-    assert out.with_suffix(".md").read_text().startswith("# gRPC latency floor")
+    assert 0 < doc["idle_wakeup"]["p50_us"] <= doc["idle_wakeup"]["p99_us"]
+    md = out.with_suffix(".md").read_text()
+    assert md.startswith("# gRPC latency floor") and "a thread woken after 10.0 ms idle" in md
