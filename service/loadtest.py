@@ -549,9 +549,10 @@ def idle_wakeup_probe(gap_s: float = 1 / 300, samples: int = 300) -> dict:
     """How long this machine takes to run a thread woken after idling: a thread blocked on
     a socket is sent one byte after ``gap_s`` of sleep (the gap between posts at 300 req/s)
     and stamps the time it runs; p50/p99 of the delay in µs.  Every hop of a request
-    (client → server → handler → client) pays this once; on hosts that deschedule idle
-    vCPUs it grows from tens of µs to milliseconds, which is what moves this machine's
-    latency figures from one day to the next.  Takes ≈ samples × gap_s."""
+    (client → server → handler → client) pays a wake-up like this; where the host halts
+    idle vCPUs they are what made the same in-process stage post 2.5× slower after 3.3 ms
+    idle than back to back (measured before this probe existed), so it is recorded next to
+    every latency run.  Takes ≈ samples × gap_s."""
     if not (math.isfinite(gap_s) and gap_s >= 0) or samples < 1:
         raise ValueError(f"idle_wakeup_probe: gap_s must be ≥ 0 and samples ≥ 1, got {gap_s}, {samples}")
     ping_a, ping_b = socket.socketpair()
