@@ -410,9 +410,11 @@ class LineSimulation:
         self.tick = 0
         self._noise_buf = np.zeros((0, NOISE_CHANNELS, self.n))
         self._noise_first = 0  # noise sample index of _noise_buf[0]
-        self._records: list[np.ndarray] = []
-        self._times: list[float] = []
-        self._stacked = None
+        # recorded rows in buffers that double when full: recording() is a view, not a copy
+        # of everything so far (the closed loop asks for it every step)
+        self._n_rec = 0
+        self._times = np.empty(0)
+        self._records = np.empty((0, 0, self.n))
         sp = schedule.value_at(0.0)
         u0, _, _, _ = cascade_step(self.c, p.gains, self.x, sp[0], sp[1:4], self.i_speed,
                                    self.i_tension, np.zeros((4, self.n)))
@@ -436,9 +438,15 @@ class LineSimulation:
             x[0:4], x[0:4] - sp[0], u, t, x[4:7], (1.0 + x[4:7]) * c.pitch0 * 1e6,
             x[7:10], x[10:13], x[13:17], sp,
         ))
-        self._records.append(row)
-        self._times.append(self.time_s)
-        self._stacked = None
+        i = self._n_rec
+        if i == len(self._times):
+            cap = max(64, 2 * i)
+            times, records = np.empty(cap), np.empty((cap, *row.shape))
+            if i:
+                times[:i], records[:i] = self._times, self._records
+            self._times, self._records = times, records
+        self._times[i], self._records[i] = self.time_s, row
+        self._n_rec = i + 1
 
     def advance(self, ticks: int, progress=None) -> None:
         """Integrate `ticks` controller samples."""
@@ -461,7 +469,8 @@ class LineSimulation:
                 progress(1.0)
 
     def recording(self) -> tuple[np.ndarray, np.ndarray]:
-        """(times (T,) [s], values (T, len(RECORD_NAMES), n))."""
-        if self._stacked is None:
-            self._stacked = (np.array(self._times), np.array(self._records))
-        return self._stacked
+        """(times (T,) [s], values (T, len(RECORD_NAMES), n)): read-only views of the rows
+        recorded so far (later records never change them)."""
+        times, values = self._times[:self._n_rec], self._records[:self._n_rec]
+        times.flags.writeable = values.flags.writeable = False
+        return times, values

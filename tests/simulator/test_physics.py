@@ -207,3 +207,21 @@ def test_pitch_inverses_recover_tension_and_web_temperature():
         lp = float(pitch(p, t, th))
         assert tension_for_pitch(p, lp, th) == pytest.approx(t, rel=1e-9)
         assert web_temperature_for_pitch(p, lp, t) == pytest.approx(th, rel=1e-9)
+
+
+def test_recording_grows_without_changing_what_was_returned(quiet):
+    sim = build_simulation(quiet, [Scenario("rec", 30.0, nominal_operating_point(quiet), ())], 0, [0])
+    ticks = round(1.0 / quiet.gains.sample_s)
+    sim.advance(ticks)
+    t1, v1 = sim.recording()
+    kept_t, kept_v = t1.copy(), v1.copy()
+    with pytest.raises(ValueError, match="read-only"):
+        v1[0, 0, 0] = 1.0  # a view of the plant's buffer: nobody may write through it
+    sim.advance(20 * ticks)  # the buffers are reallocated on the way (capacity doubles)
+    t2, v2 = sim.recording()
+    np.testing.assert_array_equal(t1, kept_t)
+    np.testing.assert_array_equal(v1, kept_v)
+    assert len(t2) > len(t1) and v2.shape[1:] == v1.shape[1:]
+    np.testing.assert_array_equal(t2[:len(t1)], kept_t)  # the same rows, then more
+    np.testing.assert_array_equal(v2[:len(t1)], kept_v)
+    assert np.all(np.diff(t2) > 0)
