@@ -133,7 +133,7 @@ int ff_newton(ff_fn fgh, ff_int* iw_fgh, double* w_fgh, ff_fn fval, ff_int* iw_f
   ff_problem P = {fgh, fval, iw_fgh, iw_f, w_fgh, w_f, p, n};
   double t_end = budget_s >= 0 ? now_s() + budget_s : INFINITY;
   double pg_prev = INFINITY;
-  int active_prev[FF_MAXN], have_prev = 0;
+  int active_prev[FF_MAXN];
   double f, fn = 0, g[FF_MAXN], H[FF_MAXN * FF_MAXN], gn[FF_MAXN], Hn[FF_MAXN * FF_MAXN];
   double d[FF_MAXN], zn[FF_MAXN], A[FF_MAXN * FF_MAXN], V[FF_MAXN * FF_MAXN], w[FF_MAXN], c[FF_MAXN];
   int active[FF_MAXN], fr[FF_MAXN];
@@ -145,14 +145,19 @@ int ff_newton(ff_fn fgh, ff_int* iw_fgh, double* w_fgh, ff_fn fval, ff_int* iw_f
   if (eval_fgh(&P, z, &f, g, H) || !isfinite(f) || !all_finite(n, g)) { *f_out = f; *reason = 5; return 2; }
   for (it = 1; it <= max_iter; ++it) {
     double pg = proj_grad(n, z, g, lo, hi), slope, floor, wmax = 0, dec = 0, alpha = 1;
-    int convex = 1, at_bound = 1, accepted = 0, have_new = 0, bt, same = have_prev;
+    int convex = 1, at_bound = 1, accepted = 0, have_new = 0, bt, same = 1;
     *f_out = f;
     *iter_out = it - 1;
     if (pg <= tol) { *reason = 0; return 0; }
     if (now_s() > t_end) { *reason = 0; return 1; }
     active_set(n, z, g, lo, hi, pg, active);
-    for (i = 0; i < n && same; ++i) same = active[i] == active_prev[i];
-    if (fghx != NULL && same && pg > SWITCH * pg_prev) { /* Gauss-Newton too slow: exact from here */
+    /* Gauss-Newton too slow (never at the first iteration: pg_prev = ∞) with the active set
+     * held still: the exact Hessian from here */
+    if (fghx != NULL && pg > SWITCH * pg_prev)
+      for (i = 0; i < n && same; ++i) same = active[i] == active_prev[i];
+    else
+      same = 0;
+    if (same) {
       P.fgh = fghx;
       P.iw_fgh = iw_fghx;
       P.w_fgh = w_fghx;
@@ -164,8 +169,7 @@ int ff_newton(ff_fn fgh, ff_int* iw_fgh, double* w_fgh, ff_fn fval, ff_int* iw_f
       active_set(n, z, g, lo, hi, pg, active);
     }
     pg_prev = pg;
-    memcpy(active_prev, active, sizeof(int) * n);
-    have_prev = 1;
+    if (fghx != NULL) memcpy(active_prev, active, sizeof(int) * n);
     m = 0;
     for (i = 0; i < n; ++i) {
       d[i] = -g[i];

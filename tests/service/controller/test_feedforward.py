@@ -214,6 +214,9 @@ def test_every_solver_and_compiled_uncompiled_agree_on_the_r2r_sized_line(r2r, c
         # compiled fast path (newton.c over the C library) and uncompiled one (newton.py over
         # CasADi's virtual machine): the same algorithm on the same numbers
         assert f["fast"] == pytest.approx(f["fast_uncompiled"], rel=1e-9)
+        # in as many iterations (±1: rounding near a stopping test), so newton.c switches from
+        # Gauss-Newton to the exact Hessian where newton.py does (Gauss-Newton alone: 3-5×)
+        assert abs(res["fast"].iterations - res["fast_uncompiled"].iterations) <= 1
         for ls, d in res["fast"].delta.items():
             for n, v in d.items():
                 assert v == pytest.approx(res["fast_uncompiled"].delta[ls][n], rel=1e-6, abs=1e-6)
