@@ -67,15 +67,18 @@ def _affine(W: np.ndarray, b: np.ndarray | None, x: _Jet) -> _Jet:
 _ACT_CACHE: dict[tuple[str, int], ca.Function] = {}
 
 
-def _activation_derivatives(name: str, n: int) -> ca.Function:
-    """σ, σ', σ'' elementwise for a length-n vector, from the mean path's own activation."""
-    key = (name, n)
+def _activation_derivatives(name: str, n: int, second: bool) -> ca.Function:
+    """σ, σ' (and σ'' with `second`) elementwise for a length-n vector, from the mean
+    path's own activation.  Without `second` σ'' is not even an output: a generated
+    function computes every output it has, used or not."""
+    key = (name, n, second)
     if key not in _ACT_CACHE:
         x = ca.MX.sym("a", n)
         e = ACTIVATIONS[name][1](x)
-        d1 = ca.diag(ca.jacobian(e, x))
-        d2 = ca.diag(ca.jacobian(d1, x))
-        _ACT_CACHE[key] = ca.Function(f"act_{name}_{n}", [x], [e, d1, d2])
+        outs = [e, ca.diag(ca.jacobian(e, x))]
+        if second:
+            outs.append(ca.diag(ca.jacobian(outs[1], x)))
+        _ACT_CACHE[key] = ca.Function(f"act_{name}_{n}{'_d2' if second else ''}", [x], outs)
     return _ACT_CACHE[key]
 
 
@@ -83,7 +86,7 @@ def _activate(name: str, a: _Jet, second: bool) -> _Jet:
     if name == "identity":
         return a
     n = a.M.shape[0]
-    s, d1, d2 = _activation_derivatives(name, n)(a.value)
+    s, d1, *d2 = _activation_derivatives(name, n, second)(a.value)
     dirs = [lb[1] for lb in a.labels if lb[0] == "d"]
     pairs = ({(i, j) for i in dirs for j in dirs if i <= j}
              | {lb[1:] for lb in a.labels if lb[0] == "h"}) if second else set()
@@ -92,7 +95,7 @@ def _activate(name: str, a: _Jet, second: bool) -> _Jet:
     for i, j in sorted(pairs):
         term = None
         if i in dirs and j in dirs:
-            term = d2 * a.col(("d", i)) * a.col(("d", j))
+            term = d2[0] * a.col(("d", i)) * a.col(("d", j))
         h = a.col(("h", i, j))
         if h is not None:
             term = d1 * h if term is None else term + d1 * h
