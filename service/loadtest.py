@@ -543,16 +543,18 @@ def _grpc_generator(choice: str) -> Path | None:
 
 FLOOR_SERVERS = ("python", "cxx")
 _WAKEUP_SAMPLES = 200
+_WAKEUP_MAX_GAP_S = 0.02
 
 
-def idle_wakeup_probe(gap_s: float = 1 / 300, samples: int = 300) -> dict:
+def idle_wakeup_probe(gap_s: float = 1 / 300, samples: int = _WAKEUP_SAMPLES) -> dict:
     """How long this machine takes to run a thread woken after idling: a thread blocked on
     a socket is sent one byte after ``gap_s`` of sleep (the gap between posts at 300 req/s)
-    and stamps the time it runs; p50/p99 of the delay in µs.  Every hop of a request
-    (client → server → handler → client) pays a wake-up like this; where the host halts
-    idle vCPUs they are what made the same in-process stage post 2.5× slower after 3.3 ms
-    idle than back to back (measured before this probe existed), so it is recorded next to
-    every latency run.  Takes ≈ samples × gap_s."""
+    and stamps the time it runs (``p50_us``/``p99_us``: the delay); and how late the sleep
+    itself ends (``sleep_late_*_us``: a timer wake-up).  Every hop of a request (client →
+    server → handler → client) pays wake-ups like these; where the host halts idle vCPUs
+    they made the same in-process stage post 2.5× slower after 3.3 ms idle than back to
+    back (measured before this probe existed, which has not yet run on such a host), so it
+    is recorded next to every latency run.  Takes ≈ samples × gap_s."""
     if not (math.isfinite(gap_s) and gap_s >= 0) or samples < 1:
         raise ValueError(f"idle_wakeup_probe: gap_s must be ≥ 0 and samples ≥ 1, got {gap_s}, {samples}")
     ping_a, ping_b = socket.socketpair()
@@ -564,9 +566,11 @@ def idle_wakeup_probe(gap_s: float = 1 / 300, samples: int = 300) -> dict:
 
     thread = threading.Thread(target=stamp, name="koopline-wakeup-probe", daemon=True)
     thread.start()
-    delays = []
+    delays, late = [], []
+    gap_ns = round(gap_s * 1e9)
     try:
         for i in range(samples + 5):  # the first few warm the path up
+            due = time.perf_counter_ns() + gap_ns
             time.sleep(gap_s)
             t0 = time.perf_counter_ns()
             ping_a.sendall(b"x")
@@ -578,20 +582,29 @@ def idle_wakeup_probe(gap_s: float = 1 / 300, samples: int = 300) -> dict:
                 ran += chunk
             if i >= 5:
                 delays.append((int.from_bytes(ran, "little") - t0) / 1e3)
+                late.append((t0 - due) / 1e3)
     finally:
         ping_a.sendall(b"q")
         thread.join(5.0)
         for s in (ping_a, ping_b, pong_a, pong_b):
             s.close()
-    d = np.asarray(delays)
-    return {"gap_ms": round(gap_s * 1e3, 2), "samples": samples,
-            "p50_us": round(float(np.percentile(d, 50)), 1),
-            "p99_us": round(float(np.percentile(d, 99)), 1)}
+    out = {"gap_ms": round(gap_s * 1e3, 2), "samples": samples}
+    for key, v in (("", delays), ("sleep_late_", late)):
+        out[f"{key}p50_us"] = round(float(np.percentile(v, 50)), 1)
+        out[f"{key}p99_us"] = round(float(np.percentile(v, 99)), 1)
+    return out
+
+
+def _run_probe(cfg: LoadtestConfig) -> dict:
+    """The probe at the run's gap between posts (at most _WAKEUP_MAX_GAP_S: ≤ 4 s in all)."""
+    return idle_wakeup_probe(min(1 / cfg.rate_rps, _WAKEUP_MAX_GAP_S), _WAKEUP_SAMPLES)
 
 
 def wakeup_text(w: dict) -> str:
     return (f"machine: a thread woken after {w['gap_ms']} ms idle runs after p50 "
-            f"{w['p50_us']} µs, p99 {w['p99_us']} µs ({w['samples']} samples, before the load)")
+            f"{w['p50_us']} µs, p99 {w['p99_us']} µs; the sleep itself ends p50 "
+            f"{w['sleep_late_p50_us']} / p99 {w['sleep_late_p99_us']} µs late "
+            f"({w['samples']} samples, before the load)")
 
 
 def run_floor(cfg: LoadtestConfig, model_store: str | None = None) -> dict:
@@ -615,7 +628,7 @@ def run_floor(cfg: LoadtestConfig, model_store: str | None = None) -> dict:
                                  nominal_inputs={k: dict(d) for k, d in
                                                  enumerate(bundle.nominal_inputs, start=1)})
     source = ProductSource(schema_resp, cfg)
-    doc: dict = {"idle_wakeup": idle_wakeup_probe(1 / cfg.rate_rps, _WAKEUP_SAMPLES)}
+    doc: dict = {"idle_wakeup": _run_probe(cfg)}
     for name in FLOOR_SERVERS:
         cmd = ([str(canned_cxx), cfg.grpc] if name == "cxx" else
                [sys.executable, "-m", "service.loadgen.canned", cfg.grpc])
@@ -801,7 +814,7 @@ def run_loadtest(cfg: LoadtestConfig) -> LoadtestReport:
             raise ValueError(f"unknown protocol {p!r}; use http and/or grpc")
     _check_rates(cfg)
     generator = _grpc_generator(cfg.grpc_client) if "grpc" in cfg.protocols else None
-    wakeup = idle_wakeup_probe(1 / cfg.rate_rps, _WAKEUP_SAMPLES)  # before anything runs
+    wakeup = _run_probe(cfg)  # before anything runs
     spawned = None
     ready_s = None
     pid = cfg.serve_pid

@@ -439,19 +439,29 @@ class LineSimulation:
             x[7:10], x[10:13], x[13:17], sp,
         ))
         i = self._n_rec
-        if i == len(self._times):
-            cap = max(64, 2 * i)
-            times, records = np.empty(cap), np.empty((cap, *row.shape))
-            if i:
-                times[:i], records[:i] = self._times, self._records
-            self._times, self._records = times, records
+        self._reserve(i + 1, row.shape)
         self._times[i], self._records[i] = self.time_s, row
         self._n_rec = i + 1
+
+    def _reserve(self, rows: int, row_shape: tuple[int, ...]) -> None:
+        """Room for at least `rows` records in all: when short, one reallocation to `rows`
+        or twice the room so far, whichever is more (the rows so far copied over)."""
+        cap = len(self._times)
+        if rows <= cap:
+            return
+        cap = max(rows, 2 * cap, 64)
+        i = self._n_rec
+        times, records = np.empty(cap), np.empty((cap, *row_shape))
+        if i:
+            times[:i], records[:i] = self._times[:i], self._records[:i]
+        self._times, self._records = times, records
 
     def advance(self, ticks: int, progress=None) -> None:
         """Integrate `ticks` controller samples."""
         p, c, g = self.p, self.c, self.p.gains
         every = p.record_every
+        # a long run (a campaign chunk) allocates its records once, exactly
+        self._reserve(self._n_rec + (self.tick % every + ticks) // every, self._records.shape[1:])
         for _ in range(ticks):
             t = self.time_s
             sp = self.schedule.value_at(t)

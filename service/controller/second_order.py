@@ -64,7 +64,7 @@ def _affine(W: np.ndarray, b: np.ndarray | None, x: _Jet) -> _Jet:
     return _Jet(M, x.labels)
 
 
-_ACT_CACHE: dict[tuple[str, int], ca.Function] = {}
+_ACT_CACHE: dict[tuple[str, int, bool], ca.Function] = {}
 
 
 def _activation_derivatives(name: str, n: int, second: bool) -> ca.Function:

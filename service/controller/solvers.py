@@ -122,8 +122,10 @@ class FastEvaluator:
         if library is not None:
             lib = ctypes.CDLL(str(library))
             outputs = {"fgh": [1, nz, nz * nz], "f": [1], "dev": [nq], "fghx": [1, nz, nz * nz]}
+            if not hasattr(lib, f"{prefix}_fghx"):  # the only optional one (exact Hessian built)
+                del outputs["fghx"]
             self._fns = {role: CompiledFunction(lib, f"{prefix}_{role}", [nz, npar], out)
-                         for role, out in outputs.items() if hasattr(lib, f"{prefix}_{role}")}
+                         for role, out in outputs.items()}
         else:
             self._fns = {fn.name().removeprefix(f"{prefix}_"): _CasadiFunction(fn)
                          for fn in fast_functions(problem, prefix, hessian)}

@@ -8,6 +8,7 @@ import math
 import os
 import subprocess
 import sys
+import time
 
 import pytest
 from servicekit import API_TOKEN, ROOT, free_port, toy_schema
@@ -85,6 +86,7 @@ def test_ci_loadtest_zero_errors_and_solves_under_10_ms(toy_registry, solver_cac
     wake = doc["idle_wakeup"]
     assert wake["gap_ms"] == 10.0 and wake["samples"] == 200  # the gap between posts at 100/s
     assert 0 < wake["p50_us"] <= wake["p99_us"]
+    assert wake["sleep_late_p50_us"] <= wake["sleep_late_p99_us"]
     assert "a thread woken after 10.0 ms idle runs after" in r.stdout
     assert (tmp_path / "service.md").read_text().startswith("# Service latency")
 
@@ -150,10 +152,14 @@ def test_unknown_grpc_client_and_bad_rates_are_refused_before_anything_starts():
 def test_idle_wakeup_probe_times_a_thread_woken_after_a_sleep():
     from service.loadtest import idle_wakeup_probe
 
+    t0 = time.perf_counter()
     w = idle_wakeup_probe(0.002, 30)
+    assert time.perf_counter() - t0 >= 35 * 0.002  # it did sleep: 5 warm-up rounds + 30
     assert w["gap_ms"] == 2.0 and w["samples"] == 30
     # a wake-up costs something and, on any machine that runs this suite, well under 0.5 s
     assert 0 < w["p50_us"] <= w["p99_us"] < 5e5
+    # a sleep never ends early (the clock is monotonic); late by a timer wake-up at most
+    assert 0 <= w["sleep_late_p50_us"] <= w["sleep_late_p99_us"] < 5e5
     for gap, n in ((-1.0, 10), (math.nan, 10), (0.001, 0)):
         with pytest.raises(ValueError, match="gap_s must be ≥ 0 and samples ≥ 1"):
             idle_wakeup_probe(gap, n)
