@@ -34,6 +34,7 @@ from pydantic import BaseModel, ConfigDict
 from service.contracts import StageRecord
 
 __all__ = [
+    "DEFAULT_MAX_PRODUCTS",
     "Commit",
     "IdempotencyRecord",
     "MemoryStateStore",
@@ -44,6 +45,11 @@ __all__ = [
     "make_store",
     "redact_url",
 ]
+
+#: the memory store's default bound: a full store at the defaults holds ≈ 140 MB of product
+#: state for the R2R line (measured: 30,000 complete products ≈ 90 MB as JSON, and 4,096 in
+#: the line kept as objects ≈ +46 MB), so one serve process stays under the 300 MB footprint
+DEFAULT_MAX_PRODUCTS = 30_000
 
 
 class StateStoreError(RuntimeError):
@@ -148,7 +154,7 @@ class MemoryStateStore(StateStore):
     any post rate.  Use the Redis store for longer retention.
     """
 
-    def __init__(self, ttl_s: float, max_products: int = 50_000,
+    def __init__(self, ttl_s: float, max_products: int = DEFAULT_MAX_PRODUCTS,
                  on_evict: Callable[[], None] | None = None, max_objects: int = 4096) -> None:
         super().__init__(ttl_s)
         self.max_products = int(max_products)
@@ -348,7 +354,7 @@ def redact_url(url: str) -> str:
 
 
 def make_store(backend: str, *, ttl_s: float, redis_url: str = "", namespace: str = "koopline",
-               max_products: int = 50_000, on_evict: Callable[[], None] | None = None,
+               max_products: int = DEFAULT_MAX_PRODUCTS, on_evict: Callable[[], None] | None = None,
                max_objects: int = 4096) -> StateStore:
     """The store a service's settings ask for."""
     if backend == "memory":
