@@ -99,9 +99,15 @@ class ServedModel:
     def _names(self) -> list[tuple[list[str], list[str]]]:
         return _layout(self.schema)
 
-    def latent_dim(self, k: int) -> int:
-        """Dimension of the latent state after stage k (0 before stage 1)."""
-        return self.controller.mean_path.stages[k - 1].latent_dim if k >= 1 else 0
+    def stored_latent(self, state: ProductState) -> np.ndarray | None:
+        """A product's stored latent (after its last stage) if this model can continue from
+        it: recorded under this version, finite, of this model's length; else None (the
+        engine then replays the stored measurements)."""
+        if state.model_version != self.version or not state.last_stage:
+            return None
+        h = np.asarray(state.latent, float)
+        want = self.controller.mean_path.stages[state.last_stage - 1].latent_dim
+        return h if h.shape == (want,) and np.isfinite(h).all() else None
 
     def step(self, k: int, h_prev: np.ndarray | None, x: dict[str, float]
              ) -> tuple[np.ndarray, dict[str, float]]:
@@ -421,11 +427,11 @@ class ControlEngine:
         h_prev = None
         upstream_predicted: dict[str, float] = {}
         if state is not None:
-            if state.model_version == model.version and len(state.latent) == model.latent_dim(k - 1):
-                h_prev = np.asarray(state.latent, float)
+            h_prev = model.stored_latent(state)
+            if h_prev is not None:
                 for rec in state.stages:
                     upstream_predicted.update(rec.predicted_quality)
-            else:  # recorded under another model: replay the measurements, predictions too
+            else:  # recorded under another model (or unusable): replay, predictions too
                 for rec in state.stages:  # (same line layout: activation refuses another)
                     try:  # the served bundle's ranges may be narrower than the old one's
                         schema.check_inputs(rec.stage, rec.measurements)

@@ -13,7 +13,7 @@ from typing import Annotated, Literal
 from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
-from service.state import DEFAULT_MAX_PRODUCTS, redact_url
+from service.state import DEFAULT_MAX_OBJECTS, DEFAULT_MAX_PRODUCTS, redact_url
 
 __all__ = ["PLACEHOLDER_SECRETS", "ServiceSettings"]
 
@@ -95,7 +95,7 @@ class ServiceSettings(BaseSettings):
         default=DEFAULT_MAX_PRODUCTS, ge=1, description="memory store: products kept at most "
         "(the least recently updated is evicted beyond; ~3 KB each as JSON)")
     state_max_objects: int = Field(
-        default=4096, ge=0, description="memory store: the most recently updated products "
+        default=DEFAULT_MAX_OBJECTS, ge=0, description="memory store: the most recently updated products "
         "still in the line kept as objects (~14 KB each for the R2R line: their next post "
         "reads them without parsing); the others as JSON")
 

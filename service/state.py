@@ -34,6 +34,7 @@ from pydantic import BaseModel, ConfigDict
 from service.contracts import StageRecord
 
 __all__ = [
+    "DEFAULT_MAX_OBJECTS",
     "DEFAULT_MAX_PRODUCTS",
     "Commit",
     "IdempotencyRecord",
@@ -50,6 +51,8 @@ __all__ = [
 #: state for the R2R line (measured: 30,000 complete products ≈ 90 MB as JSON, and 4,096 in
 #: the line kept as objects ≈ +46 MB), so one serve process stays under the 300 MB footprint
 DEFAULT_MAX_PRODUCTS = 30_000
+#: products still in the line kept as objects (the rest of the bound as JSON)
+DEFAULT_MAX_OBJECTS = 4096
 
 
 class StateStoreError(RuntimeError):
@@ -155,7 +158,8 @@ class MemoryStateStore(StateStore):
     """
 
     def __init__(self, ttl_s: float, max_products: int = DEFAULT_MAX_PRODUCTS,
-                 on_evict: Callable[[], None] | None = None, max_objects: int = 4096) -> None:
+                 on_evict: Callable[[], None] | None = None,
+                 max_objects: int = DEFAULT_MAX_OBJECTS) -> None:
         super().__init__(ttl_s)
         self.max_products = int(max_products)
         self.max_objects = int(max_objects)
@@ -170,12 +174,15 @@ class MemoryStateStore(StateStore):
         self._lines: dict[str, dict[int, dict[str, float]]] = {}
 
     def _purge(self, now: float) -> None:
-        for od in (self._products, self._idem):
-            while od:
-                key, val = next(iter(od.items()))
-                if val[-1] > now:
-                    break
-                od.popitem(last=False)
+        while self._products and next(iter(self._products.values()))[2] <= now:
+            self._drop_oldest_product()
+        while self._idem and next(iter(self._idem.values()))[1] <= now:
+            self._idem.popitem(last=False)
+
+    def _drop_oldest_product(self) -> None:
+        """Expiry or eviction: the product goes, and its slot among the objects with it."""
+        key, _ = self._products.popitem(last=False)
+        self._objects.pop(key, None)
 
     def load(self, line_id: str, product_id: str) -> tuple[ProductState | None, int]:
         with self._lock:
@@ -214,7 +221,7 @@ class MemoryStateStore(StateStore):
             self._lines.setdefault(c.state.line_id, {})[c.stage] = dict(c.stage_inputs)
             evicted = 0
             while len(self._products) > self.max_products:
-                self._products.popitem(last=False)
+                self._drop_oldest_product()
                 evicted += 1
             while len(self._idem) > self.max_products:
                 self._idem.popitem(last=False)
@@ -355,7 +362,7 @@ def redact_url(url: str) -> str:
 
 def make_store(backend: str, *, ttl_s: float, redis_url: str = "", namespace: str = "koopline",
                max_products: int = DEFAULT_MAX_PRODUCTS, on_evict: Callable[[], None] | None = None,
-               max_objects: int = 4096) -> StateStore:
+               max_objects: int = DEFAULT_MAX_OBJECTS) -> StateStore:
     """The store a service's settings ask for."""
     if backend == "memory":
         return MemoryStateStore(ttl_s, max_products, on_evict, max_objects)

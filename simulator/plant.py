@@ -414,7 +414,7 @@ class LineSimulation:
         # of everything so far (the closed loop asks for it every step)
         self._n_rec = 0
         self._times = np.empty(0)
-        self._records = np.empty((0, 0, self.n))
+        self._records = np.empty((0, len(RECORD_NAMES), self.n))
         sp = schedule.value_at(0.0)
         u0, _, _, _ = cascade_step(self.c, p.gains, self.x, sp[0], sp[1:4], self.i_speed,
                                    self.i_tension, np.zeros((4, self.n)))
@@ -439,11 +439,11 @@ class LineSimulation:
             x[7:10], x[10:13], x[13:17], sp,
         ))
         i = self._n_rec
-        self._reserve(i + 1, row.shape)
+        self._reserve(i + 1)
         self._times[i], self._records[i] = self.time_s, row
         self._n_rec = i + 1
 
-    def _reserve(self, rows: int, row_shape: tuple[int, ...]) -> None:
+    def _reserve(self, rows: int) -> None:
         """Room for at least `rows` records in all: when short, one reallocation to `rows`
         or twice the room so far, whichever is more (the rows so far copied over)."""
         cap = len(self._times)
@@ -451,7 +451,7 @@ class LineSimulation:
             return
         cap = max(rows, 2 * cap, 64)
         i = self._n_rec
-        times, records = np.empty(cap), np.empty((cap, *row_shape))
+        times, records = np.empty(cap), np.empty((cap, *self._records.shape[1:]))
         if i:
             times[:i], records[:i] = self._times[:i], self._records[:i]
         self._times, self._records = times, records
@@ -461,7 +461,7 @@ class LineSimulation:
         p, c, g = self.p, self.c, self.p.gains
         every = p.record_every
         # a long run (a campaign chunk) allocates its records once, exactly
-        self._reserve(self._n_rec + (self.tick % every + ticks) // every, self._records.shape[1:])
+        self._reserve(self._n_rec + (self.tick % every + ticks) // every)
         for _ in range(ticks):
             t = self.time_s
             sp = self.schedule.value_at(t)

@@ -38,10 +38,9 @@ from .solvers import (
     IpoptSolver,
     MeanPathEvaluator,
     SolveOutcome,
-    fast_functions,
+    fast_library_functions,
     fast_solve,
     load_native_newton,
-    mean_path_functions,
     nlp_dependencies,
 )
 
@@ -230,11 +229,10 @@ class FeedforwardController:
                                                 structure, cc_id, flags)
                 directory = cfg.resolved_cache_dir() / key
                 if solver == "fast":
-                    def fast_fns():  # the OCPs', and the mean path's for the stage posts
-                        return [fn for k, pr in problems.items()
-                                for fn in fast_functions(pr, f"ff_k{k}", cfg.hessian)
-                                ] + mean_path_functions(self.mean_path)
-                    so, reused["fast"] = ensure_library(directory, "fast", fast_fns, cc, manifest)
+                    so, reused["fast"] = ensure_library(
+                        directory, "fast",
+                        lambda: fast_library_functions(problems, self.mean_path, cfg.hessian),
+                        cc, manifest)
                     self._protos = {k: FastEvaluator(pr, f"ff_k{k}", library=so)
                                     for k, pr in problems.items()}
                     self._mean = MeanPathEvaluator(so, self.mean_path)

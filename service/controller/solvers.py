@@ -23,7 +23,7 @@ from .problem import FeedforwardProblem
 from .second_order import structured_functions
 
 __all__ = ["FastEvaluator", "IpoptSolver", "MeanPathEvaluator", "SolveOutcome", "fast_functions",
-           "fast_solve", "mean_path_functions"]
+           "fast_library_functions", "fast_solve", "mean_path_functions"]
 
 
 @dataclass(frozen=True)
@@ -48,6 +48,15 @@ def fast_functions(problem: FeedforwardProblem, prefix: str,
     if hessian == "gauss_newton":
         fns += structured_functions(problem, prefix, "exact", name=f"{prefix}_fghx")
     return fns
+
+
+def fast_library_functions(problems: dict[int, FeedforwardProblem], mp: MeanPath,
+                           hessian: str) -> list[ca.Function]:
+    """Everything the fast library holds: each stage's OCP functions (``ff_k<k>_*``) and
+    the mean path's (``mp_k<k>``) for the stage posts.  Defined here, among the generators
+    hashed into the formulation key, so a change to the list never reuses a stale library."""
+    return [fn for k, pr in problems.items()
+            for fn in fast_functions(pr, f"ff_k{k}", hessian)] + mean_path_functions(mp)
 
 
 def mean_path_functions(mp: MeanPath) -> list[ca.Function]:

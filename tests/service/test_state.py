@@ -91,6 +91,16 @@ def test_memory_store_keeps_at_most_max_objects_as_objects():
     assert none.load("L", "p")[0] == _state("p", 1)
 
 
+def test_an_evicted_product_frees_its_object_slot():
+    s = MemoryStateStore(60.0, max_products=2, max_objects=3)
+    for i in range(3):  # p0 is evicted by p2
+        s.commit(Commit(_state(f"p{i}", 1), 0, 1, {}))
+    assert s.load("L", "p0") == (None, 0)
+    # p0's object slot went with it: the slots count live products only
+    assert list(s._objects) == list(s._products) == [("L", "p1"), ("L", "p2")]
+    assert all(isinstance(v[1], ProductState) for v in s._products.values())
+
+
 def test_commit_is_compare_and_set(make):
     s = make()
     assert s.load("L", "p") == (None, 0)
