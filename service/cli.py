@@ -121,15 +121,10 @@ def _loadtest(args: argparse.Namespace) -> int:
         token=token, spawn=args.spawn, serve_pid=args.serve_pid, out=args.out,
         grpc_client=args.grpc_client)
     if args.floor:
-        from service.loadtest import FLOOR_SERVERS, run_floor, wakeup_text
+        from service.loadtest import FLOOR_SERVERS, floor_summary, run_floor
 
         doc = run_floor(cfg)
-        for name in FLOOR_SERVERS:
-            r = doc[f"{name}_canned"]
-            print(f"{name:6s} canned {r['rate_rps']:7.1f} req/s for {r['duration_s']:.1f} s: "
-                  f"p50 {r['p50_ms']} ms, p99 {r['p99_ms']} ms, max {r['max_ms']} ms, "
-                  f"errors {r['errors']}")
-        print(wakeup_text(doc["idle_wakeup"]))
+        print(floor_summary(doc))
         return 0 if all(doc[f"{n}_canned"]["errors"] == 0 for n in FLOOR_SERVERS) else 1
     report = run_loadtest(cfg)
     print(report.summary())

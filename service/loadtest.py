@@ -42,7 +42,7 @@ from model_store.results import machine_info, timestamp
 from service.contracts import SchemaResponse
 
 __all__ = ["FLOOR_SERVERS", "LoadtestConfig", "LoadtestReport", "ProtocolResult", "idle_wakeup_probe",
-           "run_floor", "run_loadtest", "wakeup_text"]
+           "floor_summary", "run_floor", "run_loadtest", "wakeup_text"]
 
 log = logging.getLogger("koopline.loadtest")
 
@@ -172,8 +172,10 @@ class LoadtestReport:
             lines.append(wakeup_text(self.idle_wakeup))
         return "\n".join(lines)
 
-    def markdown(self) -> str:
-        doc = self.to_json()
+    def markdown(self, doc: dict | None = None) -> str:
+        """The .md beside the JSON; `doc`: that JSON (:meth:`to_json`), so both tell the same
+        time stamp and machine load."""
+        doc = doc or self.to_json()
         m = doc["machine"]
         out = ["# Service latency and footprint", "",
                f"`koopline loadtest` against `koopline serve` over loopback, model "
@@ -205,7 +207,9 @@ class LoadtestReport:
 # --------------------------------------------------------------------------------------
 
 class ProductSource:
-    """Stage inputs (and stage qualities, from a dataset) of product j."""
+    """Stage inputs (and stage qualities, from a dataset) of product j: a function of j and
+    the seed alone, so every run of one configuration (HTTP, gRPC, each floor server) drives
+    the same products."""
 
     def __init__(self, schema_resp: SchemaResponse, cfg: LoadtestConfig) -> None:
         from model_store.schema import StageSchema
@@ -213,7 +217,7 @@ class ProductSource:
         self.schema = StageSchema.model_validate(schema_resp.schema_)
         self.nominal = schema_resp.nominal_inputs
         self.noise = cfg.noise
-        self.rng = np.random.default_rng(cfg.seed)
+        self.seed = cfg.seed
         self.rows: list[dict] | None = None
         if cfg.dataset:
             self.rows = _read_rows(cfg.dataset, self.schema)
@@ -226,6 +230,7 @@ class ProductSource:
         """stage -> (measurements, quality) for product j."""
         out = {}
         row = self.rows[j % len(self.rows)] if self.rows else None
+        rng = np.random.default_rng((self.seed, j)) if row is None else None
         for k, st in enumerate(self.schema.stages, start=1):
             if row is not None:
                 x = {v.name: float(row[v.name]) for v in st.inputs}
@@ -235,7 +240,7 @@ class ProductSource:
                 x = {}
                 for v in st.inputs:
                     lo, hi = v.physical_range
-                    val = self.nominal[k][v.name] + self.rng.normal(0, self.noise * (hi - lo))
+                    val = self.nominal[k][v.name] + rng.normal(0, self.noise * (hi - lo))
                     x[v.name] = float(min(max(val, lo), hi))
                 y = {}
             out[k] = (x, y)
@@ -607,7 +612,7 @@ def wakeup_text(w: dict) -> str:
             f"({w['samples']} samples, before the load)")
 
 
-def run_floor(cfg: LoadtestConfig, model_store: str | None = None) -> dict:
+def run_floor(cfg: LoadtestConfig) -> dict:
     """The gRPC latency floor on this machine: the compiled generator's load (rate, duration,
     the served bundle's product sequences) against two servers that answer every post at
     once with a fixed answer: grpcio's Python asyncio server (what the service's gRPC
@@ -622,7 +627,7 @@ def run_floor(cfg: LoadtestConfig, model_store: str | None = None) -> dict:
         canned_cxx = ensure_built(CANNED)
     except LoadgenUnavailable as e:
         raise ValueError(f"--floor needs the compiled gRPC programs: {e}") from None
-    bundle = Registry(model_store).open_active(verify=False)
+    bundle = Registry().open_active(verify=False)
     schema_resp = SchemaResponse(model_version=bundle.version,
                                  schema_=bundle.schema.model_dump(mode="json"),
                                  nominal_inputs={k: dict(d) for k, d in
@@ -651,6 +656,17 @@ def run_floor(cfg: LoadtestConfig, model_store: str | None = None) -> dict:
     if cfg.out:
         _write_results(cfg.out, doc, _floor_markdown(doc))
     return doc
+
+
+def floor_summary(doc: dict) -> str:
+    """The floor run's lines for the terminal."""
+    lines = []
+    for name in FLOOR_SERVERS:
+        r = doc[f"{name}_canned"]
+        lines.append(f"{name:6s} canned {r['rate_rps']:7.1f} req/s for {r['duration_s']:.1f} s: "
+                     f"p50 {r['p50_ms']} ms, p99 {r['p99_ms']} ms, max {r['max_ms']} ms, "
+                     f"errors {r['errors']}")
+    return "\n".join([*lines, wakeup_text(doc["idle_wakeup"])])
 
 
 def _floor_markdown(doc: dict) -> str:
@@ -864,6 +880,7 @@ def run_loadtest(cfg: LoadtestConfig) -> LoadtestReport:
         if spawned is not None:
             spawned.stop()
     if cfg.out:
-        _write_results(cfg.out, report.to_json(), report.markdown())
+        doc = report.to_json()
+        _write_results(cfg.out, doc, report.markdown(doc))
     return report
 

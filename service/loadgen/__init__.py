@@ -73,18 +73,18 @@ def missing_tools() -> str | None:
     return None
 
 
-def ensure_built(name: str = GENERATOR, root: Path | None = None) -> Path:
+def ensure_built(name: str = GENERATOR) -> Path:
     """The path of program `name` (:data:`GENERATOR` or :data:`CANNED`), compiling both
-    first when needed (about 30 s; the tools are probed once per process and root).
+    first when needed (about 30 s; the tools are probed once per process).
 
     Raises :class:`LoadgenUnavailable` naming what is missing or what failed."""
     if name not in _SOURCES:
         raise ValueError(f"unknown program {name!r}; known: {sorted(_SOURCES)}")
-    return _built(root or _ROOT) / name
+    return _built() / name
 
 
 @functools.cache
-def _built(root: Path) -> Path:
+def _built() -> Path:
     """The build directory holding every program, built now where it is not yet."""
     protoc, plugin, pkg, cxx = _tools()
     versions = _run([protoc, "--version"], "protoc --version") + _run(
@@ -92,7 +92,7 @@ def _built(root: Path) -> Path:
         [cxx, "--version"], f"{cxx} --version").splitlines()[0]
     h = hashlib.sha256(b"".join(src.read_bytes() for src in _SOURCES.values())
                        + PROTO.read_bytes() + versions.encode()).hexdigest()
-    directory = root / h[:20]
+    directory = _ROOT / h[:20]
     if all((directory / exe).is_file() for exe in _SOURCES):
         return directory
     work = directory / f"tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"

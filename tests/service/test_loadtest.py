@@ -39,6 +39,19 @@ def test_sequencer_moves_each_product_through_the_stages_in_order():
     assert sum(len(ks) == 3 for ks in seen.values()) > 50
 
 
+def test_product_j_is_the_same_in_every_run_of_one_configuration():
+    """HTTP, gRPC and each floor server drive the same products, whatever was drawn before."""
+    schema = toy_schema()
+    resp = SchemaResponse(model_version="v", schema_=schema.model_dump(mode="json"),
+                          nominal_inputs={1: {"a1": 5, "b1": 50}, 2: {"u2": 5, "b2": 50},
+                                          3: {"u3": 5, "b3": 50}})
+    a, b = ProductSource(resp, LoadtestConfig(noise=0.05)), ProductSource(resp, LoadtestConfig(noise=0.05))
+    first = [a.product(j) for j in range(5)]
+    assert [b.product(j) for j in reversed(range(5))][::-1] == first
+    assert first[0] != first[1]  # noisy, not constant
+    assert ProductSource(resp, LoadtestConfig(noise=0.05, seed=1)).product(0) != first[0]
+
+
 @pytest.fixture(scope="module")
 def native_generator():
     """The compiled gRPC load generator; `make test` (KOOPLINE_REQUIRE_LOADGEN=1) requires it."""
