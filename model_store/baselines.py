@@ -20,11 +20,10 @@ stage-k quality depends on all of them; this is the fair form of "one model per 
 from __future__ import annotations
 
 import numpy as np
-
-from model_store.dataset import LineDataset
-from model_store.mean_path import Dense, MeanPath, StageWeights
-from model_store.schema import StageSchema
-from model_store.sdk import Normaliser
+from koopline.model_store.dataset import LineDataset
+from koopline.model_store.mean_path import Dense, MeanPath, StageWeights
+from koopline.model_store.schema import StageSchema
+from koopline.model_store.sdk import Normaliser
 
 __all__ = ["LinearSoV", "R2RHybrid", "StagewiseANN", "StagewiseRF", "export_linear_bundle"]
 
@@ -166,7 +165,7 @@ class LinearSoV:
 
 def _chain(mp: MeanPath, X: list[np.ndarray]) -> list[np.ndarray]:
     """Vectorised mean-path prediction for many products: list of (n, q_k)."""
-    from model_store.mean_path import ACTIVATIONS
+    from koopline.model_store.mean_path import ACTIVATIONS
 
     def mlp(layers, z):
         for L in layers:
@@ -187,7 +186,7 @@ def export_linear_bundle(model: LinearSoV, dest, *, data_fingerprint: str = "",
                          metrics: dict | None = None, version: str | None = None,
                          input_coupling: list[dict[str, dict[str, float]]] | None = None):
     """Write a fitted :class:`LinearSoV` as a bundle of kind ``linear``."""
-    from model_store.bundle import write_bundle
+    from koopline.model_store.bundle import write_bundle
 
     return write_bundle(dest, schema=model.schema, mean_path=model.to_mean_path(), kind="linear",
                         training={"model": "ridge stream-of-variation", "alpha": model.alpha_,

@@ -39,11 +39,10 @@ from typing import Any
 
 import casadi as ca
 import numpy as np
+from koopline.model_store.dataset import sha256_file
+from koopline.model_store.mean_path import MeanPath, MeanPathFunctions
+from koopline.model_store.schema import StageSchema, validation_summary
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
-
-from model_store.dataset import sha256_file
-from model_store.mean_path import MeanPath, MeanPathFunctions
-from model_store.schema import StageSchema, validation_summary
 
 __all__ = [
     "BUNDLE_FORMAT_VERSION",

@@ -14,7 +14,7 @@ __all__ = ["register"]
 
 
 def _registry(args):
-    from model_store.registry import Registry
+    from koopline.model_store.registry import Registry
 
     return Registry(args.registry)
 
@@ -41,9 +41,8 @@ def _overrides(args) -> dict:
     if getattr(args, "epochs", None):
         out["max_epochs"] = args.epochs
     if out:
+        from koopline.model_store.sdk import SDKConfig
         from pydantic import ValidationError
-
-        from model_store.sdk import SDKConfig
 
         try:
             SDKConfig.model_validate(out)
@@ -53,8 +52,8 @@ def _overrides(args) -> dict:
 
 
 def _cmd_train(args) -> int:
-    from model_store.dataset import load_dataset
-    from model_store.training import train_bundle
+    from koopline.model_store.dataset import load_dataset
+    from koopline.model_store.training import train_bundle
 
     overrides = _overrides(args) if args.kind == "sdk" else {}
     train = load_dataset(args.data, args.schema, check_ranges=not args.no_range_check)
@@ -73,7 +72,7 @@ def _cmd_train(args) -> int:
 
 
 def _cmd_train_reference(args) -> int:
-    from model_store.training import train_reference
+    from koopline.model_store.training import train_reference
 
     versions = train_reference(args.train, args.test, _registry(args), args.results,
                                _overrides(args))
@@ -84,9 +83,9 @@ def _cmd_train_reference(args) -> int:
 
 
 def _cmd_evaluate(args) -> int:
-    from model_store.dataset import load_dataset
-    from model_store.evaluate import MODELS, evaluate, plot_predictions, write_report
-    from model_store.training import R2R_SDK_DEFAULTS
+    from koopline.model_store.dataset import load_dataset
+    from koopline.model_store.evaluate import MODELS, evaluate, plot_predictions, write_report
+    from koopline.model_store.training import R2R_SDK_DEFAULTS
 
     models = [m.strip() for m in args.models.split(",") if m.strip()]
     unknown = [m for m in models if m not in MODELS]
@@ -122,7 +121,7 @@ def _cmd_list(args) -> int:
 
 
 def _cmd_show(args) -> int:
-    from model_store.training import describe
+    from koopline.model_store.training import describe
 
     reg = _registry(args)
     version = args.version or reg.active_version()

@@ -15,8 +15,7 @@ stage k), and stored in the bundle manifest for the controller:
 from __future__ import annotations
 
 import numpy as np
-
-from model_store.dataset import LineDataset
+from koopline.model_store.dataset import LineDataset
 
 __all__ = ["fit_input_coupling"]
 

@@ -13,8 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-
-from model_store.schema import SchemaError, StageSchema
+from koopline.model_store.schema import SchemaError, StageSchema
 
 __all__ = ["DatasetError", "LineDataset", "load_dataset", "sha256_file"]
 

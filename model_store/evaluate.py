@@ -17,10 +17,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-
-from model_store.dataset import LineDataset
-from model_store.results import machine_info, timestamp
-from model_store.schema import StageSchema
+from koopline.model_store.dataset import LineDataset
+from koopline.model_store.provenance import machine_info, timestamp
+from koopline.model_store.schema import StageSchema
 
 __all__ = ["MODELS", "EvaluationReport", "deviation_keys", "deviation_sensitivities", "evaluate",
            "make_model", "r2r_physics_sensitivities",
@@ -37,10 +36,10 @@ MODELS = ("sdk", "ann", "rf", "linear", "hybrid")
 
 def make_model(name: str, schema: StageSchema, seed: int, sdk_overrides: dict | None = None):
     """A fresh, unfitted model by name (one of :data:`MODELS`)."""
-    from model_store import baselines
+    from koopline.model_store import baselines
 
     if name == "sdk":
-        from model_store.sdk import SDKRegressor
+        from koopline.model_store.sdk import SDKRegressor
 
         return SDKRegressor(schema, **{"progress": False, **(sdk_overrides or {}), "seed": seed})
     factories: dict[str, Callable] = {"ann": baselines.StagewiseANN, "rf": baselines.StagewiseRF,
@@ -122,9 +121,8 @@ def evaluate(train: LineDataset, test: LineDataset, models: tuple[str, ...] | li
     line (the R2R hybrid on another line) is skipped with the reason.  `keep`, if a dict,
     receives the seed-0 (first seed) predictions per model for plotting.
     """
+    from koopline.model_store.sdk import Normaliser
     from tqdm.auto import tqdm
-
-    from model_store.sdk import Normaliser
 
     scale = Normaliser.fit(train.X, train.Y).y_std
     report = EvaluationReport(list(normalised_rmse(train.Y, train, scale)), list(seeds))

@@ -22,7 +22,7 @@ import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
-from model_store.bundle import VERSION_PATTERN, Bundle, BundleError, fsync_dir, fsync_tree
+from koopline.model_store.bundle import VERSION_PATTERN, Bundle, BundleError, fsync_dir, fsync_tree
 
 __all__ = ["ACTIVE_FILE", "BundleSummary", "Registry", "default_root"]
 

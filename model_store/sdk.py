@@ -30,12 +30,11 @@ from typing import Literal
 
 import numpy as np
 import torch
+from koopline.model_store.dataset import LineDataset
+from koopline.model_store.mean_path import Dense, MeanPath, StageWeights
+from koopline.model_store.schema import StageSchema
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 from torch import nn
-
-from model_store.dataset import LineDataset
-from model_store.mean_path import Dense, MeanPath, StageWeights
-from model_store.schema import StageSchema
 
 __all__ = ["LatentState", "Normaliser", "SDKConfig", "SDKRegressor", "export_bundle", "load_from_bundle",
            "with_linear_skip"]
@@ -529,7 +528,7 @@ def export_bundle(model: SDKRegressor, dest, *, data_fingerprint: str = "", metr
                   input_coupling: list[dict[str, dict[str, float]]] | None = None):
     """Write `model` as a bundle of kind ``sdk``: the mean path plus the full torch state
     (``sdk_state.npz``) so the model can be reloaded for analysis or retraining."""
-    from model_store.bundle import write_bundle
+    from koopline.model_store.bundle import write_bundle
 
     model._require_fitted()
     training = {"config": model.config.model_dump(), "epochs": len(model.history_),

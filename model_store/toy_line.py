@@ -10,9 +10,8 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-
-from model_store.dataset import LineDataset
-from model_store.schema import StageSchema
+from koopline.model_store.dataset import LineDataset
+from koopline.model_store.schema import StageSchema
 
 __all__ = ["press_bake_data", "press_bake_schema", "write_press_bake_dataset"]
 

@@ -22,9 +22,9 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from model_store.bundle import Bundle
-from model_store.dataset import LineDataset, load_dataset
-from model_store.registry import Registry
+from koopline.model_store.bundle import Bundle
+from koopline.model_store.dataset import LineDataset, load_dataset
+from koopline.model_store.registry import Registry
 
 __all__ = ["R2R_SDK_DEFAULTS", "TrainResult", "describe", "train_bundle", "train_reference",
            "write_training_report"]
@@ -58,7 +58,7 @@ def peak_rss_mb() -> float:
 
 
 def _fit(kind: str, train: LineDataset, overrides: dict, seed: int):
-    from model_store.evaluate import make_model
+    from koopline.model_store.evaluate import make_model
 
     model = make_model(kind, train.schema, seed, {"progress": True, **overrides})
     t0 = time.perf_counter()
@@ -78,13 +78,13 @@ def _physics_parameters(data_dir: Path | None) -> dict | None:
 
 
 def _metrics(model, train: LineDataset, test: LineDataset | None, coupling, nominal) -> dict:
-    from model_store.evaluate import (
+    from koopline.model_store.evaluate import (
         deviation_errors,
         deviation_sensitivities,
         normalised_rmse,
         r2r_physics_sensitivities,
     )
-    from model_store.sdk import Normaliser
+    from koopline.model_store.sdk import Normaliser
 
     out: dict = {}
     mp = model.to_mean_path()
@@ -107,12 +107,12 @@ def train_bundle(train: LineDataset, out: str | Path, *, kind: str = "sdk", seed
                  overrides: dict | None = None, test: LineDataset | None = None,
                  version: str | None = None) -> TrainResult:
     """Fit a model of `kind` ('sdk' or 'linear') on `train` and write it as a bundle at `out`."""
-    from model_store.baselines import export_linear_bundle
-    from model_store.sdk import export_bundle
+    from koopline.model_store.baselines import export_linear_bundle
+    from koopline.model_store.sdk import export_bundle
 
     if kind not in ("sdk", "linear"):
         raise ValueError(f"bundles can be made of kind 'sdk' or 'linear', not {kind!r}")
-    from model_store.coupling import fit_input_coupling
+    from koopline.model_store.coupling import fit_input_coupling
 
     model, secs = _fit(kind, train, overrides or {}, seed)
     coupling = fit_input_coupling(train)
@@ -137,7 +137,7 @@ def train_reference(train_dir: str | Path = PROJECT / "data/r2r/train",
                     registry: Registry | None = None, results_dir: str | Path | None = PROJECT / "bench/results",
                     overrides: dict | None = None) -> dict[str, str]:
     """Train, publish and activate the reference bundles; returns kind -> version."""
-    from model_store.results import machine_info, timestamp
+    from koopline.model_store.provenance import machine_info, timestamp
 
     registry = registry or Registry()
     train = load_dataset(train_dir)

@@ -26,11 +26,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-
-from model_store.bundle import Bundle, BundleError
-from model_store.registry import Registry
-from model_store.schema import SchemaError, StageSchema
-from service.contracts import (
+from koopline.model_store.bundle import Bundle, BundleError
+from koopline.model_store.registry import Registry
+from koopline.model_store.schema import SchemaError, StageSchema
+from koopline.service.contracts import (
     Command,
     MeasurementRequest,
     MeasurementResponse,
@@ -38,10 +37,10 @@ from service.contracts import (
     SolverReport,
     StageRecord,
 )
-from service.controller import ControllerConfig, FeedforwardController, FeedforwardResult
-from service.errors import ServiceError
-from service.metrics import ServiceMetrics
-from service.state import (
+from koopline.service.controller import ControllerConfig, FeedforwardController, FeedforwardResult
+from koopline.service.errors import ServiceError
+from koopline.service.metrics import ServiceMetrics
+from koopline.service.state import (
     Commit,
     IdempotencyRecord,
     ProductState,

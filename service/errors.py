@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import hmac
 
-from service.contracts import ErrorBody
+from koopline.service.contracts import ErrorBody
 
 __all__ = ["ServiceError", "check_bearer", "pydantic_error"]
 

@@ -17,11 +17,7 @@ from typing import Annotated
 from fastapi import APIRouter, Depends, FastAPI, Header, Path, Query, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
-from pydantic import ValidationError
-from starlette.concurrency import run_in_threadpool
-from starlette.exceptions import HTTPException as StarletteHTTPException
-
-from service.contracts import (
+from koopline.service.contracts import (
     ID_PATTERN,
     ActivationResponse,
     ErrorBody,
@@ -32,10 +28,13 @@ from service.contracts import (
     ReadinessResponse,
     SchemaResponse,
 )
-from service.errors import ServiceError, check_bearer, pydantic_error
-from service.logs import new_request_id, request_id_var
-from service.metrics import CONTENT_TYPE
-from service.runtime import ServiceRuntime
+from koopline.service.errors import ServiceError, check_bearer, pydantic_error
+from koopline.service.logs import new_request_id, request_id_var
+from koopline.service.metrics import CONTENT_TYPE
+from koopline.service.runtime import ServiceRuntime
+from pydantic import ValidationError
+from starlette.concurrency import run_in_threadpool
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 __all__ = ["create_app"]
 

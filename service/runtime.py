@@ -13,21 +13,20 @@ import threading
 import time
 from collections.abc import Callable
 
-from prometheus_client import CollectorRegistry
-
-from model_store.registry import Registry
-from service.contracts import (
+from koopline.model_store.registry import Registry
+from koopline.service.contracts import (
     ActivationResponse,
     ModelEntry,
     ModelsResponse,
     ReadinessResponse,
     SchemaResponse,
 )
-from service.engine import ControlEngine, ModelSlot, ServedModel
-from service.errors import ServiceError
-from service.metrics import ServiceMetrics
-from service.settings import ServiceSettings
-from service.state import make_store
+from koopline.service.engine import ControlEngine, ModelSlot, ServedModel
+from koopline.service.errors import ServiceError
+from koopline.service.metrics import ServiceMetrics
+from koopline.service.settings import ServiceSettings
+from koopline.service.state import make_store
+from prometheus_client import CollectorRegistry
 
 __all__ = ["ServiceRuntime"]
 

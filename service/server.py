@@ -18,11 +18,10 @@ import sys
 import threading
 
 import uvicorn
-
-from service.logs import configure_logging, stop_logging
-from service.runtime import ServiceRuntime
-from service.settings import ServiceSettings
-from service.state import StateStoreError
+from koopline.service.logs import configure_logging, stop_logging
+from koopline.service.runtime import ServiceRuntime
+from koopline.service.settings import ServiceSettings
+from koopline.service.state import StateStoreError
 
 __all__ = ["serve"]
 
@@ -31,8 +30,8 @@ log = logging.getLogger("koopline.service")
 
 def serve(settings: ServiceSettings) -> int:
     """Run both servers until a signal stops them; returns the exit status."""
-    from service.grpc_api.server import GrpcServer
-    from service.http_api import create_app
+    from koopline.service.grpc_api.server import GrpcServer
+    from koopline.service.http_api import create_app
 
     configure_logging(settings.log_level)
     sys.setswitchinterval(settings.switch_interval_ms / 1e3)

@@ -10,10 +10,9 @@ import logging
 from pathlib import Path
 from typing import Annotated, Literal
 
+from koopline.service.state import DEFAULT_MAX_OBJECTS, DEFAULT_MAX_PRODUCTS, redact_url
 from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
-
-from service.state import DEFAULT_MAX_OBJECTS, DEFAULT_MAX_PRODUCTS, redact_url
 
 __all__ = ["PLACEHOLDER_SECRETS", "ServiceSettings"]
 

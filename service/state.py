@@ -29,9 +29,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from urllib.parse import urlsplit, urlunsplit
 
+from koopline.service.contracts import StageRecord
 from pydantic import BaseModel, ConfigDict
-
-from service.contracts import StageRecord
 
 __all__ = [
     "DEFAULT_MAX_OBJECTS",

@@ -17,12 +17,16 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
-
-from simulator.line import STAGE_INPUTS, STAGE_QUALITIES
-from simulator.params import R2RParams
-from simulator.plant import LineSimulation, ProcessNoise, SetpointSchedule, operating_point_channels
-from simulator.products import ProductTracker, StageBlock, product_id
-from simulator.scenarios import (
+from koopline.simulator.line import STAGE_INPUTS, STAGE_QUALITIES
+from koopline.simulator.params import R2RParams
+from koopline.simulator.plant import (
+    LineSimulation,
+    ProcessNoise,
+    SetpointSchedule,
+    operating_point_channels,
+)
+from koopline.simulator.products import ProductTracker, StageBlock, product_id
+from koopline.simulator.scenarios import (
     NOISE_STREAM,
     SENSOR_STREAM,
     Scenario,
@@ -30,7 +34,7 @@ from simulator.scenarios import (
     disturbance_shapes,
     scenario_rng,
 )
-from simulator.steady_state import nominal_operating_point, steady_state
+from koopline.simulator.steady_state import nominal_operating_point, steady_state
 
 __all__ = [
     "DisturbanceCalibration",

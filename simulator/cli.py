@@ -44,8 +44,8 @@ def duration(s: str) -> float:
     return v
 
 
-def register(sub: argparse._SubParsersAction) -> None:
-    """Add this area's sub-commands to the top-level parser."""
+def register(sub: argparse._SubParsersAction) -> argparse._SubParsersAction:
+    """Add this area's sub-commands to the top-level parser; returns the `sim` group."""
     sim = sub.add_parser("sim", help="R2R plant simulator: datasets, scenarios, plots")
     ss = sim.add_subparsers(dest="sim_command", metavar="SIM_COMMAND", required=True)
 
@@ -73,13 +73,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--trial", type=_seed, default=0)
     p.add_argument("--out", required=True, help="PNG file")
     p.set_defaults(func=_plot)
-
-    b = ss.add_parser("bench", help="time the training campaign, write bench/results")
-    b.add_argument("--trials", type=_positive_int, default=200)
-    b.add_argument("--duration", type=duration, default=100.0)
-    b.add_argument("--workers", type=_positive_int, default=None)
-    b.add_argument("--out", default="bench/results", help="results folder")
-    b.set_defaults(func=_bench)
 
     c = ss.add_parser(
         "closed-loop",
@@ -111,6 +104,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--results", action="store_true",
                    help="also write bench/results/closed_loop.{json,md}")
     c.set_defaults(func=_closed_loop)
+    return ss
 
 
 def trial_list(s: str) -> list[int]:
@@ -137,15 +131,15 @@ def _closed_loop(args) -> int:
     import os
     from pathlib import Path
 
-    from simulator.closed_loop import (
+    from koopline.simulator.closed_loop import (
         ClosedLoopConfig,
         NoSupervisor,
         OracleSupervisor,
         ServiceSupervisor,
         calibrated_test_trials,
     )
-    from simulator.closed_loop_report import compare_and_report
-    from simulator.params import R2RParams
+    from koopline.simulator.closed_loop_report import compare_and_report
+    from koopline.simulator.params import R2RParams
 
     has_service = bool(args.service or args.grpc)
     wanted = (args.controllers.split(",") if args.controllers
@@ -187,10 +181,10 @@ def _check_out_dir(path: str):
 def _generate(args) -> int:
     import time
 
-    from simulator.campaign import run_scenarios
-    from simulator.dataset import write_dataset
-    from simulator.params import R2RParams
-    from simulator.scenarios import training_campaign
+    from koopline.simulator.campaign import run_scenarios
+    from koopline.simulator.dataset import write_dataset
+    from koopline.simulator.params import R2RParams
+    from koopline.simulator.scenarios import training_campaign
 
     out = _check_out_dir(args.out)
     p = R2RParams()
@@ -207,16 +201,16 @@ def _generate(args) -> int:
 def _scenarios(args) -> int:
     from dataclasses import asdict
 
-    from simulator.campaign import disturbance_test_trials, run_scenarios
-    from simulator.dataset import write_dataset
-    from simulator.params import R2RParams
+    from koopline.simulator.campaign import disturbance_test_trials, run_scenarios
+    from koopline.simulator.dataset import write_dataset
+    from koopline.simulator.params import R2RParams
 
     out = _check_out_dir(args.out)
     p = R2RParams()
     scenarios, cal = disturbance_test_trials(p, workers=args.workers)
     res = run_scenarios(p, scenarios, args.seed, workers=args.workers, progress=True)
     write_dataset(out, res, p, args.seed, "test", {"calibration": asdict(cal)})
-    from simulator.dataset import load_dataset
+    from koopline.simulator.dataset import load_dataset
 
     devs = load_dataset(out).manifest["max_pitch_deviation_um"]
     print(f"{out}: 3 test trials, uncontrolled max |l_k - l1| = "
@@ -228,7 +222,7 @@ def _scenarios(args) -> int:
 def _schema(args) -> int:
     from pathlib import Path
 
-    from simulator.r2r_schema import r2r_schema
+    from koopline.simulator.r2r_schema import r2r_schema
 
     out = Path(args.out)
     if out.is_dir():
@@ -240,8 +234,8 @@ def _schema(args) -> int:
 
 
 def _plot(args) -> int:
-    from simulator.dataset import load_dataset
-    from simulator.plots import plot_trial
+    from koopline.simulator.dataset import load_dataset
+    from koopline.simulator.plots import plot_trial
 
     ds = load_dataset(args.dataset)
     out = plot_trial(ds, args.trial, args.out)
@@ -249,10 +243,3 @@ def _plot(args) -> int:
     return 0
 
 
-def _bench(args) -> int:
-    from simulator.bench import run_benchmark
-
-    res = run_benchmark(args.trials, args.duration, args.workers, args.out)
-    print(f"generate {res['generate_trials']} trials in {res['generate_s']:.1f} s; "
-          f"uncontrolled max deviation {res['uncontrolled_max_dev_um']} um")
-    return 0

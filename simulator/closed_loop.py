@@ -30,11 +30,10 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 
 import numpy as np
-
-from simulator.params import R2RParams
-from simulator.r2r_plant import PlantRecording, R2RPlant, StageSample
-from simulator.scenarios import Scenario
-from simulator.steady_state import (
+from koopline.simulator.params import R2RParams
+from koopline.simulator.r2r_plant import PlantRecording, R2RPlant, StageSample
+from koopline.simulator.scenarios import Scenario
+from koopline.simulator.steady_state import (
     tension_for_pitch,
     web_temperature_for_pitch,
     web_temperature_next,
@@ -141,7 +140,7 @@ class OracleSupervisor(Supervisor):
         super().__init__()
         self.p = params
         if bounds is None:  # the admissible set points of the R2R schema
-            from simulator.r2r_schema import r2r_schema
+            from koopline.simulator.r2r_schema import r2r_schema
 
             bounds = {v.name: v.bounds for st in r2r_schema().stages for v in st.inputs
                       if v.controllable}
@@ -257,8 +256,7 @@ class ServiceSupervisor(Supervisor):
 def http_poster(base_url: str, token: str | None, timeout_s: float = 5.0):
     """A `post` callable for :class:`ServiceSupervisor` over HTTP, and its closer."""
     import httpx
-
-    from service.contracts import MeasurementRequest, MeasurementResponse
+    from koopline.service.contracts import MeasurementRequest, MeasurementResponse
 
     headers = {"Authorization": f"Bearer {token}"} if token else {}
     client = httpx.Client(base_url=base_url.rstrip("/"), headers=headers, timeout=timeout_s)
@@ -278,8 +276,7 @@ def http_poster(base_url: str, token: str | None, timeout_s: float = 5.0):
 def grpc_poster(target: str, token: str | None, timeout_s: float = 5.0):
     """A `post` callable for :class:`ServiceSupervisor` over gRPC, and its closer."""
     import grpc
-
-    from service.grpc_api.codegen import stubs
+    from koopline.service.grpc_api.codegen import stubs
 
     pb2, pb2_grpc = stubs()
     channel = grpc.insecure_channel(target)
@@ -409,7 +406,7 @@ def calibrated_test_trials(params: R2RParams, test_dir: str | None = "data/r2r/t
     from dataclasses import asdict
     from pathlib import Path
 
-    from simulator.campaign import disturbance_test_trials
+    from koopline.simulator.campaign import disturbance_test_trials
 
     if test_dir:
         m = Path(test_dir) / "manifest.json"

@@ -6,11 +6,15 @@ import json
 from pathlib import Path
 
 import numpy as np
-
-from model_store.results import machine_info, timestamp
-from simulator.closed_loop import ClosedLoopConfig, Supervisor, TrialOutcome, run_comparison
-from simulator.params import R2RParams
-from simulator.scenarios import Scenario
+from koopline.model_store.provenance import machine_info, timestamp
+from koopline.simulator.closed_loop import (
+    ClosedLoopConfig,
+    Supervisor,
+    TrialOutcome,
+    run_comparison,
+)
+from koopline.simulator.params import R2RParams
+from koopline.simulator.scenarios import Scenario
 
 __all__ = ["compare_and_report", "plot_deviations", "plot_actuators", "write_report"]
 

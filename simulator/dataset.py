@@ -15,11 +15,10 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
-
-from model_store.schema import StageSchema
-from simulator.campaign import TrialResult, max_pitch_deviation_um, product_rows
-from simulator.params import R2RParams
-from simulator.r2r_schema import r2r_schema
+from koopline.model_store.schema import StageSchema
+from koopline.simulator.campaign import TrialResult, max_pitch_deviation_um, product_rows
+from koopline.simulator.params import R2RParams
+from koopline.simulator.r2r_schema import r2r_schema
 
 __all__ = ["DATASET_FILE", "MANIFEST_FILE", "SCHEMA_FILE", "Dataset", "load_dataset",
            "write_dataset"]

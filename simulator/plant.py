@@ -41,10 +41,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from koopline.simulator.params import OperatingPoint, R2RParams
+from koopline.simulator.steady_state import steady_state
 from scipy.signal import lfilter
-
-from simulator.params import OperatingPoint, R2RParams
-from simulator.steady_state import steady_state
 
 __all__ = [
     "CHANNELS",

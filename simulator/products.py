@@ -18,10 +18,9 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-
-from simulator.line import STAGE_INPUTS, STAGE_QUALITIES
-from simulator.params import R2RParams
-from simulator.plant import RECORD_NAMES
+from koopline.simulator.line import STAGE_INPUTS, STAGE_QUALITIES
+from koopline.simulator.params import R2RParams
+from koopline.simulator.plant import RECORD_NAMES
 
 __all__ = ["ProductTracker", "StageBlock", "product_id"]
 

@@ -22,15 +22,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-
-from simulator.campaign import build_simulation
-from simulator.line import STAGE_INPUTS, STAGE_QUALITIES
-from simulator.params import OperatingPoint, R2RParams
-from simulator.plant import CHANNELS, RECORD_NAMES
-from simulator.products import ProductTracker, product_id
-from simulator.r2r_schema import COMMAND_CHANNEL, r2r_schema
-from simulator.scenarios import SENSOR_STREAM, Scenario, scenario_rng
-from simulator.steady_state import nominal_operating_point
+from koopline.simulator.campaign import build_simulation
+from koopline.simulator.line import STAGE_INPUTS, STAGE_QUALITIES
+from koopline.simulator.params import OperatingPoint, R2RParams
+from koopline.simulator.plant import CHANNELS, RECORD_NAMES
+from koopline.simulator.products import ProductTracker, product_id
+from koopline.simulator.r2r_schema import COMMAND_CHANNEL, r2r_schema
+from koopline.simulator.scenarios import SENSOR_STREAM, Scenario, scenario_rng
+from koopline.simulator.steady_state import nominal_operating_point
 
 __all__ = ["PlantRecording", "R2RPlant", "StageSample"]
 

@@ -16,8 +16,8 @@ qualities Y_k are the span tension t_k [N] and the pitch l_k [um].  Controllable
 
 from __future__ import annotations
 
-from model_store.schema import Input, Quality, QualityTarget, Stage, StageSchema
-from simulator.line import STAGE_INPUTS, STAGE_QUALITIES
+from koopline.model_store.schema import Input, Quality, QualityTarget, Stage, StageSchema
+from koopline.simulator.line import STAGE_INPUTS, STAGE_QUALITIES
 
 __all__ = ["COMMAND_CHANNEL", "r2r_schema"]
 

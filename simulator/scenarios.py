@@ -17,10 +17,9 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 
 import numpy as np
-
-from simulator.params import OperatingPoint, R2RParams
-from simulator.plant import CHANNELS
-from simulator.steady_state import nominal_operating_point
+from koopline.simulator.params import OperatingPoint, R2RParams
+from koopline.simulator.plant import CHANNELS
+from koopline.simulator.steady_state import nominal_operating_point
 
 __all__ = [
     "CampaignRanges",

@@ -21,9 +21,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-
-from simulator.line import STAGE_INPUTS, STAGE_QUALITIES
-from simulator.params import OperatingPoint, R2RParams
+from koopline.simulator.line import STAGE_INPUTS, STAGE_QUALITIES
+from koopline.simulator.params import OperatingPoint, R2RParams
 
 __all__ = [
     "SteadyState",

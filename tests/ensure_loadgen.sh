@@ -1,10 +1,10 @@
 #!/usr/bin/env bash
-# Build the compiled gRPC load generator (service/loadgen), installing Debian's gRPC C++
+# Build the compiled gRPC load generator (bench/loadgen), installing Debian's gRPC C++
 # development packages first when they are missing (CI on a fresh machine).
 set -u
 PY=${1:-.venv/bin/python}
-PKGS=$("$PY" -c "from service.loadgen import DEBIAN_PACKAGES; print(DEBIAN_PACKAGES)") || exit 1
-have() { "$PY" -c "import sys; from service.loadgen import missing_tools; sys.exit(missing_tools() is not None)"; }
+PKGS=$("$PY" -c "from koopline.bench.loadgen import DEBIAN_PACKAGES; print(DEBIAN_PACKAGES)") || exit 1
+have() { "$PY" -c "import sys; from koopline.bench.loadgen import missing_tools; sys.exit(missing_tools() is not None)"; }
 if ! have; then
   echo "gRPC C++ tools not found: installing Debian's $PKGS" >&2
   if [ "$(id -u)" = 0 ]; then SUDO=""; else SUDO="sudo -n"; fi
@@ -15,4 +15,4 @@ if ! have; then  # exit 3: unavailable here (2 and 1: the build itself failed)
   echo "loadgen: NOT available (install $PKGS); koopline loadtest falls back to the Python gRPC client" >&2
   exit 3
 fi
-exec "$PY" -c "from service.loadgen import ensure_built; print('loadgen:', ensure_built())"
+exec "$PY" -c "from koopline.bench.loadgen import ensure_built; print('loadgen:', ensure_built())"

@@ -33,8 +33,7 @@ from pathlib import Path
 
 import casadi as ca
 import numpy as np
-
-from model_store import mean_path
+from koopline.model_store import mean_path
 
 __all__ = ["CFLAGS", "CompilerUnavailable", "CompiledFunction", "compiler_flags",
            "compiler_version", "ensure_library", "ensure_source_library", "formulation_key"]

@@ -15,9 +15,8 @@ import tomllib
 from pathlib import Path
 from typing import Literal
 
+from koopline.model_store.schema import QualityTarget, validation_summary
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
-
-from model_store.schema import QualityTarget, validation_summary
 
 __all__ = ["CACHE_ENV", "ControllerConfig", "default_cache_dir"]
 

@@ -19,9 +19,8 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-
-from model_store.mean_path import MeanPath
-from model_store.schema import QualityTarget, SchemaError, StageSchema
+from koopline.model_store.mean_path import MeanPath
+from koopline.model_store.schema import QualityTarget, SchemaError, StageSchema
 
 from .build import (
     CompilerUnavailable,

@@ -24,9 +24,8 @@ from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
-
-from model_store.mean_path import MeanPath
-from model_store.schema import QualityTarget, StageSchema
+from koopline.model_store.mean_path import MeanPath
+from koopline.model_store.schema import QualityTarget, StageSchema
 
 __all__ = ["Decision", "FeedforwardProblem", "QualityTerm"]
 

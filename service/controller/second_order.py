@@ -23,8 +23,7 @@ from __future__ import annotations
 
 import casadi as ca
 import numpy as np
-
-from model_store.mean_path import ACTIVATIONS, Dense
+from koopline.model_store.mean_path import ACTIVATIONS, Dense
 
 from .problem import FeedforwardProblem
 

@@ -14,8 +14,7 @@ from pathlib import Path
 
 import casadi as ca
 import numpy as np
-
-from model_store.mean_path import MeanPath
+from koopline.model_store.mean_path import MeanPath
 
 from .build import CompiledFunction
 from .newton import NewtonOutcome, projected_newton

@@ -1,10 +1,15 @@
 """Generate the Python gRPC code of ``koopline.proto`` into ``generated/`` (idempotent).
 
-``python -m service.grpc_api.codegen`` (the Makefile's ``proto`` target) regenerates only
-when the .proto or the protoc version changed (a stamp file records both); concurrent
-callers are serialised by a file lock and the files are moved into place atomically.
-:func:`stubs` does the same on first use, so a fresh clone works without a build step
-(it needs ``grpcio-tools``, a dev dependency; a built image ships the generated code).
+Generation is a build step: ``setup.py``'s build_py calls :func:`ensure_generated` (so
+``pip install``, ``pip wheel`` and an editable install all produce and ship the stubs), and
+``python -m koopline.service.grpc_api.codegen`` (the Makefile's ``proto`` target) does the
+same by hand.  It regenerates only when the .proto or the protoc version changed (a stamp
+file records both); concurrent callers are serialised by a file lock and the files are moved
+into place atomically.  At run time :func:`stubs` only imports: nothing is written into the
+installed package (a read-only site-packages or root file system works).
+
+This module is stdlib-only at import (``grpc_tools`` is imported inside the generator), so
+``setup.py`` can load it by path before anything is installed.
 """
 
 from __future__ import annotations
@@ -27,8 +32,7 @@ log = logging.getLogger(__name__)
 HERE = Path(__file__).resolve().parent
 PROTO = HERE / "koopline.proto"
 GENERATED = HERE / "generated"
-_ROOT = HERE.parents[1]  # the directory holding the `service` package
-_PKG = "service.grpc_api.generated"
+_PKG = "koopline.service.grpc_api.generated"
 _STAMP = GENERATED / ".stamp"
 _FILES = ("koopline_pb2.py", "koopline_pb2_grpc.py", "koopline_pb2.pyi")
 
@@ -69,7 +73,7 @@ def ensure_generated(force: bool = False) -> bool:
                 return False
             raise RuntimeError(
                 "service/grpc_api/generated is missing and grpcio-tools is not installed: "
-                "install the dev extra (pip install -e '.[dev]') or run `make proto`") from None
+                "install it (it is a build requirement of koopline) and run `make proto`") from None
         import grpc_tools
 
         with tempfile.TemporaryDirectory(prefix="koopline-proto-") as tmp:
@@ -100,12 +104,14 @@ def ensure_generated(force: bool = False) -> bool:
 
 
 def stubs() -> tuple[ModuleType, ModuleType]:
-    """``(koopline_pb2, koopline_pb2_grpc)``, generating them first if needed."""
-    ensure_generated()
-    if str(_ROOT) not in sys.path and importlib.util.find_spec("service") is None:
-        sys.path.insert(0, str(_ROOT))
-    pb2 = importlib.import_module(f"{_PKG}.koopline_pb2")
-    pb2_grpc = importlib.import_module(f"{_PKG}.koopline_pb2_grpc")
+    """``(koopline_pb2, koopline_pb2_grpc)`` as the build generated them."""
+    try:
+        pb2 = importlib.import_module(f"{_PKG}.koopline_pb2")
+        pb2_grpc = importlib.import_module(f"{_PKG}.koopline_pb2_grpc")
+    except ModuleNotFoundError as e:
+        raise RuntimeError(
+            f"the generated gRPC code is missing ({e.name}): it is made by the build; "
+            "reinstall koopline (pip install .) or, in a source tree, run `make proto`") from None
     return pb2, pb2_grpc
 
 

@@ -22,13 +22,12 @@ from concurrent import futures
 import grpc
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
+from koopline.service.contracts import MeasurementRequest, MeasurementResponse
+from koopline.service.errors import ServiceError, check_bearer, pydantic_error
+from koopline.service.grpc_api.codegen import stubs
+from koopline.service.logs import new_request_id, request_id_var
+from koopline.service.runtime import ServiceRuntime
 from pydantic import ValidationError
-
-from service.contracts import MeasurementRequest, MeasurementResponse
-from service.errors import ServiceError, check_bearer, pydantic_error
-from service.grpc_api.codegen import stubs
-from service.logs import new_request_id, request_id_var
-from service.runtime import ServiceRuntime
 
 __all__ = ["SERVICE_NAME", "GrpcServer", "request_from_proto", "response_to_proto"]
 

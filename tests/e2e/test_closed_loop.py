@@ -9,17 +9,17 @@ import sys
 from pathlib import Path
 
 import pytest
-
-from koopline_demo import ROOT, _bundles, running_service
-from simulator.closed_loop import (
+from koopline.simulator.closed_loop import (
     ClosedLoopConfig,
     NoSupervisor,
     ServiceSupervisor,
     calibrated_test_trials,
     run_comparison,
 )
-from simulator.closed_loop_report import write_report
-from simulator.params import R2RParams
+from koopline.simulator.closed_loop_report import write_report
+from koopline.simulator.params import R2RParams
+
+from koopline.demo import ROOT, _bundles, running_service
 
 pytestmark = [pytest.mark.e2e, pytest.mark.slow]
 
@@ -62,13 +62,13 @@ def test_sdk_feedforward_removes_most_of_the_deviation_over_http_and_grpc(tmp_pa
 
 
 def test_closed_loop_cli_rejects_bad_arguments():
-    r = subprocess.run([sys.executable, "-m", "koopline_cli", "sim", "closed-loop",
+    r = subprocess.run([sys.executable, "-m", "koopline", "sim", "closed-loop",
                         "--controllers", "service"], cwd=ROOT, capture_output=True, text=True)
     assert r.returncode == 2
     assert "needs --service URL or --grpc" in r.stderr
-    r = subprocess.run([sys.executable, "-m", "koopline_cli", "sim", "closed-loop",
+    r = subprocess.run([sys.executable, "-m", "koopline", "sim", "closed-loop",
                         "--cycle", "-1"], cwd=ROOT, capture_output=True, text=True)
     assert r.returncode == 2 and "--cycle" in r.stderr
-    r = subprocess.run([sys.executable, "-m", "koopline_cli", "demo", "--trials", "7"],
+    r = subprocess.run([sys.executable, "-m", "koopline", "demo", "--trials", "7"],
                        cwd=ROOT, capture_output=True, text=True)
     assert r.returncode == 2 and "numbered 1..3" in r.stderr

@@ -3,9 +3,8 @@
 from __future__ import annotations
 
 import pytest
-
-from model_store.schema import StageSchema
-from model_store.toy_line import press_bake_data, press_bake_schema
+from koopline.model_store.schema import StageSchema
+from koopline.model_store.toy_line import press_bake_data, press_bake_schema
 
 
 @pytest.fixture

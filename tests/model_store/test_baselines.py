@@ -4,18 +4,17 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from model_store.baselines import (
+from koopline.model_store.baselines import (
     LinearSoV,
     R2RHybrid,
     StagewiseANN,
     StagewiseRF,
     export_linear_bundle,
 )
-from model_store.bundle import Bundle
-from model_store.dataset import LineDataset
-from model_store.schema import StageSchema
-from model_store.toy_line import press_bake_data
+from koopline.model_store.bundle import Bundle
+from koopline.model_store.dataset import LineDataset
+from koopline.model_store.schema import StageSchema
+from koopline.model_store.toy_line import press_bake_data
 
 
 def _nrmse(pred, data):

@@ -6,9 +6,8 @@ import json
 
 import numpy as np
 import pytest
-
-from model_store.bundle import Bundle, BundleError, BundleManifest, write_bundle
-from model_store.mean_path import random_mean_path
+from koopline.model_store.bundle import Bundle, BundleError, BundleManifest, write_bundle
+from koopline.model_store.mean_path import random_mean_path
 
 
 def _write(tmp_path, schema, name="b", **kw):
@@ -83,7 +82,7 @@ def test_write_refuses_existing_dir_and_mismatched_schema(tmp_path, toy_schema):
         write_bundle(path, schema=toy_schema, mean_path=mp, kind="sdk")
     d = toy_schema.model_dump()
     d["stages"][0]["inputs"].pop()  # schema says 2 inputs, weights take 3
-    from model_store.schema import StageSchema
+    from koopline.model_store.schema import StageSchema
     with pytest.raises(BundleError, match=r"stage 1 \(press\): weights take 3 inputs"):
         write_bundle(tmp_path / "x", schema=StageSchema.model_validate(d), mean_path=mp, kind="sdk")
     assert not (tmp_path / "x").exists()

@@ -5,10 +5,10 @@ from __future__ import annotations
 import json
 
 import pytest
+from koopline.model_store.evaluate import evaluate, plot_predictions, write_report
+from koopline.model_store.toy_line import press_bake_data, write_press_bake_dataset
 
-from koopline_cli import main
-from model_store.evaluate import evaluate, plot_predictions, write_report
-from model_store.toy_line import press_bake_data, write_press_bake_dataset
+from koopline.cli import main
 
 
 @pytest.fixture
@@ -83,7 +83,7 @@ def test_train_reference_publishes_activates_and_reports(datasets, capsys):
             "--registry", str(d / "reg"), "--results", str(d / "res"),
             "--set", "latent_dim=4", "--set", "hidden=8", "--epochs", "3"]
     assert main(args) == 0
-    from model_store.registry import Registry
+    from koopline.model_store.registry import Registry
 
     reg = Registry(d / "reg")
     kinds = {s.kind: s.version for s in reg.list()}

@@ -4,13 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from model_store.bundle import Bundle, BundleError, write_bundle
-from model_store.coupling import fit_input_coupling
-from model_store.dataset import LineDataset
-from model_store.evaluate import deviation_sensitivities
-from model_store.mean_path import random_mean_path
-from model_store.toy_line import press_bake_data
+from koopline.model_store.bundle import Bundle, BundleError, write_bundle
+from koopline.model_store.coupling import fit_input_coupling
+from koopline.model_store.dataset import LineDataset
+from koopline.model_store.evaluate import deviation_sensitivities
+from koopline.model_store.mean_path import random_mean_path
+from koopline.model_store.toy_line import press_bake_data
 
 
 def _coupled(n=2000, gain=-0.01, seed=0):

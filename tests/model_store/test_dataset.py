@@ -8,9 +8,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.csv as pacsv
 import pytest
-
-from model_store.dataset import DatasetError, load_dataset
-from model_store.toy_line import press_bake_data, write_press_bake_dataset
+from koopline.model_store.dataset import DatasetError, load_dataset
+from koopline.model_store.toy_line import press_bake_data, write_press_bake_dataset
 
 
 @pytest.mark.parametrize("fmt", ["csv", "parquet"])

@@ -5,9 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-
-from model_store.registry import Registry
-from model_store.sdk import load_from_bundle
+from koopline.model_store.registry import Registry
+from koopline.model_store.sdk import load_from_bundle
 
 
 @pytest.fixture(scope="module")

@@ -5,10 +5,9 @@ from __future__ import annotations
 import threading
 
 import pytest
-
-from model_store.bundle import Bundle, BundleError, write_bundle
-from model_store.mean_path import random_mean_path
-from model_store.registry import Registry, default_root
+from koopline.model_store.bundle import Bundle, BundleError, write_bundle
+from koopline.model_store.mean_path import random_mean_path
+from koopline.model_store.registry import Registry, default_root
 
 
 def _stage(tmp_path, schema, version, seed=0, name=None):

@@ -6,11 +6,10 @@ import casadi as ca
 import numpy as np
 import pytest
 import torch
-
-from model_store.bundle import Bundle
-from model_store.mean_path import Dense, _mlp_ca, _mlp_np
-from model_store.sdk import SDKRegressor, export_bundle, load_from_bundle, with_linear_skip
-from model_store.toy_line import press_bake_data
+from koopline.model_store.bundle import Bundle
+from koopline.model_store.mean_path import Dense, _mlp_ca, _mlp_np
+from koopline.model_store.sdk import SDKRegressor, export_bundle, load_from_bundle, with_linear_skip
+from koopline.model_store.toy_line import press_bake_data
 
 FAST = dict(latent_dim=[6, 8], hidden=24, max_epochs=60, patience=60, progress=False)
 

@@ -9,9 +9,8 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from koopline.model_store.registry import Registry  # noqa: E402
 from servicekit import ServeProcess, write_toy_bundle  # noqa: E402
-
-from model_store.registry import Registry  # noqa: E402
 
 
 @pytest.fixture(scope="session")

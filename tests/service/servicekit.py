@@ -13,11 +13,10 @@ import time
 from pathlib import Path
 
 import httpx
-
-from model_store.bundle import write_bundle
-from model_store.mean_path import random_mean_path
-from model_store.registry import Registry
-from model_store.schema import StageSchema
+from koopline.model_store.bundle import write_bundle
+from koopline.model_store.mean_path import random_mean_path
+from koopline.model_store.registry import Registry
+from koopline.model_store.schema import StageSchema
 
 ROOT = Path(__file__).resolve().parents[2]
 API_TOKEN = "tok-api-0123456789abcdef"
@@ -93,7 +92,7 @@ class ServeProcess:
         self.log_path = log_dir / f"serve-{self.http_port}.log"
         self._log = open(self.log_path, "w")
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "koopline_cli", "serve"], cwd=ROOT, env=self.env,
+            [sys.executable, "-m", "koopline", "serve"], cwd=ROOT, env=self.env,
             stdout=self._log, stderr=subprocess.STDOUT)
 
     def wait_ready(self, timeout: float = 60.0) -> float:

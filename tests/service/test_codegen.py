@@ -5,7 +5,7 @@ from __future__ import annotations
 import subprocess
 from pathlib import Path
 
-from service.grpc_api import codegen
+from koopline.service.grpc_api import codegen
 
 ROOT = Path(__file__).resolve().parents[2]
 

@@ -7,9 +7,8 @@ import sys
 from pathlib import Path
 
 import pytest
+from koopline.service.contracts import MeasurementRequest, MeasurementResponse, PredictedDeviation
 from pydantic import ValidationError
-
-from service.contracts import MeasurementRequest, MeasurementResponse, PredictedDeviation
 
 ROOT = Path(__file__).resolve().parents[2]
 

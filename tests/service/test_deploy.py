@@ -8,10 +8,9 @@ import re
 from pathlib import Path
 
 import yaml
+from koopline.service.metrics import ServiceMetrics
+from koopline.service.settings import ServiceSettings
 from prometheus_client import CollectorRegistry
-
-from service.metrics import ServiceMetrics
-from service.settings import ServiceSettings
 
 DEPLOY = Path(__file__).resolve().parents[2] / "deploy"
 # read by other parts of koopline (the registry, the controller), not by ServiceSettings

@@ -5,12 +5,11 @@ from __future__ import annotations
 import math
 
 import pytest
+from koopline.service.contracts import MeasurementRequest
+from koopline.service.runtime import ServiceRuntime
+from koopline.service.settings import ServiceSettings
+from koopline.service.state import Commit
 from servicekit import stage_inputs
-
-from service.contracts import MeasurementRequest
-from service.runtime import ServiceRuntime
-from service.settings import ServiceSettings
-from service.state import Commit
 
 
 @pytest.fixture(scope="module")

@@ -11,10 +11,9 @@ import sys
 import time
 
 import pytest
+from koopline.bench.loadtest import LoadtestConfig, ProductSource, Sequencer
+from koopline.service.contracts import SchemaResponse
 from servicekit import API_TOKEN, ROOT, free_port, toy_schema
-
-from service.contracts import SchemaResponse
-from service.loadtest import LoadtestConfig, ProductSource, Sequencer
 
 
 def test_sequencer_moves_each_product_through_the_stages_in_order():
@@ -55,7 +54,7 @@ def test_product_j_is_the_same_in_every_run_of_one_configuration():
 @pytest.fixture(scope="module")
 def native_generator():
     """The compiled gRPC load generator; `make test` (KOOPLINE_REQUIRE_LOADGEN=1) requires it."""
-    from service.loadgen import LoadgenUnavailable, ensure_built
+    from koopline.bench.loadgen import LoadgenUnavailable, ensure_built
 
     try:
         return ensure_built()
@@ -72,7 +71,7 @@ def _loadtest(toy_registry, solver_cache, tmp_path, *args: str, **serve_env: str
            "KOOPLINE_SOLVER_CACHE": str(solver_cache), "KOOPLINE_API_TOKENS": API_TOKEN,
            "KOOPLINE_LOADTEST_SERVE_LOG": str(tmp_path / "serve.log"), **serve_env}
     r = subprocess.run(
-        [sys.executable, "-m", "koopline_cli", "loadtest", "--spawn",
+        [sys.executable, "-m", "koopline", "loadtest", "--spawn",
          "--url", f"http://127.0.0.1:{http}", "--grpc", f"127.0.0.1:{grpc_port}",
          "--rate", "100", "--duration", "4", "--warmup", "0.5", "--out", str(out),
          "--max-errors", "0", "--max-solve-p99-ms", "10", *args],
@@ -152,7 +151,7 @@ def test_native_grpc_generator_refuses_a_bad_plan(native_generator):
 
 
 def test_unknown_grpc_client_and_bad_rates_are_refused_before_anything_starts():
-    from service.loadtest import run_loadtest
+    from koopline.bench.loadtest import run_loadtest
 
     with pytest.raises(ValueError, match="unknown gRPC client 'java'"):
         run_loadtest(LoadtestConfig(grpc_client="java", spawn=True))
@@ -163,7 +162,7 @@ def test_unknown_grpc_client_and_bad_rates_are_refused_before_anything_starts():
 
 
 def test_idle_wakeup_probe_times_a_thread_woken_after_a_sleep():
-    from service.loadtest import idle_wakeup_probe
+    from koopline.bench.loadtest import idle_wakeup_probe
 
     t0 = time.perf_counter()
     w = idle_wakeup_probe(0.002, 30)
@@ -201,7 +200,7 @@ def test_floor_measures_canned_python_and_cxx_servers(native_generator, toy_regi
     out = tmp_path / "floor.json"
     env = {**os.environ, "KOOPLINE_MODEL_STORE": str(toy_registry)}
     r = subprocess.run(
-        [sys.executable, "-m", "koopline_cli", "loadtest", "--floor", "--grpc",
+        [sys.executable, "-m", "koopline", "loadtest", "--floor", "--grpc",
          f"127.0.0.1:{free_port()}", "--rate", "100", "--duration", "2", "--warmup", "0.5",
          "--out", str(out)], cwd=ROOT, env=env, capture_output=True, text=True, timeout=180)
     assert r.returncode == 0, r.stdout + r.stderr

@@ -6,9 +6,8 @@ import grpc
 import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
+from koopline.service.grpc_api.codegen import stubs
 from servicekit import API_TOKEN, post, stage_inputs
-
-from service.grpc_api.codegen import stubs
 
 pytestmark = [pytest.mark.e2e]
 

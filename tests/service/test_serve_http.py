@@ -7,9 +7,8 @@ import re
 
 import httpx
 import pytest
+from koopline.service.contracts import MeasurementResponse, ProductRecord
 from servicekit import ADMIN, API_TOKEN, API_TOKEN_2, AUTH, post, stage_inputs, toy_schema
-
-from service.contracts import MeasurementResponse, ProductRecord
 
 pytestmark = [pytest.mark.e2e]
 

@@ -14,9 +14,8 @@ import grpc
 import httpx
 import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
+from koopline.model_store.registry import Registry
 from servicekit import ADMIN, AUTH, post, stage_inputs, write_toy_bundle
-
-from model_store.registry import Registry
 
 pytestmark = [pytest.mark.e2e, pytest.mark.slow]
 
@@ -161,7 +160,7 @@ def test_two_replicas_share_product_state_through_redis(spawn):
         assert httpx.get(f"{b.url}/readyz").json()["ready"] is True
         # gRPC on a replica with a network store runs posts on worker threads: the same
         # answers and errors as inline, and the product continues over HTTP on the other one
-        from service.grpc_api.codegen import stubs
+        from koopline.service.grpc_api.codegen import stubs
 
         pb2, pb2_grpc = stubs()
         md = (("authorization", AUTH["Authorization"]),)
@@ -193,9 +192,9 @@ def test_two_replicas_share_product_state_through_redis(spawn):
 
 
 def test_switch_mid_product_replays_its_state_under_the_new_model(spawn, registry_copy, tmp_path):
-    from model_store.bundle import write_bundle
-    from model_store.mean_path import random_mean_path
-    from model_store.toy_line import press_bake_schema
+    from koopline.model_store.bundle import write_bundle
+    from koopline.model_store.mean_path import random_mean_path
+    from koopline.model_store.toy_line import press_bake_schema
 
     svc = spawn(registry=registry_copy)
     svc.wait_ready()
@@ -221,11 +220,10 @@ def test_switch_mid_product_replays_its_state_under_the_new_model(spawn, registr
 
 def test_replay_under_a_model_with_narrower_ranges_is_refused_and_changes_nothing(
         spawn, registry_copy):
+    from koopline.model_store.bundle import write_bundle
+    from koopline.model_store.mean_path import random_mean_path
+    from koopline.model_store.schema import StageSchema
     from servicekit import toy_schema
-
-    from model_store.bundle import write_bundle
-    from model_store.mean_path import random_mean_path
-    from model_store.schema import StageSchema
 
     doc = toy_schema().model_dump(mode="json")
     doc["stages"][0]["inputs"][0]["physical_range"] = [4.0, 10.0]  # a1: was [0, 10]

@@ -3,9 +3,8 @@
 from __future__ import annotations
 
 import pytest
+from koopline.service.settings import ServiceSettings
 from pydantic import ValidationError
-
-from service.settings import ServiceSettings
 
 GOOD = "tok-0123456789abcdef"
 

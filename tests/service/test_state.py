@@ -8,9 +8,8 @@ import time
 import uuid
 
 import pytest
-
-from service.contracts import SolverReport, StageRecord
-from service.state import (
+from koopline.service.contracts import SolverReport, StageRecord
+from koopline.service.state import (
     Commit,
     IdempotencyRecord,
     MemoryStateStore,

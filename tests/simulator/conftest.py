@@ -3,8 +3,7 @@
 from __future__ import annotations
 
 import pytest
-
-from simulator.params import R2RParams
+from koopline.simulator.params import R2RParams
 
 
 @pytest.fixture(scope="session")

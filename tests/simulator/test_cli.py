@@ -5,11 +5,11 @@ from __future__ import annotations
 import json
 
 import pytest
+from koopline.model_store.schema import StageSchema
+from koopline.simulator.dataset import load_dataset
+from koopline.simulator.r2r_schema import r2r_schema
 
-import koopline_cli
-from model_store.schema import StageSchema
-from simulator.dataset import load_dataset
-from simulator.r2r_schema import r2r_schema
+import koopline.cli as koopline_cli
 
 
 def _run(argv):

@@ -6,13 +6,12 @@ from dataclasses import dataclass
 
 import numpy as np
 import pytest
-
-from simulator.campaign import run_scenarios
-from simulator.plant import RECORD_NAMES
-from simulator.r2r_plant import R2RPlant
-from simulator.r2r_schema import COMMAND_CHANNEL, r2r_schema
-from simulator.scenarios import Scenario, SetpointChange
-from simulator.steady_state import nominal_operating_point, steady_state
+from koopline.simulator.campaign import run_scenarios
+from koopline.simulator.plant import RECORD_NAMES
+from koopline.simulator.r2r_plant import R2RPlant
+from koopline.simulator.r2r_schema import COMMAND_CHANNEL, r2r_schema
+from koopline.simulator.scenarios import Scenario, SetpointChange
+from koopline.simulator.steady_state import nominal_operating_point, steady_state
 
 QUALITIES = ("t1", "l1", "t2", "l2", "t3", "l3")
 

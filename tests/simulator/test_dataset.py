@@ -6,12 +6,17 @@ import json
 
 import numpy as np
 import pytest
-
-from model_store.schema import StageSchema
-from simulator.campaign import product_rows, run_scenarios
-from simulator.dataset import DATASET_FILE, MANIFEST_FILE, SCHEMA_FILE, load_dataset, write_dataset
-from simulator.r2r_schema import r2r_schema
-from simulator.scenarios import training_campaign
+from koopline.model_store.schema import StageSchema
+from koopline.simulator.campaign import product_rows, run_scenarios
+from koopline.simulator.dataset import (
+    DATASET_FILE,
+    MANIFEST_FILE,
+    SCHEMA_FILE,
+    load_dataset,
+    write_dataset,
+)
+from koopline.simulator.r2r_schema import r2r_schema
+from koopline.simulator.scenarios import training_campaign
 
 
 @pytest.fixture(scope="module")

@@ -6,12 +6,11 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-
-from simulator.campaign import build_simulation
-from simulator.plant import RECORD_NAMES, solve_ivp_hold_step
-from simulator.r2r_plant import R2RPlant
-from simulator.scenarios import Scenario, SetpointChange
-from simulator.steady_state import nominal_operating_point, pitch, steady_state
+from koopline.simulator.campaign import build_simulation
+from koopline.simulator.plant import RECORD_NAMES, solve_ivp_hold_step
+from koopline.simulator.r2r_plant import R2RPlant
+from koopline.simulator.scenarios import Scenario, SetpointChange
+from koopline.simulator.steady_state import nominal_operating_point, pitch, steady_state
 
 IDX = {n: i for i, n in enumerate(RECORD_NAMES)}
 
@@ -179,8 +178,8 @@ def test_fixed_step_rk4_matches_tight_solve_ivp(params):
 
 
 def test_nominal_stage_values_are_what_the_plant_measures_at_rest(quiet):
-    from simulator.r2r_schema import r2r_schema
-    from simulator.steady_state import nominal_stage_values
+    from koopline.simulator.r2r_schema import r2r_schema
+    from koopline.simulator.steady_state import nominal_stage_values
 
     xs, ys = nominal_stage_values(quiet)
     schema = r2r_schema()
@@ -199,8 +198,8 @@ def test_nominal_stage_values_are_what_the_plant_measures_at_rest(quiet):
 
 
 def test_pitch_inverses_recover_tension_and_web_temperature():
-    from simulator.params import R2RParams
-    from simulator.steady_state import tension_for_pitch, web_temperature_for_pitch
+    from koopline.simulator.params import R2RParams
+    from koopline.simulator.steady_state import tension_for_pitch, web_temperature_for_pitch
 
     p = R2RParams()
     for t, th in [(30.0, 45.8), (12.5, 70.0), (80.0, 25.0)]:

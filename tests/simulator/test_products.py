@@ -4,11 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from simulator.campaign import product_rows, run_scenarios
-from simulator.line import STAGE_INPUTS, STAGE_QUALITIES
-from simulator.r2r_plant import R2RPlant
-from simulator.scenarios import training_campaign
+from koopline.simulator.campaign import product_rows, run_scenarios
+from koopline.simulator.line import STAGE_INPUTS, STAGE_QUALITIES
+from koopline.simulator.r2r_plant import R2RPlant
+from koopline.simulator.scenarios import training_campaign
 
 
 @pytest.fixture(scope="module")

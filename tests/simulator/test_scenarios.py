@@ -4,15 +4,14 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from simulator.campaign import (
+from koopline.simulator.campaign import (
     disturbance_test_trials,
     max_pitch_deviation_um,
     product_rows,
     run_scenarios,
 )
-from simulator.scenarios import CampaignRanges, training_campaign
-from simulator.steady_state import nominal_operating_point
+from koopline.simulator.scenarios import CampaignRanges, training_campaign
+from koopline.simulator.steady_state import nominal_operating_point
 
 
 def test_training_campaign_is_reproducible_and_within_ranges(params):

@@ -4,9 +4,8 @@ closed form."""
 from __future__ import annotations
 
 import numpy as np
-
-from model_store.mean_path import Dense, MeanPath, StageWeights
-from model_store.schema import StageSchema
+from koopline.model_store.mean_path import Dense, MeanPath, StageWeights
+from koopline.model_store.schema import StageSchema
 
 
 def linear_toy(*, seed: int = 0, max_delta: float = 5.0, track: bool = False,

@@ -9,9 +9,8 @@ import logging
 import numpy as np
 import pytest
 from controllerkit import linear_toy
-
-from service.controller import ControllerConfig, FeedforwardController
-from service.controller.build import CFLAGS, compiler_flags
+from koopline.service.controller import ControllerConfig, FeedforwardController
+from koopline.service.controller.build import CFLAGS, compiler_flags
 
 
 def _build(mp, schema, nominal, cache, **cfg):
@@ -79,7 +78,7 @@ def test_compiler_flags():
 
 def test_no_compiler_falls_back_with_a_warning(tmp_path, caplog):
     schema, mp, nominal = linear_toy(seed=1, track=True)
-    with caplog.at_level(logging.WARNING, logger="service.controller"):
+    with caplog.at_level(logging.WARNING, logger="koopline.service.controller"):
         ctl, info = _build(mp, schema, nominal, tmp_path, compiler="no-such-cc-koopline")
     assert not info.compiled
     assert any("uncompiled" in r.getMessage() and "no-such-cc" in r.getMessage() for r in caplog.records)
@@ -124,7 +123,7 @@ def test_config_files_json_and_toml(tmp_path):
 def test_shipped_r2r_config_is_valid():
     from pathlib import Path
 
-    import service.controller as pkg
+    import koopline.service.controller as pkg
 
     cfg = ControllerConfig.load(Path(pkg.__file__).parent / "r2r.json")
     assert cfg.solver == "fast" and cfg.horizon is None

@@ -9,10 +9,9 @@ import threading
 import numpy as np
 import pytest
 from controllerkit import linear_toy
+from koopline.bench.synthetic import NOMINAL, r2r_like_schema, random_cases, synthetic_mean_path
+from koopline.service.controller import ControllerConfig, FeedforwardController
 from scipy.optimize import lsq_linear
-
-from service.controller import ControllerConfig, FeedforwardController
-from service.controller.synthetic import NOMINAL, r2r_like_schema, random_cases, synthetic_mean_path
 
 SOLVERS = ["fast", "ipopt", "ipopt_compiled"]
 
@@ -125,13 +124,13 @@ def test_injected_failure_gives_the_flagged_zero_fallback(solver, error, cache_d
     ctl = _ctl(schema, mp, nominal, cache_dir, solver=solver)
     ctl.warm()
     h1 = _h(mp, schema, nominal, 1, 1.0)
-    from service.controller import solvers
+    from koopline.service.controller import solvers
 
     def boom(*a, **kw):
         raise error("injected")
 
     monkeypatch.setattr(solvers.IpoptSolver, "solve", boom)
-    monkeypatch.setattr("service.controller.controller.fast_solve", boom)
+    monkeypatch.setattr("koopline.service.controller.controller.fast_solve", boom)
     res = ctl.solve(1, h1, tracked={"y1": 1.0}, deadline_s=10.0)
     assert res.status == "failed" and res.fallback and "injected" in res.message
     assert all(v == 0.0 for d in res.delta.values() for v in d.values())
@@ -303,9 +302,9 @@ def test_bad_requests_name_the_problem(cache_dir):
 def test_structured_hessian_equals_generic_ad(r2r, k, targets):
     """The fast path's second-order forward mode against CasADi's reverse-then-forward AD,
     including a tracked quality inside the horizon (target depends on the decisions)."""
-    from model_store.schema import QualityTarget
-    from service.controller.problem import FeedforwardProblem
-    from service.controller.second_order import structured_functions
+    from koopline.model_store.schema import QualityTarget
+    from koopline.service.controller.problem import FeedforwardProblem
+    from koopline.service.controller.second_order import structured_functions
 
     schema, mp = r2r
     pr = FeedforwardProblem(mp, schema, k, schema.n_stages - k,
@@ -328,9 +327,8 @@ def test_gauss_newton_matrix_is_two_jt_w_j(r2r, k):
     """The Gauss-Newton fgh: f and ∇f exact (as generic AD), H = 2 JᵀWJ + 2 diag(r) from the
     Jacobian J of the deviations (CasADi AD), and positive semi-definite."""
     import casadi as ca
-
-    from service.controller.problem import FeedforwardProblem
-    from service.controller.second_order import structured_functions
+    from koopline.service.controller.problem import FeedforwardProblem
+    from koopline.service.controller.second_order import structured_functions
 
     schema, mp = r2r
     pr = FeedforwardProblem(mp, schema, k, schema.n_stages - k, {}, {})

@@ -37,9 +37,8 @@ from pathlib import Path
 from urllib.parse import urlsplit
 
 import numpy as np
-
-from model_store.results import machine_info, timestamp
-from service.contracts import SchemaResponse
+from koopline.model_store.provenance import machine_info, timestamp
+from koopline.service.contracts import SchemaResponse
 
 __all__ = ["FLOOR_SERVERS", "LoadtestConfig", "LoadtestReport", "ProtocolResult", "idle_wakeup_probe",
            "floor_summary", "run_floor", "run_loadtest", "wakeup_text"]
@@ -212,7 +211,7 @@ class ProductSource:
     the same products."""
 
     def __init__(self, schema_resp: SchemaResponse, cfg: LoadtestConfig) -> None:
-        from model_store.schema import StageSchema
+        from koopline.model_store.schema import StageSchema
 
         self.schema = StageSchema.model_validate(schema_resp.schema_)
         self.nominal = schema_resp.nominal_inputs
@@ -417,8 +416,7 @@ async def _fixed_rate(cfg: LoadtestConfig, seq: Sequencer, res: ProtocolResult,
 def _run_grpc(cfg: LoadtestConfig, seq: Sequencer, duration: float) -> ProtocolResult:
     """The gRPC run on one asyncio loop (grpc.aio): one thread, like the HTTP client."""
     import grpc
-
-    from service.grpc_api.codegen import stubs
+    from koopline.service.grpc_api.codegen import stubs
 
     pb2, pb2_grpc = stubs()
     md = (("authorization", f"Bearer {cfg.token}"),) if cfg.token else ()
@@ -531,7 +529,7 @@ def _grpc_generator(choice: str) -> Path | None:
         raise ValueError(f"unknown gRPC client {choice!r}; use auto, native or python")
     if choice == "python":
         return None
-    from service.loadgen import LoadgenUnavailable, ensure_built
+    from koopline.bench.loadgen import LoadgenUnavailable, ensure_built
 
     try:
         return ensure_built()
@@ -618,8 +616,8 @@ def run_floor(cfg: LoadtestConfig) -> dict:
     once with a fixed answer: grpcio's Python asyncio server (what the service's gRPC
     server costs before any work) and a C++ gRPC server (transport and machine alone).
     Writes ``cfg.out`` (JSON and .md) when set; returns the document."""
-    from model_store.registry import Registry
-    from service.loadgen import CANNED, LoadgenUnavailable, ensure_built
+    from koopline.bench.loadgen import CANNED, LoadgenUnavailable, ensure_built
+    from koopline.model_store.registry import Registry
 
     _check_rates(cfg)
     try:
@@ -636,7 +634,7 @@ def run_floor(cfg: LoadtestConfig) -> dict:
     doc: dict = {"idle_wakeup": _run_probe(cfg)}
     for name in FLOOR_SERVERS:
         cmd = ([str(canned_cxx), cfg.grpc] if name == "cxx" else
-               [sys.executable, "-m", "service.loadgen.canned", cfg.grpc])
+               [sys.executable, "-m", "koopline.bench.loadgen.canned", cfg.grpc])
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         try:
             line = proc.stdout.readline().strip()
@@ -788,7 +786,7 @@ class _Spawned:
         self.log_path = os.environ.get("KOOPLINE_LOADTEST_SERVE_LOG") or os.path.join(
             tempfile.gettempdir(), f"koopline-loadtest-serve-{os.getpid()}.log")
         self.log = open(self.log_path, "a")
-        self.proc = subprocess.Popen([sys.executable, "-m", "koopline_cli", "serve"], env=env,
+        self.proc = subprocess.Popen([sys.executable, "-m", "koopline", "serve"], env=env,
                                      stdout=self.log, stderr=subprocess.STDOUT)
 
     def stop(self) -> None:

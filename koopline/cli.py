@@ -17,10 +17,11 @@ class CliError(Exception):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    import koopline_demo
-    from model_store import cli as model_cli
-    from service import cli as service_cli
-    from simulator import cli as sim_cli
+    import koopline.demo as koopline_demo
+    from koopline.bench import cli as bench_cli
+    from koopline.model_store import cli as model_cli
+    from koopline.service import cli as service_cli
+    from koopline.simulator import cli as sim_cli
 
     p = argparse.ArgumentParser(
         prog="koopline",
@@ -28,9 +29,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    sim_cli.register(sub)
+    sim_group = sim_cli.register(sub)
     model_cli.register(sub)
     service_cli.register(sub)
+    bench_cli.register(sub, sim_group)
     koopline_demo.register(sub)
     return p
 

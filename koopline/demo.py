@@ -28,11 +28,11 @@ from pathlib import Path
 
 import httpx
 
-from simulator.cli import duration, trial_list
+from koopline.simulator.cli import duration, trial_list
 
 log = logging.getLogger("koopline.demo")
 
-ROOT = Path(__file__).resolve().parent
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -71,7 +71,7 @@ class ServiceProcess:
         log_dir.mkdir(parents=True, exist_ok=True)
         self.log_path = log_dir / f"service-{label}.log"
         self._log = open(self.log_path, "wb")  # noqa: SIM115 - closed in stop()
-        self.proc = subprocess.Popen([sys.executable, "-m", "koopline_cli", "serve"], env=env,
+        self.proc = subprocess.Popen([sys.executable, "-m", "koopline", "serve"], env=env,
                                      cwd=ROOT, stdout=self._log, stderr=subprocess.STDOUT)
         self.url = f"http://127.0.0.1:{self.http_port}"
         self.grpc = f"127.0.0.1:{self.grpc_port}"
@@ -115,14 +115,14 @@ def running_service(label: str, version: str, store: Path, log_dir: Path):
 
 
 def _sh(*args: str) -> None:
-    cmd = [sys.executable, "-m", "koopline_cli", *args]
+    cmd = [sys.executable, "-m", "koopline", *args]
     log.info("$ koopline %s", " ".join(args))
     subprocess.run(cmd, cwd=ROOT, check=True)
 
 
 def _bundles(store: Path) -> dict[str, str]:
     """kind -> version to serve: the active bundle for its kind, else the newest of a kind."""
-    from model_store.registry import Registry
+    from koopline.model_store.registry import Registry
 
     reg = Registry(store)
     active = reg.active_version()
@@ -135,15 +135,15 @@ def _bundles(store: Path) -> dict[str, str]:
 
 
 def run(args) -> int:
-    from simulator.closed_loop import (
+    from koopline.simulator.closed_loop import (
         ClosedLoopConfig,
         NoSupervisor,
         OracleSupervisor,
         ServiceSupervisor,
         calibrated_test_trials,
     )
-    from simulator.closed_loop_report import compare_and_report
-    from simulator.params import R2RParams
+    from koopline.simulator.closed_loop_report import compare_and_report
+    from koopline.simulator.params import R2RParams
 
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)

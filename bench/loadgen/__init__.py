@@ -28,7 +28,7 @@ HERE = Path(__file__).resolve().parent
 GENERATOR = "koopline-grpc-loadgen"
 CANNED = "koopline-grpc-canned"
 _SOURCES = {GENERATOR: HERE / "grpc_loadgen.cc", CANNED: HERE / "canned_server.cc"}
-PROTO = HERE.parent / "grpc_api" / "koopline.proto"
+PROTO = HERE.parents[1] / "service" / "grpc_api" / "koopline.proto"
 _ROOT = HERE.parents[1] / ".cache" / "loadgen"
 #: what the build needs, as Debian packages
 DEBIAN_PACKAGES = ("libgrpc++-dev protobuf-compiler-grpc libprotobuf-dev protobuf-compiler "

@@ -12,8 +12,7 @@ import asyncio
 import sys
 
 import grpc
-
-from service.grpc_api.codegen import stubs
+from koopline.service.grpc_api.codegen import stubs
 
 pb2, pb2_grpc = stubs()
 

@@ -10,9 +10,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-
-from model_store.mean_path import MeanPath, random_mean_path
-from model_store.schema import StageSchema
+from koopline.model_store.mean_path import MeanPath, random_mean_path
+from koopline.model_store.schema import StageSchema
 
 __all__ = ["NOMINAL", "DisturbanceCase", "r2r_like_schema", "random_cases", "synthetic_mean_path"]
 

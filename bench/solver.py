@@ -162,7 +162,7 @@ def run_solver_bench(model, *, n: int = 1000, dataset_dir: Path | None = None,
             "status": status[v],
             "build": build[v],
         }
-    from model_store.results import machine_info
+    from koopline.model_store.provenance import machine_info
 
     return {
         "n": len(cases),

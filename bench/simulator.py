@@ -16,7 +16,7 @@ import time
 from dataclasses import asdict
 from pathlib import Path
 
-from model_store.results import machine_info
+from koopline.model_store.provenance import machine_info
 
 __all__ = ["run_benchmark"]
 
@@ -25,10 +25,10 @@ __all__ = ["run_benchmark"]
 
 def run_benchmark(trials: int = 200, duration_s: float = 100.0, workers: int | None = None,
                   out: str | Path = "bench/results") -> dict:
-    from simulator.campaign import disturbance_test_trials, run_scenarios
-    from simulator.dataset import load_dataset, write_dataset
-    from simulator.params import R2RParams
-    from simulator.scenarios import training_campaign
+    from koopline.simulator.campaign import disturbance_test_trials, run_scenarios
+    from koopline.simulator.dataset import load_dataset, write_dataset
+    from koopline.simulator.params import R2RParams
+    from koopline.simulator.scenarios import training_campaign
 
     p = R2RParams()
     with tempfile.TemporaryDirectory() as tmp:

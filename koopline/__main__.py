@@ -1,0 +1,7 @@
+"""``python -m koopline``: the ``koopline`` command."""
+
+import sys
+
+from koopline.cli import main
+
+sys.exit(main())
