@@ -13,11 +13,14 @@ through all stages) has one column per variable.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Literal
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 FORMAT_VERSION = 1
@@ -30,12 +33,27 @@ __all__ = [
     "SchemaError",
     "Stage",
     "StageSchema",
+    "ValueRejected",
     "validation_summary",
 ]
 
 
 class SchemaError(ValueError):
     """A stage schema (or data checked against one) is invalid; the message says where."""
+
+
+class ValueRejected(SchemaError):
+    """Values checked against a stage were refused (:meth:`StageSchema.values`).
+
+    ``reason``: ``unknown`` (a name the stage does not have), ``missing`` (an exact set
+    lacks a name; ``name`` is the first missing one) or ``invalid`` (not a finite number in
+    the variable's physical range); ``name``: the variable concerned; ``stage``: 1-based.
+    """
+
+    def __init__(self, message: str, *, stage: int,
+                 reason: Literal["unknown", "missing", "invalid"], name: str) -> None:
+        super().__init__(message)
+        self.stage, self.reason, self.name = stage, reason, name
 
 
 class _Frozen(BaseModel):
@@ -143,6 +161,16 @@ class Stage(_Frozen):
     def controllable(self) -> list[Input]:
         return [v for v in self.inputs if v.controllable]
 
+    @functools.cached_property
+    def input_index(self) -> dict[str, int]:
+        """Input name -> its position in the stage's input vector."""
+        return {v.name: i for i, v in enumerate(self.inputs)}
+
+    @functools.cached_property
+    def _by_name(self) -> dict[str, dict[str, tuple[int, Variable]]]:
+        return {kind: {v.name: (i, v) for i, v in enumerate(variables)}
+                for kind, variables in (("input", self.inputs), ("quality", self.qualities))}
+
 
 class StageSchema(_Frozen):
     """A line: stages in order (stage k is ``stages[k-1]``, 1-based on the wire)."""
@@ -215,20 +243,51 @@ class StageSchema(_Frozen):
         """Stable key "<stage name>.<quality>" used in reports and results files."""
         return f"{self.stage(k).name}.{name}"
 
-    def check_inputs(self, k: int, values: dict[str, float]) -> None:
-        """Check that `values` are exactly stage k's inputs, each in its physical range."""
-        _check_exact(self.stage(k).inputs, values, f"stage {k} measurements")
+    def values(self, k: int, values: Mapping[str, float], *,
+               kind: Literal["input", "quality"] = "input", exact: bool = True) -> np.ndarray:
+        """Stage k's inputs (or qualities) from `values` (name -> value, schema units) as one
+        vector in schema order, every value checked: the one check of values against the
+        schema, for any caller (service, controller, datasets).
 
-    def check_qualities(self, k: int, values: dict[str, float]) -> None:
-        """Check a (possibly partial) set of stage k's qualities."""
+        ``exact``: `values` must name exactly the stage's variables; otherwise a partial set,
+        its absent variables NaN in the vector.  Raises :class:`ValueRejected`: an unknown
+        name first (in `values`' order), then a missing one, then a value that is not a
+        finite number inside its physical range.
+        """
         st = self.stage(k)
-        by = {q.name: q for q in st.qualities}
-        for name, v in values.items():
+        by = st._by_name[kind]
+        for name in values:
             if name not in by:
-                raise SchemaError(
-                    f"unknown quality {name!r} for stage {k}; expected one of {sorted(by)}"
-                )
-            by[name].check_value(v)
+                raise ValueRejected(
+                    f"stage {k} ({st.name}) has no {kind} {name!r}; expected "
+                    f"{'exactly ' if exact else 'some of '}{sorted(by)}",
+                    stage=k, reason="unknown", name=name)
+        if exact and len(values) != len(by):
+            missing = [n for n in by if n not in values]
+            raise ValueRejected(
+                f"stage {k} ({st.name}) needs {missing} as well (expected exactly {list(by)})",
+                stage=k, reason="missing", name=missing[0])
+        out = np.full(len(by), np.nan)
+        for name, v in values.items():
+            i, var = by[name]
+            try:
+                var.check_value(v)
+            except SchemaError as e:
+                raise ValueRejected(str(e), stage=k, reason="invalid", name=name) from None
+            out[i] = v
+        return out
+
+    def input_vector(self, k: int, values: Mapping[str, float]) -> np.ndarray:
+        """Exactly stage k's inputs, each in its physical range, as a vector (schema order)."""
+        return self.values(k, values)
+
+    def check_inputs(self, k: int, values: Mapping[str, float]) -> None:
+        """Check that `values` are exactly stage k's inputs, each in its physical range."""
+        self.values(k, values)
+
+    def check_qualities(self, k: int, values: Mapping[str, float]) -> None:
+        """Check a (possibly partial) set of stage k's qualities."""
+        self.values(k, values, kind="quality", exact=False)
 
     # --- files ---------------------------------------------------------------------
     def to_json(self) -> str:
@@ -254,18 +313,6 @@ class StageSchema(_Frozen):
         if not path.is_file():
             raise SchemaError(f"schema file {path} does not exist")
         return cls.from_json(path.read_text(), source=str(path))
-
-
-def _check_exact(variables: list[Variable], values: dict[str, float], what: str) -> None:
-    names = [v.name for v in variables]
-    missing = [n for n in names if n not in values]
-    unknown = [n for n in values if n not in names]
-    if missing:
-        raise SchemaError(f"{what}: missing {missing}")
-    if unknown:
-        raise SchemaError(f"{what}: unknown {unknown}; expected exactly {names}")
-    for v in variables:
-        v.check_value(values[v.name])
 
 
 def validation_summary(e: ValidationError) -> str:

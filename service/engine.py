@@ -7,17 +7,17 @@ the model under an in-flight request; the new model is loaded and warmed complet
 before the swap, and a bundle that fails anywhere on the way is refused while the old
 model keeps serving.
 
-:class:`ControlEngine` implements ``POST /stages/{k}/measurements``: validate against the
-served schema, check the product's stage order, propagate its latent state, solve for the
-downstream commands, and commit the new state with compare-and-set (retried on a race).
-Every check happens before the commit, so no error changes stored state.
+:class:`ControlEngine` implements ``POST /stages/{k}/measurements`` as admit → plan →
+commit → answer: :func:`~koopline.service.plan.admit` checks the request once against the
+served schema, :func:`~koopline.service.plan.plan_post` computes (purely) what would be
+answered and stored for the product's current state, and the engine commits that plan with
+the store's one compare-and-set (re-planned on a race) and records its metrics.  Every
+check happens before the commit, so no error changes stored state.
 """
 
 from __future__ import annotations
 
-import datetime as _dt
 import functools
-import hashlib
 import logging
 import math
 import threading
@@ -28,36 +28,24 @@ from pathlib import Path
 import numpy as np
 from koopline.model_store.bundle import Bundle, BundleError
 from koopline.model_store.registry import Registry
-from koopline.model_store.schema import SchemaError, StageSchema
-from koopline.service.contracts import (
-    Command,
-    MeasurementRequest,
-    MeasurementResponse,
-    PredictedDeviation,
-    SolverReport,
-    StageRecord,
-)
-from koopline.service.controller import ControllerConfig, FeedforwardController, FeedforwardResult
+from koopline.model_store.schema import StageSchema
+from koopline.service.contracts import MeasurementRequest, MeasurementResponse
+from koopline.service.controller import ControllerConfig, FeedforwardController
 from koopline.service.errors import ServiceError
 from koopline.service.metrics import ServiceMetrics
-from koopline.service.state import (
-    Commit,
-    IdempotencyRecord,
-    ProductState,
-    StateStore,
-    StateStoreError,
-)
+from koopline.service.plan import PostResult, admit, check_idempotency_key, plan_post
+from koopline.service.state import ProductState, StateStore, StateStoreError
 
 __all__ = [
     "ControlEngine",
     "ModelSlot",
     "PostResult",
     "ServedModel",
+    "check_idempotency_key",
 ]
 
 log = logging.getLogger("koopline.service")
 
-_IDEM_PATTERN_CHARS = set(map(chr, range(0x21, 0x7F))) - {"|"}
 _MAX_COMMIT_TRIES = 5
 
 
@@ -94,9 +82,11 @@ class ServedModel:
         """X_nom per 1-based stage, schema units (shared: copy before changing)."""
         return {k: dict(d) for k, d in enumerate(self.bundle.nominal_inputs, start=1)}
 
-    @functools.cached_property
-    def _names(self) -> list[tuple[list[str], list[str]]]:
-        return _layout(self.schema)
+    @property
+    def nominal_vectors(self) -> list[np.ndarray]:
+        """X_nom per stage (index k-1) as input vectors, schema order and units (shared:
+        copy before changing)."""
+        return self.controller.description.nominal
 
     def stored_latent(self, state: ProductState) -> np.ndarray | None:
         """A product's stored latent (after its last stage) if this model can continue from
@@ -108,17 +98,12 @@ class ServedModel:
         want = self.controller.mean_path.stages[state.last_stage - 1].latent_dim
         return h if h.shape == (want,) and np.isfinite(h).all() else None
 
-    def step(self, k: int, h_prev: np.ndarray | None, x: dict[str, float]
-             ) -> tuple[np.ndarray, dict[str, float]]:
-        """Latent mean and predicted qualities after stage k, for measurements the engine
-        has accepted (exactly stage k's inputs, each in range when posted) and `h_prev` of
-        this model: one evaluation, nothing checked again."""
-        names, qualities = self._names[k - 1]
-        h, y = self.controller.evaluate_stage(k, h_prev, np.array([x[n] for n in names], float))
-        return h, dict(zip(qualities, y.tolist(), strict=True))
-
-    def solve(self, k: int, h: np.ndarray, **kw) -> FeedforwardResult:
-        return self.controller.solve(k, h, **kw)
+    def step(self, k: int, h_prev: np.ndarray | None, x: np.ndarray
+             ) -> tuple[np.ndarray, np.ndarray]:
+        """Latent mean and predicted qualities (schema order) after stage k, for inputs the
+        engine has admitted (`x`: exactly stage k's inputs as a vector, each in range) and
+        `h_prev` of this model: one evaluation, nothing checked again."""
+        return self.controller.evaluate_stage(k, h_prev, x)
 
 
 def _layout(schema: StageSchema) -> list[tuple[list[str], list[str]]]:
@@ -222,98 +207,38 @@ class ModelSlot:
 
 
 def _smoke_test(m: ServedModel) -> None:
-    """One product through every stage at the nominal point: finite latents and answers."""
+    """One product through every stage at the nominal point, on the service's own path
+    (compiled evaluation, planned solve): finite latents and answers."""
     h = None
     n = m.schema.n_stages
     tracked: dict[str, float] = {}
     for k in range(1, n + 1):
         h_prev = h
-        h, y = m.step(k, h, m.nominal[k])
+        h, y = m.step(k, h, m.nominal_vectors[k - 1])
         # the compiled mean path must be the model: compare with the numpy reference
         h_ref = m.controller.propagate(k, h_prev, m.nominal[k])
         y_ref = m.controller.predict(k, h_ref)
         if not (np.allclose(h, h_ref, rtol=1e-9, atol=1e-12, equal_nan=True) and
-                np.allclose(list(y.values()), list(y_ref.values()), rtol=1e-9, atol=1e-12,
-                            equal_nan=True)):
+                np.allclose(y, list(y_ref.values()), rtol=1e-9, atol=1e-12, equal_nan=True)):
             raise BundleError(f"stage {k}: the compiled mean path disagrees with the model's "
                               "reference evaluation at the nominal point")
         if not np.all(np.isfinite(h)):
             raise BundleError(f"stage {k}: latent state is not finite at the nominal point")
-        if not all(np.isfinite(v) for v in y.values()):
+        if not np.all(np.isfinite(y)):
             raise BundleError(f"stage {k}: predicted qualities are not finite at the nominal point")
-        tracked.update(y)
+        tracked.update(zip(m.schema.stage(k).quality_names, y.tolist(), strict=True))
         if k < n:
-            res = m.solve(k, h, nominal={j: m.nominal[j] for j in range(k + 1, n + 1)},
-                          tracked=dict(tracked), deadline_s=math.inf)
+            res = m.controller.solve_planned(
+                k, h, {j: m.nominal_vectors[j - 1] for j in range(k + 1, n + 1)},
+                dict(tracked), deadline_s=math.inf)
             if res.fallback:
                 raise BundleError(f"stage {k}: the warm-up solve at the nominal point ended "
-                                  f"{res.status!r}: {getattr(res, 'message', '')}")
+                                  f"{res.status!r}: {res.message}")
 
 
 # --------------------------------------------------------------------------------------
 # the stage post
 # --------------------------------------------------------------------------------------
-
-@dataclass
-class PostResult:
-    """An answer: the response, its JSON body (stored for replays), and whether replayed.
-
-    The body is serialised on first use (HTTP answers, idempotency records): a gRPC post
-    without an Idempotency-Key never needs it."""
-
-    response: MeasurementResponse
-    _body: str | None
-    replayed: bool
-
-    @property
-    def body(self) -> str:
-        if self._body is None:
-            self._body = self.response.model_dump_json()
-        return self._body
-
-
-def _check_values(schema: StageSchema, k: int, values: dict[str, float], *, where: str,
-                  kind: str, exact: bool) -> None:
-    st = schema.stage(k)
-    variables = st.inputs if kind == "input" else st.qualities
-    by = {v.name: v for v in variables}
-    for name in values:
-        if name not in by:
-            what = "measurement" if where == "measurements" else kind
-            raise ServiceError(
-                422, f"unknown_{what}",
-                f"{where}.{name}: stage {k} ({st.name}) has no {kind} {name!r}; expected "
-                f"{'exactly ' if exact else 'some of '}{sorted(by)}",
-                field=f"{where}.{name}", stage=k)
-    if exact:
-        missing = [n for n in by if n not in values]
-        if missing:
-            raise ServiceError(
-                422, "missing_measurement",
-                f"{where}: stage {k} ({st.name}) needs {missing} as well (expected exactly "
-                f"{list(by)})", field=f"{where}.{missing[0]}", stage=k)
-    for name, v in values.items():
-        try:
-            by[name].check_value(v)
-        except SchemaError as e:
-            raise ServiceError(422, "out_of_range", f"{where}.{e}", field=f"{where}.{name}",
-                               stage=k) from None
-
-
-def check_idempotency_key(key: str | None) -> str | None:
-    """A key is 1..255 printable ASCII characters without '|'; raises ServiceError 422."""
-    if key is None:
-        return None
-    if not 1 <= len(key) <= 255 or not set(key) <= _IDEM_PATTERN_CHARS:
-        raise ServiceError(422, "invalid_idempotency_key",
-                           "Idempotency-Key must be 1 to 255 printable ASCII characters "
-                           "without spaces or '|'", field="Idempotency-Key")
-    return key
-
-
-def _fingerprint(k: int, req: MeasurementRequest) -> str:
-    return hashlib.sha256(f"{k}|{req.model_dump_json()}".encode()).hexdigest()
-
 
 class ControlEngine:
     """Stage posts and product look-ups over a model slot and a state store (thread-safe)."""
@@ -324,10 +249,6 @@ class ControlEngine:
         self.store = store
         self.metrics = metrics
         self._lines = set(lines) if lines else None
-
-    def line_accepted(self, line_id: str) -> bool:
-        """Any line id when none are configured, else one of ``KOOPLINE_LINES``."""
-        return self._lines is None or line_id in self._lines
 
     # --- POST /stages/{k}/measurements ------------------------------------------------
     def post(self, k: int, req: MeasurementRequest, *, idempotency_key: str | None = None,
@@ -346,168 +267,33 @@ class ControlEngine:
 
     def _post(self, k: int, req: MeasurementRequest, idem_key: str | None) -> PostResult:
         model = self.slot.require()
-        schema = model.schema
-        n = schema.n_stages
-        if not 1 <= k <= n:
-            raise ServiceError(404, "unknown_stage",
-                               f"stage {k} does not exist: line {schema.line!r} has stages 1..{n}",
-                               field="k", stage=k)
-        if not self.line_accepted(req.line_id):
-            raise ServiceError(404, "unknown_line",
-                               f"line_id {req.line_id!r} is not a line served here; lines: "
-                               f"{sorted(self._lines or ())}", field="line_id")
-        idem_key = check_idempotency_key(idem_key)
-        fp = _fingerprint(k, req) if idem_key is not None else ""
-        _check_values(schema, k, req.measurements, where="measurements", kind="input", exact=True)
-        if req.quality:
-            _check_values(schema, k, req.quality, where="quality", kind="quality", exact=False)
-        for j, values in (req.downstream_nominal or {}).items():
-            if not k < j <= n:
-                raise ServiceError(
-                    422, "invalid_downstream_stage",
-                    f"downstream_nominal.{j}: only later stages {k + 1}..{n} can be planned "
-                    f"after stage {k}", field=f"downstream_nominal.{j}", stage=j)
-            _check_values(schema, j, values, where=f"downstream_nominal.{j}", kind="input",
-                          exact=False)
-
+        post = admit(model.schema, k, req, idem_key, lines=self._lines)
+        line, pid = req.line_id, req.product_id
         try:
             for _ in range(_MAX_COMMIT_TRIES):
-                if idem_key is not None:
-                    rec = self.store.idempotent(req.line_id, idem_key)
+                if post.idempotency_key is not None:
+                    rec = self.store.idempotent(line, post.idempotency_key)
                     if rec is not None:
-                        if rec.fingerprint != fp:
+                        if rec.fingerprint != post.fingerprint:
                             raise ServiceError(
                                 409, "idempotency_key_reused",
-                                f"Idempotency-Key {idem_key!r} was used for a different "
-                                "request on this line", field="Idempotency-Key")
+                                f"Idempotency-Key {post.idempotency_key!r} was used for a "
+                                "different request on this line", field="Idempotency-Key")
                         return PostResult(MeasurementResponse.model_validate_json(rec.response),
                                           rec.response, True)
-                state, rev = self.store.load(req.line_id, req.product_id)
-                commit, result = self._compute(model, k, req, state, rev, idem_key, fp)
-                if self.store.commit(commit):
-                    self._record_metrics(k, result.response)
-                    self._record_measured(model.schema, k, req.quality or {}, commit.state)
-                    return result
+                state, rev = self.store.load(line, pid)
+                plan = plan_post(model, post, state, rev,
+                                 line_settings=lambda: self.store.line_settings(line),
+                                 deadline_s=self.slot.latency_budget_s)
+                if self.store.commit(plan.commit):
+                    self._record_metrics(k, plan.result.response)
+                    self._record_measured(model.schema, k, req.quality or {}, plan.commit.state)
+                    return plan.result
             raise ServiceError(409, "concurrent_update",
-                               f"product {req.product_id!r} was updated concurrently; retry",
+                               f"product {pid!r} was updated concurrently; retry",
                                field="product_id", stage=k)
         except StateStoreError as e:
             raise ServiceError(503, "state_unavailable", str(e)) from None
-
-    def _compute(self, model: ServedModel, k: int, req: MeasurementRequest,
-                 state: ProductState | None, rev: int, idem_key: str | None, fp: str
-                 ) -> tuple[Commit, PostResult]:
-        schema = model.schema
-        n = schema.n_stages
-        pid = req.product_id
-        last = state.last_stage if state is not None else 0
-        if last != k - 1:
-            if state is None:
-                raise ServiceError(409, "missing_stage",
-                                   f"product {pid!r} has no recorded stage: post stage 1 first "
-                                   f"(stage {k - 1} is missing)", field="product_id", stage=k,
-                                   expected_stage=1)
-            if last >= n:
-                raise ServiceError(409, "product_complete",
-                                   f"product {pid!r} has already passed all {n} stages",
-                                   field="product_id", stage=k)
-            if last >= k:
-                raise ServiceError(409, "stage_already_recorded",
-                                   f"stage {k} of product {pid!r} is already recorded (last "
-                                   f"stage {last}); retry with the same Idempotency-Key to get "
-                                   "the stored answer", field="product_id", stage=k,
-                                   expected_stage=last + 1)
-            raise ServiceError(409, "missing_stage",
-                               f"product {pid!r}: stage {last + 1} is missing (last recorded "
-                               f"stage {last}, posted stage {k})", field="product_id", stage=k,
-                               expected_stage=last + 1)
-
-        # latent state after stage k-1, under the served model (replayed after a switch)
-        h_prev = None
-        upstream_predicted: dict[str, float] = {}
-        if state is not None:
-            h_prev = model.stored_latent(state)
-            if h_prev is not None:
-                for rec in state.stages:
-                    upstream_predicted.update(rec.predicted_quality)
-            else:  # recorded under another model (or unusable): replay, predictions too
-                for rec in state.stages:  # (same line layout: activation refuses another)
-                    try:  # the served bundle's ranges may be narrower than the old one's
-                        schema.check_inputs(rec.stage, rec.measurements)
-                    except SchemaError as e:
-                        raise ServiceError(
-                            409, "replay_out_of_range",
-                            f"product {pid!r} was recorded under {state.model_version or 'another model'} "
-                            f"and cannot be continued under {model.version}: its stage {rec.stage} "
-                            f"{e}", field="product_id", stage=k) from None
-                    h_prev, pred = model.step(rec.stage, h_prev, rec.measurements)
-                    upstream_predicted.update(pred)
-        h, predicted = model.step(k, h_prev, req.measurements)
-        measured = dict(req.quality or {})
-        ts = req.timestamp or _dt.datetime.now(_dt.UTC)
-
-        commands: dict[int, dict[str, Command]] = {}
-        deviation: dict[int, dict[str, PredictedDeviation]] = {}
-        # the product's qualities so far: measured where posted, else predicted
-        tracked: dict[str, float] = dict(upstream_predicted)
-        for rec in state.stages if state is not None else []:
-            tracked.update(rec.quality)
-        tracked.update(predicted)
-        tracked.update(measured)
-        if k < n:
-            nominal = self._nominal(model, req, k)
-            previous = None
-            if state is not None and state.stages:  # this product's plan from its last stage
-                previous = {j: {n: c.delta for n, c in cmds.items()}
-                            for j, cmds in state.stages[-1].commands.items() if j > k} or None
-            res = model.solve(k, h, nominal=nominal, tracked=tracked, previous=previous,
-                              deadline_s=self.slot.latency_budget_s)
-            for j, deltas in res.delta.items():
-                sp = res.setpoint[j]
-                commands[j] = {name: Command(delta=d, setpoint=sp[name])
-                               for name, d in deltas.items()}
-            for j, without in res.predicted_without.items():
-                with_ = res.predicted_with[j]
-                deviation[j] = {q: PredictedDeviation(without=v, with_=with_[q])
-                                for q, v in without.items()}
-            solver = SolverReport(status=res.status, iterations=res.iterations,
-                                  solve_ms=res.solve_s * 1e3)
-            deadline_met, fallback = res.deadline_met, res.fallback
-        else:
-            solver = SolverReport(status="none", iterations=0, solve_ms=0.0)
-            deadline_met, fallback = True, False
-
-        resp = MeasurementResponse(
-            product_id=pid, line_id=req.line_id, stage=k, model_version=model.version,
-            timestamp=ts, commands=commands, predicted_deviation=deviation, solver=solver,
-            deadline_met=deadline_met, fallback=fallback)
-        result = PostResult(resp, None, False)
-        record = StageRecord(
-            stage=k, timestamp=ts, model_version=model.version,
-            measurements=dict(req.measurements), quality=measured, predicted_quality=predicted,
-            commands=commands, solver=solver, fallback=fallback)
-        new_state = ProductState(
-            line_id=req.line_id, product_id=pid, model_version=model.version, last_stage=k,
-            latent=h.tolist(), stages=[*(state.stages if state is not None else []), record])
-        commit = Commit(state=new_state, expected_rev=rev, stage=k,
-                        stage_inputs=dict(req.measurements), idempotency_key=idem_key,
-                        idempotency=IdempotencyRecord(fp, result.body) if idem_key is not None
-                        else None, complete=k == n)
-        return commit, result
-
-    def _nominal(self, model: ServedModel, req: MeasurementRequest, k: int
-                 ) -> dict[int, dict[str, float]]:
-        """Settings of stages k+1..N: request, else the line's latest, else the bundle's."""
-        n = model.schema.n_stages
-        latest = self.store.line_settings(req.line_id)
-        planned = req.downstream_nominal or {}
-        out = {}
-        for j in range(k + 1, n + 1):
-            d = dict(model.nominal[j])
-            d.update({name: v for name, v in latest.get(j, {}).items() if name in d})
-            d.update(planned.get(j, {}))
-            out[j] = d
-        return out
 
     def _record_measured(self, schema: StageSchema, k: int, measured: dict[str, float],
                          state: ProductState) -> None:

@@ -6,11 +6,24 @@ and cached by content hash, solved per product with a wall-time deadline.
     ctl.warm()
     h1 = ctl.propagate(1, None, {...stage-1 inputs...})
     res = ctl.solve(1, h1, tracked={"l1": ...})               # -> FeedforwardResult
+
+The build is four public steps (:mod:`.pipeline`), each re-usable on its own:
+``describe`` → ``generate`` (C + manifest) → ``compile_library`` (.so) → ``load``.
 """
 
 from .config import ControllerConfig
 from .controller import BuildInfo, FeedforwardController, FeedforwardResult
+from .pipeline import (
+    CompiledLibrary,
+    ControllerDescription,
+    GeneratedSource,
+    compile_library,
+    describe,
+    generate,
+    load,
+)
 from .problem import FeedforwardProblem
 
-__all__ = ["BuildInfo", "ControllerConfig", "FeedforwardController", "FeedforwardProblem",
-           "FeedforwardResult"]
+__all__ = ["BuildInfo", "CompiledLibrary", "ControllerConfig", "ControllerDescription",
+           "FeedforwardController", "FeedforwardProblem", "FeedforwardResult", "GeneratedSource",
+           "compile_library", "describe", "generate", "load"]

@@ -10,38 +10,24 @@ processes sharing one cache directory never see a half-written library.
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import threading
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-from koopline.model_store.mean_path import MeanPath
-from koopline.model_store.schema import QualityTarget, SchemaError, StageSchema
+from koopline.model_store.schema import StageSchema, ValueRejected
 
-from .build import (
-    CompilerUnavailable,
-    compiler_flags,
-    compiler_version,
-    ensure_library,
-    ensure_source_library,
-    formulation_key,
-)
+from .build import CompilerUnavailable, compiler_flags, compiler_version, ensure_source_library
 from .config import ControllerConfig
+from .pipeline import compile_library, describe, generate, load
 from .problem import FeedforwardProblem
-from .solvers import (
-    FastEvaluator,
-    IpoptSolver,
-    MeanPathEvaluator,
-    SolveOutcome,
-    fast_library_functions,
-    fast_solve,
-    load_native_newton,
-    nlp_dependencies,
-)
+from .solvers import IpoptSolver, SolveOutcome, fast_solve
 
 __all__ = ["BuildInfo", "FeedforwardController", "FeedforwardResult"]
 
@@ -51,19 +37,28 @@ Status = Literal["optimal", "deadline", "failed", "infeasible"]
 StageValues = dict[int, dict[str, float]]
 
 
-@dataclass(frozen=True)
+_EMPTY = np.zeros(0)
+_EMPTY.setflags(write=False)
+
+
+@dataclass(frozen=True, eq=False)
 class FeedforwardResult:
     """The answer for one product at stage ``stage`` (1-based).
 
-    ``delta``/``setpoint``: per downstream stage of the horizon, per controllable input, in
-    the schema's units (setpoint = nominal + delta).  ``predicted_without``/``predicted_with``:
-    per downstream stage and quality, the predicted deviation from its target (quality's
-    unit) with ΔX = 0 and with the returned ΔX; non-finite predictions (a broken model) are
-    left out, so no value is ever NaN.  ``fallback`` means ΔX = 0 was returned because the
-    solve failed, ran out of time or was infeasible (then setpoint = nominal: no change).
-    Otherwise every setpoint lies inside its absolute bounds and every |delta| within
-    max_delta (and the rate limit around ``previous``).  ``objective`` is unit-free (None if
-    not finite).  ``solve_s`` is the wall time of the whole call, s.
+    As vectors over ``problem`` (None at the last stage): ``delta_vector``/``setpoint_vector``
+    per decision (``problem.decisions`` order, the inputs' units; setpoint = nominal + delta),
+    ``deviation_without``/``deviation_with`` per quality term (``problem.qualities`` order,
+    the qualities' units: predicted deviation from the target with ΔX = 0 and with the
+    returned ΔX; NaN where the model's prediction is not finite).  The same by name:
+    ``delta``/``setpoint`` (downstream stage -> controllable input -> value) and
+    ``predicted_without``/``predicted_with`` (stage -> quality -> deviation; non-finite
+    predictions left out, so no value is ever NaN).
+
+    ``fallback`` means ΔX = 0 was returned because the solve failed, ran out of time or was
+    infeasible (then setpoint = nominal: no change).  Otherwise every setpoint lies inside
+    its absolute bounds and every |delta| within max_delta (and the rate limit around
+    ``previous``).  ``objective`` is unit-free (None if not finite).  ``solve_s`` is the
+    wall time of the whole call, s.
     """
 
     stage: int
@@ -73,23 +68,54 @@ class FeedforwardResult:
     iterations: int
     solve_s: float
     objective: float | None
-    delta: StageValues = field(default_factory=dict)
-    setpoint: StageValues = field(default_factory=dict)
-    predicted_without: StageValues = field(default_factory=dict)
-    predicted_with: StageValues = field(default_factory=dict)
+    problem: FeedforwardProblem | None = None
+    delta_vector: np.ndarray = field(default_factory=lambda: _EMPTY)
+    setpoint_vector: np.ndarray = field(default_factory=lambda: _EMPTY)
+    deviation_without: np.ndarray = field(default_factory=lambda: _EMPTY)
+    deviation_with: np.ndarray = field(default_factory=lambda: _EMPTY)
     solver: str = ""
     message: str = ""
+
+    @functools.cached_property
+    def delta(self) -> StageValues:
+        return self._by_decision(self.delta_vector)
+
+    @functools.cached_property
+    def setpoint(self) -> StageValues:
+        return self._by_decision(self.setpoint_vector)
+
+    @functools.cached_property
+    def predicted_without(self) -> StageValues:
+        return self._by_quality(self.deviation_without)
+
+    @functools.cached_property
+    def predicted_with(self) -> StageValues:
+        return self._by_quality(self.deviation_with)
+
+    def _by_decision(self, v: np.ndarray) -> StageValues:
+        out: StageValues = {}
+        for dec, x in zip(self.problem.decisions if self.problem else (), v.tolist(), strict=True):
+            out.setdefault(dec.stage, {})[dec.name] = x
+        return out
+
+    def _by_quality(self, d: np.ndarray) -> StageValues:
+        out: StageValues = {}
+        for qt, v in zip(self.problem.qualities if self.problem else (), d.tolist(), strict=True):
+            if math.isfinite(v):
+                out.setdefault(qt.stage, {})[qt.name] = v
+        return out
 
 
 @dataclass(frozen=True)
 class BuildInfo:
     """Where the compiled artefacts are and how they were obtained."""
 
-    key: str | None  # content hash of the formulation (None: nothing compiled)
-    directory: Path | None
+    key: str | None  # the library key (None: nothing compiled)
+    directory: Path | None  # the compiled libraries' directory
     compiled: bool  # False: uncompiled CasADi fallback (no compiler, or compile=False)
     reused: dict[str, bool]  # unit name -> True if loaded from cache, False if built now
     build_s: float
+    generated: Path | None = None  # the generated C's directory
 
 
 class FeedforwardController:
@@ -101,51 +127,28 @@ class FeedforwardController:
     name -> value per stage, the line's operating point) must be given.  ``input_coupling``
     (a bundle's, by default): per stage, dependent input -> {controllable input: steady-state
     gain}; a command then moves those measured inputs too in the model's prediction.
+
+    Built by the pipeline's steps (:mod:`.pipeline`): :func:`describe` here, then
+    :meth:`build` = generate → compile → load.
     """
 
     def __init__(self, model: Any, config: ControllerConfig | None = None, *,
                  schema: StageSchema | None = None,
                  nominal_inputs: list[dict[str, float]] | None = None,
                  input_coupling: list[dict[str, dict[str, float]]] | None = None) -> None:
-        if isinstance(model, MeanPath):
-            if schema is None:
-                raise ValueError("a MeanPath needs its StageSchema (schema=...)")
-            mean_path = model
-        elif hasattr(model, "mean_path") and hasattr(model, "schema"):
-            mean_path, schema = model.mean_path, model.schema
-            if nominal_inputs is None:
-                nominal_inputs = getattr(model, "nominal_inputs", None)
-            if input_coupling is None:
-                input_coupling = getattr(model, "input_coupling", None) or None
-        else:
-            raise TypeError(f"expected a Bundle or a MeanPath, got {type(model).__name__}")
-        self.config = config or ControllerConfig()
-        self.schema, self.mean_path = schema, mean_path
-        self.version = str(getattr(model, "version", "") or "")
-        _check_model_matches_schema(mean_path, schema)
-        self._targets = _resolve_targets(schema, self.config)
-        _check_config_names(schema, self.config)
-        self._nominal = _nominal_vectors(schema, nominal_inputs)
-        self.input_coupling = _check_coupling(schema, input_coupling)
-        self._y_nominal = self._nominal_predictions()
-        n = schema.n_stages
-        self.problems: dict[int, FeedforwardProblem] = {}
-        for k in range(1, n):
-            horizon = n - k if self.config.horizon is None else min(self.config.horizon, n - k)
-            self.problems[k] = FeedforwardProblem(mean_path, schema, k, horizon, self._targets,
-                                                  self.config.rate_limits, self.input_coupling)
-        for pr in self.problems.values():
-            for qt in pr.qualities:
-                if qt.target.kind == "nominal" and self._y_nominal is None:
-                    raise ValueError(
-                        f"quality {qt.name!r} (stage {qt.stage}) has a 'nominal' target, which needs "
-                        "the line's nominal operating point (nominal_inputs)")
-        self._weights = {k: self._weight_vectors(pr) for k, pr in self.problems.items()}
+        d = describe(model, config, schema=schema, nominal_inputs=nominal_inputs,
+                     input_coupling=input_coupling)
+        self.description = d
+        self.config, self.schema, self.mean_path, self.version = d.config, d.schema, d.mean_path, d.version
+        self.input_coupling = d.input_coupling
+        self.problems: dict[int, FeedforwardProblem] = d.problems
+        self._targets, self._nominal, self._y_nominal = d.targets, d.nominal, d.y_nominal
+        self._weights = d.weights
         self._lock = threading.Lock()
         self._local = threading.local()
-        self._protos: dict[int, FastEvaluator] = {}
-        self._mean: MeanPathEvaluator | None = None
-        self._nlp_libs: dict[int, Path | None] = {}
+        self._protos: dict = {}
+        self._mean = None
+        self._nlp_libs: dict[int, Path] = {}
         self.build_info: BuildInfo | None = None
 
     # --- model evaluation (numpy reference path) -------------------------------------------
@@ -156,8 +159,7 @@ class FeedforwardController:
     def propagate(self, k: int, h_prev: np.ndarray | None, x: dict[str, float]) -> np.ndarray:
         """Latent mean after stage k (1-based) from the upstream one and stage k's measured
         inputs (physical units; exactly the stage's inputs, each in its physical range)."""
-        self.schema.check_inputs(k, x)
-        xv = np.array([float(x[n]) for n in self.schema.stage(k).input_names])
+        xv = self.schema.input_vector(k, x)
         if k == 1:
             if h_prev is not None:
                 raise ValueError("stage 1 starts the chain: h_prev must be None")
@@ -209,65 +211,38 @@ class FeedforwardController:
         return self.build_info
 
     def _build(self) -> BuildInfo:
+        """generate → compile → load (the pipeline's public steps), uncompiled without a
+        compiler."""
         t0 = time.perf_counter()
-        cfg = self.config
-        solver = cfg.solver
-        problems = {k: pr for k, pr in self.problems.items() if pr.n_z > 0}
-        key = directory = None
-        reused: dict[str, bool] = {}
-        compiled = False
-        want_compile = cfg.compile and solver in ("fast", "ipopt_compiled")
-        if want_compile and problems:
+        cfg, d = self.config, self.description
+        units = d.units() if cfg.compile else []
+        src = lib = native = None
+        if units:
             cc = cfg.resolved_compiler()
+            cache = cfg.resolved_cache_dir()
             try:
-                cc_id = compiler_version(cc)
+                compiler_version(cc)  # fail early and clearly, before generating anything
                 flags = compiler_flags(cc, cfg.isa)
-                structure = {"problems": [pr.structure() for pr in problems.values()],
-                             "hessian": cfg.hessian}
-                key, manifest = formulation_key(self.mean_path.to_arrays(), self.schema.to_json(),
-                                                structure, cc_id, flags)
-                directory = cfg.resolved_cache_dir() / key
-                if solver == "fast":
-                    so, reused["fast"] = ensure_library(
-                        directory, "fast",
-                        lambda: fast_library_functions(problems, self.mean_path, cfg.hessian),
-                        cc, manifest)
-                    self._protos = {k: FastEvaluator(pr, f"ff_k{k}", library=so)
-                                    for k, pr in problems.items()}
-                    self._mean = MeanPathEvaluator(so, self.mean_path)
+                src = generate(d, cache, units)
+                lib = compile_library(src, cc, flags)
+                if "fast" in units:
                     try:
-                        native = load_native_newton(ensure_source_library(
-                            cfg.resolved_cache_dir(), Path(__file__).with_name("newton.c"), cc,
-                            flags))
+                        native = ensure_source_library(cache, Path(__file__).with_name("newton.c"),
+                                                       cc, flags)
                     except (CompilerUnavailable, OSError) as e:
                         log.warning("native Newton loop unavailable (%s): the compiled functions are "
                                     "driven from Python (slower, same results)", e)
-                        native = None
-                    for ev in self._protos.values():
-                        if native is not None and ev.native_capable():
-                            ev.native = native
-                else:
-                    for k, pr in problems.items():
-                        so, reused[f"nlp_k{k}"] = ensure_library(
-                            directory, f"nlp_k{k}", lambda pr=pr: nlp_dependencies(pr), cc, manifest)
-                        self._nlp_libs[k] = so
-                compiled = True
             except CompilerUnavailable as e:
                 log.warning("solver compilation unavailable (%s): using uncompiled CasADi functions "
                             "(slower, same results)", e)
-                self._nlp_libs.clear()
-                self._protos.clear()
-                self._mean = None
-        # uncompiled evaluators where none was compiled: the fast path without a compiler and
-        # deviations for IPOPT (a call may ask for either solver); stages with nothing
-        # controllable downstream need only the deviations
-        for k, pr in self.problems.items():
-            if k not in self._protos:
-                self._protos[k] = FastEvaluator(pr, f"ff_k{k}", library=None,
-                                                hessian=cfg.hessian if pr.n_z > 0 else None)
-        info = BuildInfo(key, directory, compiled, reused, time.perf_counter() - t0)
+                src = lib = None
+        ev = load(d, lib, native_newton=native)
+        self._protos, self._mean, self._nlp_libs = ev.fast, ev.mean, ev.nlp
+        info = BuildInfo(lib.key if lib else None, lib.directory if lib else None, lib is not None,
+                         dict(lib.reused) if lib else {}, time.perf_counter() - t0,
+                         src.directory if src else None)
         log.info("controller built: solver=%s compiled=%s key=%s reused=%s in %.2f s",
-                 solver, compiled, key, reused, info.build_s)
+                 cfg.solver, info.compiled, info.key, info.reused, info.build_s)
         return info
 
     def _thread_state(self) -> dict:
@@ -301,15 +276,35 @@ class FeedforwardController:
         """Plan ΔX for the downstream stages of a product that has passed stage k (1-based).
 
         ``h_k``: its latent mean after stage k.  ``nominal``: planned settings of downstream
-        stages (stage -> input -> value, physical units; missing ones from the line's
-        operating point).  ``tracked``: known values of tracked qualities at stages ≤ k
-        (e.g. {"l1": ...}, physical units; a stage-k one is predicted from h_k if absent).
-        ``previous``: the last commanded ΔX per stage (for rate limits).  ``deadline_s``:
-        wall-time budget (default: the config's).  ``solver`` overrides the config's
-        (``fast`` | ``ipopt`` | ``ipopt_compiled``).
+        stages (stage -> input -> value, physical units, each checked against the schema;
+        missing ones from the line's operating point).  ``tracked``: known values of tracked
+        qualities at stages ≤ k (e.g. {"l1": ...}, physical units; a stage-k one is
+        predicted from h_k if absent).  ``previous``: the last commanded ΔX per stage (for
+        rate limits).  ``deadline_s``: wall-time budget (default: the config's).  ``solver``
+        overrides the config's (``fast`` | ``ipopt`` | ``ipopt_compiled``).
         Bad arguments raise ValueError naming the field; solver trouble never raises.
         """
         t0 = time.perf_counter()
+        deadline, solver = self._solve_args(k, deadline_s, solver)
+        h_k = _finite_vector(h_k, self.mean_path.stages[k - 1].latent_dim,
+                             f"latent state of stage {k}")
+        pr = self.problems.get(k)
+        nom = self._nominal_for(pr, nominal) if pr is not None else None
+        return self._solve(k, h_k, nom, tracked, previous, deadline, solver, t0)
+
+    def solve_planned(self, k: int, h_k: np.ndarray, nominal: Mapping[int, np.ndarray],
+                      tracked: Mapping[str, float], *, previous: StageValues | None = None,
+                      deadline_s: float | None = None) -> FeedforwardResult:
+        """:meth:`solve` for a caller that holds checked values (the service), with the
+        config's solver: ``h_k`` this model's finite latent after stage k; ``nominal`` every
+        downstream stage's complete input vector (schema order and units, checked against
+        the schema); only ``tracked`` is checked here."""
+        t0 = time.perf_counter()
+        deadline, solver = self._solve_args(k, deadline_s, None)
+        return self._solve(k, h_k, nominal if k < self.n_stages else None, tracked, previous,
+                           deadline, solver, t0)
+
+    def _solve_args(self, k: int, deadline_s: float | None, solver: str | None) -> tuple[float, str]:
         deadline = self.config.deadline_s if deadline_s is None else float(deadline_s)
         if not deadline > 0:
             raise ValueError(f"deadline_s must be > 0, got {deadline_s}")
@@ -317,18 +312,27 @@ class FeedforwardController:
         solver = solver or self.config.solver
         if solver not in ("fast", "ipopt", "ipopt_compiled"):
             raise ValueError(f"unknown solver {solver!r}; use fast, ipopt or ipopt_compiled")
-        if k == self.n_stages or self.problems[k].n_z == 0:
-            h_k = _finite_vector(h_k, self.mean_path.stages[k - 1].latent_dim, f"latent state of stage {k}")
-            res = self._no_decisions(k, h_k, nominal, tracked, t0, deadline, solver)
-            return res
+        return deadline, solver
+
+    def _solve(self, k: int, h_k: np.ndarray, nom: Mapping[int, np.ndarray] | None,
+               tracked: Mapping[str, float] | None, previous: StageValues | None,
+               deadline: float, solver: str, t0: float) -> FeedforwardResult:
+        if k == self.n_stages:  # nothing downstream
+            elapsed = time.perf_counter() - t0
+            return FeedforwardResult(k, "optimal", False, elapsed <= deadline, 0, elapsed, 0.0,
+                                     solver=solver, message="no decision variables downstream")
         pr = self.problems[k]
-        h_k = _finite_vector(h_k, pr.latent_dim, f"latent state of stage {k}")
-        nom = self._nominal_for(pr, nominal)
         p = self._parameters(pr, h_k, nom, tracked)
-        lo_d, hi_d = pr.delta_bounds(nom, previous)
-        s = pr.scales
         self.build()
         ev = self._thread_state()["fast"][k]
+        if pr.n_z == 0:  # nothing controllable downstream: deviations only
+            d = _safe_vec(lambda: ev.dev(_EMPTY, p), pr.n_q)
+            elapsed = time.perf_counter() - t0
+            return FeedforwardResult(k, "optimal", False, elapsed <= deadline, 0, elapsed, 0.0,
+                                     pr, _EMPTY, _EMPTY, d, d, solver,
+                                     "no decision variables downstream")
+        lo_d, hi_d = pr.delta_bounds(nom, previous)
+        s = pr.scales
         zero = np.zeros(pr.n_z)
         t_end = t0 + deadline
         if (lo_d > hi_d).any():
@@ -363,67 +367,45 @@ class FeedforwardController:
             f = _safe(lambda: ev.f(zero, p))
         d0 = _safe_vec(lambda: ev.dev(zero, p), pr.n_q)
         d1 = d0 if not ok else _safe_vec(lambda: ev.dev(z, p), pr.n_q)
-        commands: StageValues = {ls: {} for ls in pr.stages if any(d.stage == ls for d in pr.decisions)}
-        setpoints: StageValues = {ls: {} for ls in commands}
-        for i, dec in enumerate(pr.decisions):
-            x0 = nom[dec.stage][dec.index]
-            commands[dec.stage][dec.name] = float(delta[i])
-            sp = x0 + float(delta[i])
-            if ok:  # never outside the absolute bounds, even by rounding
-                sp = min(max(sp, dec.bounds[0]), dec.bounds[1])
-            setpoints[dec.stage][dec.name] = float(sp)
+        x0 = np.array([nom[dec.stage][dec.index] for dec in pr.decisions])
+        setpoint = x0 + delta
+        if ok:  # never outside the absolute bounds, even by rounding
+            setpoint = np.clip(setpoint, pr.bounds_lo, pr.bounds_hi)
         elapsed = time.perf_counter() - t0
         return FeedforwardResult(
             stage=k, status=out.status,
             fallback=not ok, deadline_met=elapsed <= deadline, iterations=int(out.iterations),
             solve_s=elapsed, objective=f if f is not None and math.isfinite(f) else None,
-            delta=commands, setpoint=setpoints,
-            predicted_without=_by_stage(pr, d0), predicted_with=_by_stage(pr, d1),
-            solver=solver, message=out.message)
-
-    def _no_decisions(self, k, h_k, nominal, tracked, t0, deadline, solver) -> FeedforwardResult:
-        """Stage N (or nothing controllable downstream): no commands; deviations if any."""
-        pred: StageValues = {}
-        if k < self.n_stages:
-            pr = self.problems[k]
-            nom = self._nominal_for(pr, nominal)
-            p = self._parameters(pr, h_k, nom, tracked)
-            self.build()
-            ev = self._thread_state()["fast"][k]
-            pred = _by_stage(pr, _safe_vec(lambda: ev.dev(np.zeros(0), p), pr.n_q))
-        elapsed = time.perf_counter() - t0
-        return FeedforwardResult(k, "optimal", False, elapsed <= deadline, 0, elapsed, 0.0,
-                                 {}, {}, pred, pred, solver, "no decision variables downstream")
+            problem=pr, delta_vector=delta, setpoint_vector=setpoint,
+            deviation_without=d0, deviation_with=d1, solver=solver, message=out.message)
 
     # --- request -> NLP parameters -------------------------------------------------------------
     def _nominal_for(self, pr: FeedforwardProblem, nominal: StageValues | None) -> dict[int, np.ndarray]:
+        """Complete input vectors of the horizon's stages: `nominal`'s values (checked
+        against the schema) over the line's operating point."""
         nominal = nominal or {}
         for ls in nominal:
             if not isinstance(ls, int) or not pr.k < ls <= self.n_stages:
                 raise ValueError(f"nominal: stage {ls!r} is not downstream of stage {pr.k}")
         out = {}
         for ls in pr.stages:
-            names = self.schema.stage(ls).input_names
-            given = nominal.get(ls, {})
-            unknown = [n for n in given if n not in names]
-            if unknown:
-                raise ValueError(f"nominal stage {ls}: unknown inputs {unknown}; expected {names}")
-            vec = np.empty(len(names))
-            for i, n in enumerate(names):
-                if n in given:
-                    v = given[n]
-                    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-                        raise ValueError(f"nominal stage {ls}: {n} = {v!r} is not a finite number")
-                    vec[i] = float(v)
-                elif self._nominal is not None:
-                    vec[i] = self._nominal[ls - 1][i]
-                else:
-                    raise ValueError(f"nominal stage {ls}: {n} missing and the model has no nominal operating point")
-            out[ls] = vec
+            try:
+                given = self.schema.values(ls, nominal.get(ls, {}), exact=False)
+            except ValueRejected as e:
+                what = f"unknown inputs [{e.name!r}] ({e})" if e.reason == "unknown" else str(e)
+                raise ValueError(f"nominal stage {ls}: {what}") from None
+            absent = np.isnan(given)
+            if absent.any():
+                if self._nominal is None:
+                    n = self.schema.stage(ls).input_names[int(np.argmax(absent))]
+                    raise ValueError(f"nominal stage {ls}: {n} missing and the model has no "
+                                     "nominal operating point")
+                given[absent] = self._nominal[ls - 1][absent]
+            out[ls] = given
         return out
 
-    def _parameters(self, pr: FeedforwardProblem, h_k: np.ndarray, nom: dict[int, np.ndarray],
-                    tracked: dict[str, float] | None) -> np.ndarray:
+    def _parameters(self, pr: FeedforwardProblem, h_k: np.ndarray, nom: Mapping[int, np.ndarray],
+                    tracked: Mapping[str, float] | None) -> np.ndarray:
         tracked = tracked or {}
         for n, v in tracked.items():
             if n not in self._targets:
@@ -449,32 +431,8 @@ class FeedforwardController:
         q, r = self._weights[pr.k]
         return pr.pack(h_k, [nom[ls] for ls in pr.stages], tau, q, r)
 
-    def _weight_vectors(self, pr: FeedforwardProblem) -> tuple[np.ndarray, np.ndarray]:
-        cfg = self.config
-        qual = {q.name: q for st in self.schema.stages for q in st.qualities}
-        q = np.array([cfg.q_weights.get(t.name, qual[t.name].weight) for t in pr.qualities], float)
-        r = np.array([cfg.r_weights.get(d.name, cfg.r_default) for d in pr.decisions], float)
-        return q, r
-
-    def _nominal_predictions(self) -> list[np.ndarray] | None:
-        if self._nominal is None:
-            return None
-        ys, h = [], None
-        for k in range(self.n_stages):
-            h = self.mean_path.propagate_np(k, h, self._nominal[k])
-            ys.append(self.mean_path.predict_np(k, h))
-        return ys
-
 
 # --- helpers ------------------------------------------------------------------------------------
-def _by_stage(pr: FeedforwardProblem, d: np.ndarray) -> StageValues:
-    out: StageValues = {}
-    for qt, v in zip(pr.qualities, d, strict=True):
-        if math.isfinite(v):
-            out.setdefault(qt.stage, {})[qt.name] = float(v)
-    return out
-
-
 def _safe(fn) -> float | None:
     try:
         v = float(fn())
@@ -499,75 +457,3 @@ def _finite_vector(h, n: int, what: str) -> np.ndarray:
     if not np.isfinite(a).all():
         raise ValueError(f"{what} contains NaN or inf")
     return a
-
-
-def _check_model_matches_schema(mp: MeanPath, schema: StageSchema) -> None:
-    if mp.n_stages != schema.n_stages:
-        raise ValueError(f"model has {mp.n_stages} stages, schema {schema.n_stages}")
-    for k, (w, st) in enumerate(zip(mp.stages, schema.stages, strict=True), start=1):
-        if w.n_inputs != len(st.inputs) or w.n_qualities != len(st.qualities):
-            raise ValueError(
-                f"stage {k}: model has {w.n_inputs} inputs/{w.n_qualities} qualities, schema "
-                f"{len(st.inputs)}/{len(st.qualities)}")
-
-
-def _resolve_targets(schema: StageSchema, cfg: ControllerConfig) -> dict[str, QualityTarget]:
-    names = schema.quality_names
-    bad = [n for n in cfg.targets if n not in names]
-    if bad:
-        raise ValueError(f"controller config targets: unknown qualities {bad}; known {names}")
-    out = {}
-    for k, st in enumerate(schema.stages, start=1):
-        for q in st.qualities:
-            t = cfg.targets.get(q.name, q.target)
-            if t.kind == "track":
-                if t.quality not in names or schema.stage_of(t.quality) >= k:
-                    raise ValueError(
-                        f"controller config targets: {q.name} (stage {k}) cannot track {t.quality!r}: "
-                        "it must be a quality of an earlier stage")
-            out[q.name] = t
-    return out
-
-
-def _check_config_names(schema: StageSchema, cfg: ControllerConfig) -> None:
-    quals = set(schema.quality_names)
-    ctrl = {i.name for st in schema.stages for i in st.controllable}
-    for what, names, known in (("q_weights", cfg.q_weights, quals), ("r_weights", cfg.r_weights, ctrl),
-                               ("rate_limits", cfg.rate_limits, ctrl)):
-        bad = sorted(set(names) - known)
-        if bad:
-            raise ValueError(f"controller config {what}: unknown names {bad}; known {sorted(known)}")
-        neg = [n for n, v in names.items() if not (math.isfinite(v) and v >= 0)]
-        if neg or (what == "rate_limits" and any(v <= 0 for v in names.values())):
-            raise ValueError(f"controller config {what}: values must be finite and positive: {names}")
-
-
-def _check_coupling(schema: StageSchema, coupling) -> list[dict[str, dict[str, float]]] | None:
-    if not coupling:
-        return None
-    if len(coupling) != schema.n_stages:
-        raise ValueError(f"input_coupling: {len(coupling)} stages, the schema has {schema.n_stages}")
-    for k, (st, c) in enumerate(zip(schema.stages, coupling, strict=True), start=1):
-        ctrl = {i.name for i in st.controllable}
-        for dep, gains in c.items():
-            if dep not in st.input_names or dep in ctrl or not set(gains) <= ctrl:
-                raise ValueError(f"input_coupling stage {k}: {dep!r} <- {sorted(gains)} is not "
-                                 "a measured input following controllable inputs of that stage")
-            if not all(math.isfinite(float(v)) for v in gains.values()):
-                raise ValueError(f"input_coupling stage {k}: gains of {dep!r} must be finite")
-    return [{d: {c: float(v) for c, v in g.items()} for d, g in st.items()} for st in coupling]
-
-
-def _nominal_vectors(schema: StageSchema, nominal_inputs) -> list[np.ndarray] | None:
-    if nominal_inputs is None:
-        return None
-    if len(nominal_inputs) != schema.n_stages:
-        raise ValueError(f"nominal_inputs: {len(nominal_inputs)} stages, the schema has {schema.n_stages}")
-    out = []
-    for k, vals in enumerate(nominal_inputs, start=1):
-        try:
-            schema.check_inputs(k, dict(vals))
-        except SchemaError as e:
-            raise ValueError(f"nominal operating point: {e}") from None
-        out.append(np.array([float(vals[n]) for n in schema.stage(k).input_names]))
-    return out

@@ -113,6 +113,11 @@ class FeedforwardProblem:
         self.n_p = self.latent_dim + sum(self.n_inputs) + 2 * self.n_q + self.n_z
         self.scales = np.array([d.scale for d in self.decisions])  # s_i, input units
         self.scales.setflags(write=False)
+        # absolute admissible set points of the decisions, inputs' units
+        self.bounds_lo = np.array([d.bounds[0] for d in self.decisions], float)
+        self.bounds_hi = np.array([d.bounds[1] for d in self.decisions], float)
+        self.bounds_lo.setflags(write=False)
+        self.bounds_hi.setflags(write=False)
 
     # --- structure, for cache keys -------------------------------------------------------
     def structure(self) -> dict:

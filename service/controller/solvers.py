@@ -52,8 +52,8 @@ def fast_functions(problem: FeedforwardProblem, prefix: str,
 def fast_library_functions(problems: dict[int, FeedforwardProblem], mp: MeanPath,
                            hessian: str) -> list[ca.Function]:
     """Everything the fast library holds: each stage's OCP functions (``ff_k<k>_*``) and
-    the mean path's (``mp_k<k>``) for the stage posts.  Defined here, among the generators
-    hashed into the formulation key, so a change to the list never reuses a stale library."""
+    the mean path's (``mp_k<k>``) for the stage posts (the ``fast`` unit of
+    :mod:`.pipeline`)."""
     return [fn for k, pr in problems.items()
             for fn in fast_functions(pr, f"ff_k{k}", hessian)] + mean_path_functions(mp)
 
