@@ -41,7 +41,7 @@ import casadi as ca
 import numpy as np
 from koopline.model_store.dataset import sha256_file
 from koopline.model_store.mean_path import MeanPath, MeanPathFunctions
-from koopline.model_store.schema import StageSchema, validation_summary
+from koopline.model_store.schema import SchemaError, StageSchema, validation_summary
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 __all__ = [
@@ -215,14 +215,10 @@ def _check_consistency(schema: StageSchema, mp: MeanPath, nominal: list[dict[str
     if len(nominal) != schema.n_stages:
         raise BundleError(f"nominal_inputs has {len(nominal)} stages, schema has {schema.n_stages}")
     for k, (st, nom) in enumerate(zip(schema.stages, nominal, strict=True), start=1):
-        if set(nom) != set(st.input_names):
-            raise BundleError(
-                f"nominal_inputs of stage {k} ({st.name}) has {sorted(nom)}, expected exactly "
-                f"{st.input_names}"
-            )
-        for name, v in nom.items():
-            if not np.isfinite(v):
-                raise BundleError(f"nominal_inputs: {name} = {v} is not finite")
+        try:
+            schema.values(k, nom)
+        except SchemaError as e:
+            raise BundleError(f"nominal_inputs of stage {k} ({st.name}): {e}") from None
 
 
 def _check_coupling(schema: StageSchema, coupling: list[dict[str, dict[str, float]]]) -> None:
