@@ -58,7 +58,7 @@ class FeedforwardResult:
     infeasible (then setpoint = nominal: no change).  Otherwise every setpoint lies inside
     its absolute bounds and every |delta| within max_delta (and the rate limit around
     ``previous``).  ``objective`` is unit-free (None if not finite).  ``solve_s`` is the
-    wall time of the whole call, s.
+    wall time of the whole call, s (less the one-time build when the controller was cold).
     """
 
     stage: int
@@ -323,7 +323,10 @@ class FeedforwardController:
                                      solver=solver, message="no decision variables downstream")
         pr = self.problems[k]
         p = self._parameters(pr, h_k, nom, tracked)
-        self.build()
+        if self.build_info is None:  # a cold controller: its one-time build is no part of
+            tb = time.perf_counter()  # the solve's time or deadline
+            self.build()
+            t0 += time.perf_counter() - tb
         ev = self._thread_state()["fast"][k]
         if pr.n_z == 0:  # nothing controllable downstream: deviations only
             d = _safe_vec(lambda: ev.dev(_EMPTY, p), pr.n_q)
