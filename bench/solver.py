@@ -20,11 +20,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from koopline.service.controller import ControllerConfig, FeedforwardController
+from koopline.service.controller.solvers import IpoptSolver
 from tqdm import tqdm
-
-from .config import ControllerConfig
-from .controller import FeedforwardController
-from .solvers import IpoptSolver
 
 __all__ = ["BenchCase", "run_solver_bench", "write_results"]
 
