@@ -60,7 +60,7 @@ BENCH_TOKENS := KOOPLINE_API_TOKENS=bench-$$($(PY) -c "import secrets; print(sec
 bench: venv services data loadgen
 	$(PY) -m koopline sim bench
 	$(PY) -m koopline model train-reference
-	$(PY) -m koopline model evaluate
+	$(PY) -m koopline model evaluate --preset r2r --train data/r2r/train --test data/r2r/test
 	$(PY) -m koopline controller bench -n 1000
 	$(BENCH_TOKENS) KOOPLINE_ACCESS_LOG=false $(PY) -m koopline loadtest --spawn --rate 300 --duration 60 --grpc-client native --out bench/results/service.json
 	$(PY) -m koopline loadtest --floor --rate 300 --duration 60 --grpc 127.0.0.1:50061 --out bench/results/grpc_floor.json

@@ -20,6 +20,7 @@ def build_parser() -> argparse.ArgumentParser:
     import koopline.demo as koopline_demo
     from koopline.bench import cli as bench_cli
     from koopline.model_store import cli as model_cli
+    from koopline.model_store import line_cli
     from koopline.service import cli as service_cli
     from koopline.simulator import cli as sim_cli
 
@@ -31,6 +32,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
     sim_group = sim_cli.register(sub)
     model_cli.register(sub)
+    line_cli.register(sub)
     service_cli.register(sub)
     bench_cli.register(sub, sim_group)
     koopline_demo.register(sub)

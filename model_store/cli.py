@@ -59,7 +59,7 @@ def _cmd_train(args) -> int:
     train = load_dataset(args.data, args.schema, check_ranges=not args.no_range_check)
     test = load_dataset(args.test, train.schema) if args.test else None
     res = train_bundle(train, args.out, kind=args.kind, seed=args.seed, overrides=overrides,
-                       test=test, version=args.version)
+                       test=test, version=args.version, preset=args.preset)
     print(f"bundle written to {res.bundle_path} ({res.fit_seconds:.1f} s, {res.epochs} epochs)")
     if args.publish:
         reg = _registry(args)
@@ -75,7 +75,7 @@ def _cmd_train_reference(args) -> int:
     from koopline.model_store.training import train_reference
 
     versions = train_reference(args.train, args.test, _registry(args), args.results,
-                               _overrides(args))
+                               _overrides(args), preset=args.preset)
     for kind, v in versions.items():
         print(f"{kind}: {v}")
     print(f"active: {versions['sdk']}")
@@ -85,7 +85,7 @@ def _cmd_train_reference(args) -> int:
 def _cmd_evaluate(args) -> int:
     from koopline.model_store.dataset import load_dataset
     from koopline.model_store.evaluate import MODELS, evaluate, plot_predictions, write_report
-    from koopline.model_store.training import R2R_SDK_DEFAULTS
+    from koopline.model_store.training import recipe
 
     models = [m.strip() for m in args.models.split(",") if m.strip()]
     unknown = [m for m in models if m not in MODELS]
@@ -95,15 +95,34 @@ def _cmd_evaluate(args) -> int:
         raise ValueError("--seeds must be ≥ 1")
     train = load_dataset(args.train, args.schema)
     test = load_dataset(args.test, train.schema)
-    overrides = {**R2R_SDK_DEFAULTS, **_overrides(args)}
+    overrides = recipe(args.preset, _overrides(args))
     keep: dict = {}
     report = evaluate(train, test, models, range(args.seeds), overrides, keep=keep)
     extra = {"train": str(args.train), "test": str(args.test), "n_train": len(train),
-             "n_test": len(test), "sdk_config": overrides}
+             "n_test": len(test), "preset": args.preset, "sdk_config": overrides}
     jpath, mpath = write_report(report, args.out, extra=extra, name=args.name)
     png = plot_predictions(test, keep, Path(args.out) / f"{args.name}_fig4.png")
     print(mpath.read_text())
     print(f"wrote {jpath}, {mpath}, {png}")
+    return 0
+
+
+def _cmd_score(args) -> int:
+    from koopline.model_store.bundle import Bundle
+    from koopline.model_store.dataset import load_dataset
+    from koopline.model_store.scoring import score_bundle, score_table
+
+    path = Path(args.bundle)
+    bundle = Bundle.open(path) if path.is_dir() else _registry(args).open(args.bundle)
+    data = load_dataset(args.data, args.schema or bundle.schema,
+                        check_ranges=not args.no_range_check)
+    report = score_bundle(bundle, data)
+    print(score_table(report))
+    if args.json:
+        out = Path(args.json)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(report, indent=2) + "\n")
+        print(f"wrote {out}")
     return 0
 
 
@@ -164,7 +183,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                        help="bundle store directory (default: $KOOPLINE_MODEL_STORE or model_store/bundles)")
         return q
 
-    def with_sdk_settings(q):
+    def with_sdk_settings(q, default_preset="default"):
+        from koopline.model_store.training import PRESETS
+
+        q.add_argument("--preset", choices=sorted(PRESETS), default=default_preset,
+                       help=f"training recipe (default: {default_preset}; 'default' = SDKConfig's "
+                       "defaults, 'r2r' = the R2R reference settings); the options below go on top")
         q.add_argument("--config", help="JSON file of SDK settings (see model_store.sdk.SDKConfig)")
         q.add_argument("--set", action="append", metavar="KEY=VALUE",
                        help="one SDK setting, e.g. --set latent_dim=20 (repeatable)")
@@ -185,23 +209,36 @@ def register(sub: argparse._SubParsersAction) -> None:
     q.set_defaults(func=_cmd_train)
 
     q = with_registry(msub.add_parser(
-        "train-reference", help="train, publish and activate the reference R2R bundles (sdk, linear)"))
-    q.add_argument("--train", type=Path, default=Path("data/r2r/train"))
-    q.add_argument("--test", type=Path, default=Path("data/r2r/test"))
+        "train-reference", help="R2R only: train, publish and activate the reference R2R bundles "
+        "(sdk, linear) with preset r2r"))
+    q.add_argument("--train", type=Path, default=Path("data/r2r/train"),
+                   help="R2R training campaign (default: data/r2r/train)")
+    q.add_argument("--test", type=Path, default=Path("data/r2r/test"),
+                   help="R2R test trials (default: data/r2r/test)")
     q.add_argument("--results", type=Path, default=Path("bench/results"), help="where training.json goes")
-    with_sdk_settings(q)
+    with_sdk_settings(q, default_preset="r2r")
     q.set_defaults(func=_cmd_train_reference)
 
     q = msub.add_parser("evaluate", help="Table-1 comparison of all models over several seeds")
-    q.add_argument("--train", type=Path, default=Path("data/r2r/train"))
-    q.add_argument("--test", type=Path, default=Path("data/r2r/test"))
+    q.add_argument("--train", type=Path, required=True, help="training dataset (directory or .parquet/.csv)")
+    q.add_argument("--test", type=Path, required=True, help="held-out dataset (directory or .parquet/.csv)")
     q.add_argument("--schema", type=Path)
-    q.add_argument("--models", default="sdk,ann,rf,linear,hybrid")
+    q.add_argument("--models", default="sdk,ann,rf,linear,hybrid",
+                   help="comma-separated (hybrid: the R2R physics model, R2R only; skipped on other lines)")
     q.add_argument("--seeds", type=int, default=10)
     q.add_argument("--out", type=Path, default=Path("bench/results"))
     q.add_argument("--name", default="prediction", help="report file stem")
     with_sdk_settings(q)
     q.set_defaults(func=_cmd_evaluate)
+
+    q = with_registry(msub.add_parser(
+        "score", help="score a bundle on a dataset: RMSE per quality and trial (no retraining)"))
+    q.add_argument("bundle", help="bundle directory, or a version in the registry")
+    q.add_argument("--data", required=True, type=Path, help="dataset directory or .parquet/.csv file")
+    q.add_argument("--schema", type=Path, help="stage schema JSON (default: the bundle's)")
+    q.add_argument("--json", type=Path, help="also write the scores as JSON to this file")
+    q.add_argument("--no-range-check", action="store_true", help="accept values outside physical ranges")
+    q.set_defaults(func=_cmd_score)
 
     q = with_registry(msub.add_parser("list", help="list published bundles (* = active)"))
     q.set_defaults(func=_cmd_list)

@@ -9,13 +9,15 @@ says which column and row break a rule.
 from __future__ import annotations
 
 import hashlib
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from koopline.model_store.schema import SchemaError, StageSchema
 
-__all__ = ["DatasetError", "LineDataset", "load_dataset", "sha256_file"]
+__all__ = ["ColumnProblem", "DatasetError", "LineDataset", "column_problems", "find_data_file",
+           "load_dataset", "read_table", "sha256_file"]
 
 DATA_FILES = ("dataset.parquet", "dataset.csv")
 
@@ -63,40 +65,11 @@ class LineDataset:
                      source: str = "data", fingerprint: str = "",
                      check_ranges: bool = True) -> LineDataset:
         """Build from named columns (e.g. a table read from disk), with every check."""
-        missing = [n for n in [*schema.input_names, *schema.quality_names] if n not in columns]
-        if missing:
-            raise DatasetError(
-                f"{source}: columns {missing} of schema {schema.line!r} are missing; found "
-                f"{sorted(columns)}"
-            )
-        arrays: dict[str, np.ndarray] = {}
-        n = None
-        for name in [*schema.input_names, *schema.quality_names]:
-            col = np.asarray(columns[name])
-            if col.dtype.kind not in "iuf":
-                raise DatasetError(f"{source}: column {name!r} is not numeric (dtype {col.dtype})")
-            col = col.astype(np.float64)
-            bad = ~np.isfinite(col)
-            if bad.any():
-                raise DatasetError(
-                    f"{source}: column {name!r} has {int(bad.sum())} NaN/inf values (first at row "
-                    f"{int(np.argmax(bad))})"
-                )
-            if check_ranges:
-                var = next(v for st in schema.stages for v in [*st.inputs, *st.qualities]
-                           if v.name == name)
-                lo, hi = var.physical_range
-                out = (col < lo) | (col > hi)
-                if out.any():
-                    i = int(np.argmax(out))
-                    raise DatasetError(
-                        f"{source}: column {name!r} has {int(out.sum())} values outside the "
-                        f"physical range [{lo}, {hi}] {var.unit} (row {i}: {col[i]}); wrong units?"
-                    )
-            arrays[name] = col
-            n = len(col) if n is None else n
-        if not n:
-            raise DatasetError(f"{source}: no rows")
+        for problem in column_problems(schema, columns, check_ranges=check_ranges):
+            raise DatasetError(f"{source}: {problem.message}")
+        arrays = {name: np.asarray(columns[name]).astype(np.float64)
+                  for name in [*schema.input_names, *schema.quality_names]}
+        n = len(next(iter(arrays.values())))
         ids = np.asarray(columns[schema.id_column]) if schema.id_column in columns else np.arange(n)
         groups = None
         if schema.group_column and schema.group_column in columns:
@@ -104,6 +77,51 @@ class LineDataset:
         X = [np.column_stack([arrays[v] for v in st.input_names]) for st in schema.stages]
         Y = [np.column_stack([arrays[v] for v in st.quality_names]) for st in schema.stages]
         return cls(schema, X, Y, ids, groups, fingerprint, source)
+
+
+@dataclass(frozen=True)
+class ColumnProblem:
+    """One way a table breaks its schema: the column (and first row) concerned."""
+
+    column: str | None
+    message: str
+    rows: tuple[int, ...] = ()
+
+
+def column_problems(schema: StageSchema, columns: dict[str, np.ndarray], *,
+                    check_ranges: bool = True, max_rows: int = 5) -> Iterator[ColumnProblem]:
+    """Every problem of `columns` against `schema`, column by column (missing, not numeric,
+    NaN/inf, outside the physical range; up to `max_rows` offending rows each)."""
+    missing = [n for n in [*schema.input_names, *schema.quality_names] if n not in columns]
+    if missing:
+        yield ColumnProblem(None, f"columns {missing} of schema {schema.line!r} are missing; "
+                            f"found {sorted(columns)}")
+    n = None
+    for st in schema.stages:
+        for var in [*st.inputs, *st.qualities]:
+            if var.name not in columns:
+                continue
+            col = np.asarray(columns[var.name])
+            n = len(col) if n is None else n
+            if col.dtype.kind not in "iuf":
+                yield ColumnProblem(var.name, f"column {var.name!r} is not numeric (dtype {col.dtype})")
+                continue
+            col = col.astype(np.float64)
+            bad = np.flatnonzero(~np.isfinite(col))
+            if len(bad):
+                yield ColumnProblem(var.name, f"column {var.name!r} has {len(bad)} NaN/inf values "
+                                    f"(first at row {int(bad[0])})", tuple(bad[:max_rows].tolist()))
+            if check_ranges:
+                lo, hi = var.physical_range
+                out = np.flatnonzero((col < lo) | (col > hi))
+                if len(out):
+                    i = int(out[0])
+                    yield ColumnProblem(
+                        var.name, f"column {var.name!r} has {len(out)} values outside the physical "
+                        f"range [{lo}, {hi}] {var.unit} (row {i}: {col[i]}); wrong units?",
+                        tuple(out[:max_rows].tolist()))
+    if n == 0:
+        yield ColumnProblem(None, "no rows")
 
 
 def sha256_file(path: Path) -> str:
@@ -115,7 +133,9 @@ def sha256_file(path: Path) -> str:
     return h.hexdigest()
 
 
-def _read_table(path: Path) -> dict[str, np.ndarray]:
+def read_table(path: str | Path) -> dict[str, np.ndarray]:
+    """The columns of a .parquet or .csv file, by name."""
+    path = Path(path)
     try:
         if path.suffix == ".parquet":
             import pyarrow.parquet as pq
@@ -134,6 +154,20 @@ def _read_table(path: Path) -> dict[str, np.ndarray]:
     return {name: table.column(name).to_numpy(zero_copy_only=False) for name in table.column_names}
 
 
+def find_data_file(path: str | Path) -> Path:
+    """The table of a dataset: `path` itself (a .parquet/.csv file) or the dataset.parquet
+    (else dataset.csv) in directory `path`."""
+    path = Path(path)
+    if path.is_dir():
+        files = [path / f for f in DATA_FILES if (path / f).is_file()]
+        if not files:
+            raise DatasetError(f"{path}: no {' or '.join(DATA_FILES)} in this directory")
+        return files[0]
+    if path.is_file():
+        return path
+    raise DatasetError(f"dataset {path} does not exist")
+
+
 def load_dataset(path: str | Path, schema: StageSchema | str | Path | None = None, *,
                  check_ranges: bool = True) -> LineDataset:
     """Load a dataset directory or file.
@@ -143,16 +177,8 @@ def load_dataset(path: str | Path, schema: StageSchema | str | Path | None = Non
     stage layout; otherwise a :class:`DatasetError` says how they differ.
     """
     path = Path(path)
-    if path.is_dir():
-        files = [path / f for f in DATA_FILES if (path / f).is_file()]
-        if not files:
-            raise DatasetError(f"{path}: no {' or '.join(DATA_FILES)} in this directory")
-        data_file = files[0]
-        beside = path / "schema.json"
-    elif path.is_file():
-        data_file, beside = path, path.parent / "schema.json"
-    else:
-        raise DatasetError(f"dataset {path} does not exist")
+    data_file = find_data_file(path)
+    beside = (path if path.is_dir() else path.parent) / "schema.json"
     try:
         own = StageSchema.load(beside) if beside.is_file() else None
         if schema is None:
@@ -171,6 +197,6 @@ def load_dataset(path: str | Path, schema: StageSchema | str | Path | None = Non
                 f"{path}: the given schema ({schema.line!r}) does not match the dataset's own "
                 f"schema.json ({own.line!r}): stages {b} vs {a}"
             )
-    cols = _read_table(data_file)
+    cols = read_table(data_file)
     return LineDataset.from_columns(schema, cols, source=str(data_file),
                                     fingerprint=sha256_file(data_file), check_ranges=check_ranges)

@@ -525,15 +525,20 @@ class SDKRegressor:
 
 def export_bundle(model: SDKRegressor, dest, *, data_fingerprint: str = "", metrics: dict | None = None,
                   version: str | None = None, nominal_inputs: list[dict[str, float]] | None = None,
-                  input_coupling: list[dict[str, dict[str, float]]] | None = None):
+                  input_coupling: list[dict[str, dict[str, float]]] | None = None,
+                  recipe: dict | None = None):
     """Write `model` as a bundle of kind ``sdk``: the mean path plus the full torch state
-    (``sdk_state.npz``) so the model can be reloaded for analysis or retraining."""
+    (``sdk_state.npz``) so the model can be reloaded for analysis or retraining.  `recipe`
+    (``{"preset": name, "settings": {...}}``, see model_store.training) goes into the
+    manifest's ``training.recipe``."""
     from koopline.model_store.bundle import write_bundle
 
     model._require_fitted()
     training = {"config": model.config.model_dump(), "epochs": len(model.history_),
                 "best_epoch": model.best_epoch_, "fit_seconds": model.fit_seconds_,
                 "final": model.history_[-1] if model.history_ else None}
+    if recipe is not None:
+        training["recipe"] = recipe
     return write_bundle(dest, schema=model.schema, mean_path=model.to_mean_path(), kind=model.kind,
                         nominal_inputs=nominal_inputs, training=training,
                         data_fingerprint=data_fingerprint, metrics=metrics,
