@@ -74,7 +74,7 @@ def _range(col: np.ndarray, margin: float) -> list[float]:
     span = hi - lo if hi > lo else max(abs(hi), 1e-12)
     lo, hi = lo - margin * span, hi + margin * span
     step = 10.0 ** (math.floor(math.log10(span)) - 2)
-    return [math.floor(lo / step) * step, math.ceil(hi / step) * step]
+    return [float(f"{math.floor(lo / step) * step:.12g}"), float(f"{math.ceil(hi / step) * step:.12g}")]
 
 
 def _group(columns: dict[str, np.ndarray], stage_pattern: str, is_quality) -> tuple[

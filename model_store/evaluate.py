@@ -127,7 +127,7 @@ def evaluate(train: LineDataset, test: LineDataset, models: tuple[str, ...] | li
     scale = Normaliser.fit(train.X, train.Y).y_std
     report = EvaluationReport(list(normalised_rmse(train.Y, train, scale)), list(seeds))
     jobs = [(m, s) for m in models for s in (list(seeds)[:1] if m == "linear" else seeds)]
-    for name, seed in tqdm(jobs, desc="evaluate", disable=not progress):
+    for name, seed in tqdm(jobs, desc="evaluate", disable=None if progress else True):
         try:
             model = make_model(name, train.schema, seed, sdk_overrides)
         except ValueError as e:

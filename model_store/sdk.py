@@ -362,7 +362,7 @@ class SDKRegressor:
         xv = [x[val] for x in Xn]
         yv = [y[val] for y in Yn]
         best, best_state, since = float("inf"), None, 0
-        bar = tqdm(range(c.max_epochs), desc=f"SDK {label}", disable=not c.progress, leave=False,
+        bar = tqdm(range(c.max_epochs), desc=f"SDK {label}", disable=None if c.progress else True, leave=False,
                    mininterval=0.5)
         for epoch in bar:
             net.train()

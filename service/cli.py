@@ -17,6 +17,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 _SERVE_FLAGS = (
     "host", "http_port", "grpc_port", "model_store", "model_version", "state_backend",
     "redis_url", "latency_budget_ms", "auth", "log_level", "controller_config", "drain_s",
+    "advisory_lines",
 )
 
 
@@ -38,6 +39,8 @@ def _register_serve(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--controller-config", help="ControllerConfig file (.toml/.json)")
     p.add_argument("--auth", choices=["on", "off"], help="'off' runs open (logged loudly)")
     p.add_argument("--drain-s", type=float, help="not-ready seconds before stopping on SIGTERM")
+    p.add_argument("--advisory-lines", help="comma-separated line ids whose answers are marked "
+                   "advisory (recommendations; nothing else changes)")
     p.add_argument("--log-level", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     p.set_defaults(func=_serve)
 

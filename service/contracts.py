@@ -113,6 +113,9 @@ class MeasurementResponse(_Wire):
     solver: SolverReport
     deadline_met: bool = Field(description="the solve finished within the latency budget")
     fallback: bool = Field(description="ΔX = 0 was returned because the solve failed or timed out")
+    advisory: bool = Field(
+        default=False, description="the line runs in advisory mode (KOOPLINE_ADVISORY_LINES): "
+        "the commands are recommendations for an operator, not to be applied by the gateway")
 
 
 class ErrorBody(_Wire):

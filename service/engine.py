@@ -319,11 +319,12 @@ class ControlEngine:
     """Stage posts and product look-ups over a model slot and a state store (thread-safe)."""
 
     def __init__(self, slot: ModelSlot, store: StateStore, metrics: ServiceMetrics, *,
-                 lines: list[str] | None = None) -> None:
+                 lines: list[str] | None = None, advisory_lines: list[str] | None = None) -> None:
         self.slot = slot
         self.store = store
         self.metrics = metrics
         self._lines = set(lines) if lines else None
+        self._advisory = frozenset(advisory_lines or ())
 
     def line_accepted(self, line_id: str) -> bool:
         """Any line id when none are configured, else one of ``KOOPLINE_LINES``."""
@@ -480,7 +481,7 @@ class ControlEngine:
         resp = MeasurementResponse(
             product_id=pid, line_id=req.line_id, stage=k, model_version=model.version,
             timestamp=ts, commands=commands, predicted_deviation=deviation, solver=solver,
-            deadline_met=deadline_met, fallback=fallback)
+            deadline_met=deadline_met, fallback=fallback, advisory=req.line_id in self._advisory)
         result = PostResult(resp, None, False)
         record = StageRecord(
             stage=k, timestamp=ts, model_version=model.version,

@@ -59,7 +59,8 @@ class ServiceRuntime:
                               latency_budget_s=settings.latency_budget_ms / 1e3,
                               controller_config_path=settings.controller_config,
                               metrics=self.metrics)
-        self.engine = ControlEngine(self.slot, self.store, self.metrics, lines=settings.lines)
+        self.engine = ControlEngine(self.slot, self.store, self.metrics, lines=settings.lines,
+                                    advisory_lines=settings.advisory_lines)
         self.offload = settings.offload == "always" or (
             settings.offload == "auto" and settings.state_backend != "memory")
         self.draining = False

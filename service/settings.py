@@ -81,6 +81,11 @@ class ServiceSettings(BaseSettings):
         description="line ids accepted (comma-separated); default: any (each line id keeps "
         "its own latest reported settings)")
 
+    advisory_lines: Annotated[list[str], NoDecode] = Field(
+        default_factory=list,
+        description="line ids run in advisory mode (comma-separated): their answers are "
+        "marked advisory (the commands are recommendations); nothing else changes")
+
     # --- product state -------------------------------------------------------------------
     state_backend: Literal["memory", "redis"] = "memory"
     redis_url: str = "redis://127.0.0.1:6379/0"
@@ -107,6 +112,13 @@ class ServiceSettings(BaseSettings):
     @field_validator("api_tokens", mode="before")
     @classmethod
     def _split_tokens(cls, v):
+        if isinstance(v, str):
+            return [t.strip() for t in v.split(",") if t.strip()]
+        return v
+
+    @field_validator("advisory_lines", mode="before")
+    @classmethod
+    def _split_advisory(cls, v):
         if isinstance(v, str):
             return [t.strip() for t in v.split(",") if t.strip()]
         return v
