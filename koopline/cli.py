@@ -18,6 +18,7 @@ class CliError(Exception):
 
 def build_parser() -> argparse.ArgumentParser:
     import koopline.demo as koopline_demo
+    import koopline.shadow as koopline_shadow
     from koopline.bench import cli as bench_cli
     from koopline.model_store import cli as model_cli
     from koopline.model_store import line_cli
@@ -36,6 +37,7 @@ def build_parser() -> argparse.ArgumentParser:
     service_cli.register(sub)
     bench_cli.register(sub, sim_group)
     koopline_demo.register(sub)
+    koopline_shadow.register(sub)
     return p
 
 

@@ -22,6 +22,9 @@ _PARSE = {"p": -12, "n": -9, "u": -6, "µ": -6, "μ": -6, "m": -3, "c": -2, "k":
 _BASES = ("m", "s", "N", "Pa", "g", "A", "V", "W", "Hz", "J", "K", "m/s", "N/m", "L")
 
 
+_DIMENSIONLESS = ("", "1", "-")
+
+
 class Scale:
     """A display scale: ``shown = value * factor``, printed with ``unit``."""
 
@@ -65,7 +68,7 @@ def format_value(value: float, unit: str, typical: float | None = None, digits: 
     """One number with its (scaled) unit: ``format_value(2.1e-6, 'm') == '2.1 µm'``."""
     s = scale_for(unit, abs(value) if typical is None else typical)
     text = f"{s(value):.{digits}g}"
-    return f"{text} {s.unit}".rstrip()
+    return text if s.unit in _DIMENSIONLESS else f"{text} {s.unit}"
 
 
 def ratio_unit(num: str, den: str) -> str:

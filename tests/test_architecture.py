@@ -20,12 +20,16 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 AREAS = ("service", "model_store", "simulator", "bench", "koopline")
 RUNTIME = ("service", "model_store", "simulator")
-EDGES = ("koopline.cli", "koopline.demo", "koopline.serve_process", "koopline.bench")
+EDGES = ("koopline.cli", "koopline.demo", "koopline.serve_process", "koopline.bench",
+         "koopline.shadow")
 
 # torch-free modules of model_store that the simulator/service may read
 MODEL_STORE_TORCH_FREE = {"koopline.model_store.schema", "koopline.model_store.mean_path",
                           "koopline.model_store.bundle", "koopline.model_store.registry",
-                          "koopline.model_store.provenance", "koopline.model_store.settings"}
+                          "koopline.model_store.provenance", "koopline.model_store.settings",
+                          "koopline.model_store.dataset", "koopline.model_store.units",
+                          "koopline.model_store.drafting", "koopline.model_store.scoring",
+                          "koopline.model_store.evaluate"}
 
 
 def _files(area: str) -> list[Path]:
@@ -180,3 +184,18 @@ def test_importing_every_service_module_loads_no_torch():
 def test_model_store_readers_are_torch_free():
     assert _no_heavy_modules(sorted(m for m in MODEL_STORE_TORCH_FREE if (
         ROOT / m.removeprefix("koopline.").replace(".", "/")).with_suffix(".py").exists())) == ""
+
+
+def test_shadow_is_a_client_of_the_wire_contracts_only():
+    """`koopline shadow` talks to a service like a gateway: the service's contracts, the
+    torch-free line format and dataset readers, never the controller, the model or the plant."""
+    path = ROOT / "koopline" / "shadow.py"
+    bad = [m for p, m in _imports("koopline") if p == path and (
+        m.split(".")[0] in ("torch", "sklearn", "casadi")
+        or (_within(m, ["koopline.service"]) and not _within(m, ["koopline.service.contracts"])
+            and m != "koopline.service")
+        or (_within(m, ["koopline.model_store"]) and m != "koopline.model_store"
+            and not _within(m, MODEL_STORE_TORCH_FREE))
+        or _within(m, ["koopline.simulator", "koopline.bench"]))]
+    assert not bad, f"koopline.shadow imports beyond the wire contracts: {bad}"
+    assert _no_heavy_modules(["koopline.shadow"]) == "", "koopline.shadow loads torch"
