@@ -124,7 +124,9 @@ def _register_controller(sub: argparse._SubParsersAction) -> None:
         "the simulator's test trials; --synthetic uses a random R2R-sized model instead.")
     b.add_argument("--model-store", help="bundle registry (default: KOOPLINE_MODEL_STORE or model_store/bundles)")
     b.add_argument("--model-version", help="bundle version (default: the active one)")
-    b.add_argument("--data", default="data/r2r/test", help="test dataset directory (dataset.parquet)")
+    b.add_argument("--data", default="data/r2r/test",
+                   help="disturbance cases: a dataset directory or .parquet/.csv file of the served "
+                   "line (default: the R2R test trials, data/r2r/test)")
     b.add_argument("--synthetic", action="store_true", help="random model and cases (no bundle/data)")
     b.add_argument("-n", type=int, default=1000, help="number of solves per variant (default 1000)")
     b.add_argument("--config", help="ControllerConfig file (.json/.toml)")
@@ -153,9 +155,10 @@ def _controller_bench(args: argparse.Namespace) -> int:
 
         reg = Registry(args.model_store)
         model = reg.open(args.model_version) if args.model_version else reg.open_active()
+        from koopline.model_store.dataset import find_data_file
+
         data = Path(args.data)
-        if not (data / "dataset.parquet").is_file():
-            raise ValueError(f"{data}: no dataset.parquet (generate the test trials, or use --synthetic)")
+        find_data_file(data)  # a clear error before the solvers are built
     doc = run_solver_bench(model, n=args.n, dataset_dir=data, config=cfg,
                            cache_dir=Path(args.cache_dir) if args.cache_dir else None)
     js, md = write_results(doc, Path(args.out))

@@ -20,11 +20,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from koopline.service.controller.config import ControllerConfig
+from koopline.service.controller.controller import FeedforwardController
+from koopline.service.controller.solvers import IpoptSolver
 from tqdm import tqdm
-
-from .config import ControllerConfig
-from .controller import FeedforwardController
-from .solvers import IpoptSolver
 
 __all__ = ["BenchCase", "run_solver_bench", "write_results"]
 
@@ -45,9 +44,11 @@ class BenchCase:
 def real_cases(ctl: FeedforwardController, dataset_dir: Path, n: int) -> list[BenchCase]:
     """Products of the test trials after stages 1 .. N−1, measured l/t as tracked values;
     ``n`` evenly spaced among them."""
-    import pyarrow.parquet as pq
+    from koopline.model_store.dataset import find_data_file, read_table
 
-    rows = pq.read_table(dataset_dir / "dataset.parquet").to_pylist()
+    cols = read_table(find_data_file(dataset_dir))  # .parquet or .csv, file or directory
+    n_rows = len(next(iter(cols.values())))
+    rows = [{name: col[i] for name, col in cols.items()} for i in range(n_rows)]
     schema = ctl.schema
     cases = []
     for row in rows:
