@@ -110,3 +110,16 @@ def test_one_training_recipe_with_named_presets():
     assert set(PRESETS) == {"default", "r2r"}
     with pytest.raises(ValueError, match="unknown training preset 'nope'"):
         recipe("nope")
+
+
+def test_the_schema_reference_examples_are_valid_schemas():
+    import re
+    from pathlib import Path
+
+    from koopline.model_store.schema import StageSchema
+
+    page = (Path(__file__).resolve().parents[2] / "docs" / "schema.md").read_text()
+    blocks = re.findall(r"```json\n(.*?)```", page, re.S)
+    schemas = [StageSchema.from_json(b, source="docs/schema.md") for b in blocks]
+    assert [s.n_stages for s in schemas] == [2, 4]
+    assert any(q.target.kind == "track" for s in schemas for st in s.stages for q in st.qualities)
