@@ -20,6 +20,7 @@ import numpy as np
 from koopline.model_store.dataset import LineDataset
 from koopline.model_store.provenance import machine_info, timestamp
 from koopline.model_store.schema import StageSchema
+from koopline.model_store.units import scale_for
 
 __all__ = ["MODELS", "EvaluationReport", "deviation_keys", "deviation_sensitivities", "evaluate",
            "make_model", "r2r_physics_sensitivities",
@@ -188,17 +189,19 @@ def report_markdown(doc: dict) -> str:
     if s["deviation_error"]:
         first = next(iter(s["deviation_error"].values()))
         labs = list(first)
+        # one display scale per deviation (SI-prefixed from the quality's unit), by its true std
+        scales = {lab: scale_for(first[lab]["unit"], first[lab]["true_std"]) for lab in labs}
         lines += ["", "Error of the predicted tracked deviations (what the controller cancels), "
                   "physical units: RMSE mean ± std over seeds (in brackets: mean over seeds of "
                   "the max |error|); the header gives the std of the true deviation.", "",
                   "| model | " + " | ".join(
-                      f"{lab} [{first[lab]['unit']}] (std {first[lab]['true_std']:.1f})" for lab in labs)
-                  + " |",
+                      f"{lab} [{scales[lab].unit}] (std {scales[lab](first[lab]['true_std']):.3g})"
+                      for lab in labs) + " |",
                   "|---|" + "---|" * len(labs)]
         for m, per in s["deviation_error"].items():
             lines.append(f"| {m} | " + " | ".join(
-                f"{per[lab]['rmse_mean']:.2f} ± {per[lab]['rmse_std']:.2f} ({per[lab]['max_abs_mean']:.1f})"
-                for lab in labs) + " |")
+                f"{scales[lab](per[lab]['rmse_mean']):.3g} ± {scales[lab](per[lab]['rmse_std']):.2g} "
+                f"({scales[lab](per[lab]['max_abs_mean']):.3g})" for lab in labs) + " |")
     if "sdk" in s["models"]:
         behind = [f"{k} ({best[k]} {s['models'][best[k]][k]['rmse_mean']:.4f} vs sdk "
                   f"{s['models']['sdk'][k]['rmse_mean']:.4f})" for k in keys if best.get(k) != "sdk"]
@@ -231,20 +234,25 @@ def plot_predictions(test: LineDataset, preds: dict[str, list[np.ndarray]], path
     styles = {"sdk": ("tab:red", 1.3), "linear": ("tab:green", 0.7), "ann": ("tab:orange", 0.7),
               "rf": ("tab:purple", 0.7), "hybrid": ("tab:blue", 0.7)}
 
-    def draw(ax, truth, series):
-        ax.plot(idx, truth, color="k", lw=1.6, label="ground truth", zorder=2)
+    def draw(ax, truth, series, unit) -> str:
+        """Plot in the unit SI-prefixed to the series' variation; returns the unit shown."""
+        s = scale_for(unit, np.std(truth) if np.std(truth) > 0 else truth)
+        ax.plot(idx, s(truth), color="k", lw=1.6, label="ground truth", zorder=2)
         for m, v in series.items():
             c, lw = styles.get(m, (None, 0.7))
             # the SDK on top; the baselines thin and faint behind it
-            ax.plot(idx, v, color=c, lw=lw, label=m, alpha=1.0 if m == "sdk" else 0.6,
+            ax.plot(idx, s(v), color=c, lw=lw, label=m, alpha=1.0 if m == "sdk" else 0.6,
                     zorder=3 if m == "sdk" else 1)
+        return s.unit
     for ax, (title, k, j) in zip(axes.flat, panels, strict=False):
-        draw(ax, test.Y[k][idx, j], {m: p[k][idx, j] for m, p in preds.items()})
-        ax.set_title(f"{title} [{schema.stages[k].qualities[j].unit}]", fontsize=9)
+        unit = draw(ax, test.Y[k][idx, j], {m: p[k][idx, j] for m, p in preds.items()},
+                    schema.stages[k].qualities[j].unit)
+        ax.set_title(f"{title} [{unit}]", fontsize=9)
     for ax, (lab, k, j, sk, sj) in zip(list(axes.flat)[len(panels):], devs, strict=False):
-        draw(ax, test.Y[k][idx, j] - test.Y[sk][idx, sj],
-             {m: p[k][idx, j] - p[sk][idx, sj] for m, p in preds.items()})
-        ax.set_title(f"deviation {lab} [{schema.stages[k].qualities[j].unit}]", fontsize=9)
+        unit = draw(ax, test.Y[k][idx, j] - test.Y[sk][idx, sj],
+                    {m: p[k][idx, j] - p[sk][idx, sj] for m, p in preds.items()},
+                    schema.stages[k].qualities[j].unit)
+        ax.set_title(f"deviation {lab} [{unit}]", fontsize=9)
     for ax in list(axes.flat)[n:]:
         ax.set_visible(False)
     axes.flat[0].legend(fontsize=7, ncol=3)
