@@ -123,3 +123,27 @@ def test_the_schema_reference_examples_are_valid_schemas():
     schemas = [StageSchema.from_json(b, source="docs/schema.md") for b in blocks]
     assert [s.n_stages for s in schemas] == [2, 4]
     assert any(q.target.kind == "track" for s in schemas for st in s.stages for q in st.qualities)
+
+
+def test_cli_errors_are_one_clear_line_and_change_nothing(table, tmp_path, capsys):
+    from servicekit import free_port
+
+    from koopline.cli import main
+
+    data = write_table(table, tmp_path / "line.csv")
+    assert main(["line", "init", "--data", str(data)]) == 2
+    assert "say which columns are qualities" in capsys.readouterr().err
+    assert not (tmp_path / "schema.json").exists()
+    assert main(["line", "init", "--data", str(data), "--quality-pattern", QUALITY_PATTERN]) == 0
+    before = (tmp_path / "schema.json").read_text()
+    assert main(["line", "init", "--data", str(data), "--quality-pattern", "x$"]) == 2
+    assert "already exists: pass --force" in capsys.readouterr().err
+    assert (tmp_path / "schema.json").read_text() == before
+    assert main(["line", "check", str(tmp_path / "nope.json")]) == 1
+    assert "the schema file does not exist" in capsys.readouterr().out
+    port = free_port()
+    assert main(["shadow", "--service", f"http://127.0.0.1:{port}", "--data", str(data),
+                 "--out", str(tmp_path / "sh")]) == 2
+    assert f"cannot reach the service at http://127.0.0.1:{port}" in capsys.readouterr().err
+    assert not (tmp_path / "sh").exists()
+    assert main(["model", "score", str(tmp_path / "no-bundle"), "--data", str(data)]) == 2
