@@ -12,6 +12,7 @@ Torch-free; the logic lives in :mod:`koopline.model_store.drafting`.
 from __future__ import annotations
 
 import argparse
+import json
 from pathlib import Path
 
 __all__ = ["register"]
@@ -32,7 +33,11 @@ def _cmd_init(args) -> int:
         qualities=[q.strip() for q in args.qualities.split(",") if q.strip()] if args.qualities else None,
         id_column=args.id_column, group_column=args.group_column, margin=args.margin)
     out.parent.mkdir(parents=True, exist_ok=True)
-    schema.save(out)
+    doc = json.loads(schema.to_json())
+    for st in doc["stages"]:
+        for q in st["qualities"]:  # no target until the engineer names one (weight 0 meanwhile)
+            q.pop("target")
+    out.write_text(json.dumps(doc, indent=2) + "\n")
     for st in schema.stages:
         print(f"stage {st.name}: inputs {st.input_names}; qualities {st.quality_names}")
     for note in notes:

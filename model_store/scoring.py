@@ -76,18 +76,18 @@ def score_bundle(bundle: Bundle, data: LineDataset) -> dict:
 def score_table(doc: dict) -> str:
     """The scores as a plain-text table, in the schema's units (SI-prefixed)."""
     lines = [f"bundle {doc['bundle']} on {doc['data']} ({doc['n_products']} products)", ""]
-    head = f"{'quality':<24} {'RMSE':>12} {'nRMSE':>8} {'mean-predictor':>15} {'skill':>7}"
+    head = f"{'quality':<32} {'RMSE':>12} {'nRMSE':>8} {'mean-predictor':>15} {'skill':>7}"
     sections = [("overall", doc["overall"])] + [(f"{doc['group_column']} {t}", v)
                                                 for t, v in doc["trials"].items()]
     for title, sec in sections:
         lines += [f"[{title}]", head]
         for key, e in sec["qualities"].items():
             skill = "-" if e["skill"] is None else f"{e['skill']:.3f}"
-            lines.append(f"{key:<24} {format_value(e['rmse'], e['unit']):>12} "
+            lines.append(f"{key:<32} {format_value(e['rmse'], e['unit']):>12} "
                          f"{e['rmse_normalised']:>8.4f} "
                          f"{format_value(e['rmse_predict_mean'], e['unit']):>15} {skill:>7}")
         for lab, d in sec["deviations"].items():
-            lines.append(f"{'deviation ' + lab:<24} {format_value(d['rmse'], d['unit']):>12} "
+            lines.append(f"{'deviation ' + lab:<32} {format_value(d['rmse'], d['unit']):>12} "
                          f"{'':>8} {'true std ' + format_value(d['true_std'], d['unit']):>15}")
         lines.append("")
     lines.append("nRMSE: RMSE / the bundle's training std of the quality; mean-predictor: RMSE of "

@@ -86,7 +86,7 @@ def test_line_init_drafts_stages_and_leaves_the_engineering_to_the_user(line):
     every = [v for st in d["stages"] for v in [*st["inputs"], *st["qualities"]]]
     assert all(v["unit"] == "" for v in every)
     assert not any(v.get("controllable") for st in d["stages"] for v in st["inputs"])
-    assert all(q["weight"] == 0 for st in d["stages"] for q in st["qualities"])
+    assert all(q["weight"] == 0 and "target" not in q for st in d["stages"] for q in st["qualities"])
     # physical ranges from the data, widened by the margin
     data = foil_table(n_trials=3, per_trial=200, seed=1)
     for v in every:
