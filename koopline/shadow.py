@@ -273,7 +273,11 @@ def _png(fig) -> str:
 
 def _plots(run: ShadowRun) -> list[tuple[str, str]]:
     """(title, base64 PNG) of every figure of the report."""
-    import matplotlib
+    try:
+        import matplotlib
+    except ImportError:
+        raise ValueError("the shadow report's plots need matplotlib: pip install "
+                         "'koopline[shadow]'") from None
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
