@@ -18,8 +18,10 @@ class CliError(Exception):
 
 def build_parser() -> argparse.ArgumentParser:
     import koopline.demo as koopline_demo
+    import koopline.shadow as koopline_shadow
     from koopline.bench import cli as bench_cli
     from koopline.model_store import cli as model_cli
+    from koopline.model_store import line_cli
     from koopline.service import cli as service_cli
     from koopline.simulator import cli as sim_cli
 
@@ -31,9 +33,11 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
     sim_group = sim_cli.register(sub)
     model_cli.register(sub)
+    line_cli.register(sub)
     service_cli.register(sub)
     bench_cli.register(sub, sim_group)
     koopline_demo.register(sub)
+    koopline_shadow.register(sub)
     return p
 
 

@@ -244,11 +244,12 @@ class ControlEngine:
     """Stage posts and product look-ups over a model slot and a state store (thread-safe)."""
 
     def __init__(self, slot: ModelSlot, store: StateStore, metrics: ServiceMetrics, *,
-                 lines: list[str] | None = None) -> None:
+                 lines: list[str] | None = None, advisory_lines: list[str] | None = None) -> None:
         self.slot = slot
         self.store = store
         self.metrics = metrics
         self._lines = set(lines) if lines else None
+        self._advisory = frozenset(advisory_lines or ())
 
     # --- POST /stages/{k}/measurements ------------------------------------------------
     def post(self, k: int, req: MeasurementRequest, *, idempotency_key: str | None = None,
@@ -284,7 +285,8 @@ class ControlEngine:
                 state, rev = self.store.load(line, pid)
                 plan = plan_post(model, post, state, rev,
                                  line_settings=lambda: self.store.line_settings(line),
-                                 deadline_s=self.slot.latency_budget_s)
+                                 deadline_s=self.slot.latency_budget_s,
+                                 advisory=line in self._advisory)
                 if self.store.commit(plan.commit):
                     self._record_metrics(k, plan.result.response)
                     self._record_measured(model.schema, k, req.quality or {}, plan.commit.state)

@@ -173,12 +173,14 @@ class PostPlan:
 
 def plan_post(model: ServedModel, post: StagePost, state: ProductState | None, rev: int, *,
               line_settings: Callable[[], Mapping[int, Mapping[str, float]]],
-              deadline_s: float, now: _dt.datetime | None = None) -> PostPlan:
+              deadline_s: float, now: _dt.datetime | None = None,
+              advisory: bool = False) -> PostPlan:
     """The answer to `post` for a product in `state` (revision `rev`) under `model`.
 
     ``line_settings`` reads the line's latest measured inputs (called only when downstream
     stages are planned); ``deadline_s``: the solve's wall-time budget; ``now``: the stage
-    time when the request has none (default: the clock).  Writes nothing.  Raises
+    time when the request has none (default: the clock); ``advisory``: the line runs in
+    advisory mode (the answer says so; nothing else changes).  Writes nothing.  Raises
     :class:`ServiceError` 409 (``missing_stage``, ``product_complete``,
     ``stage_already_recorded``, ``replay_out_of_range``).
     """
@@ -226,7 +228,7 @@ def plan_post(model: ServedModel, post: StagePost, state: ProductState | None, r
     resp = MeasurementResponse(
         product_id=req.product_id, line_id=req.line_id, stage=k, model_version=model.version,
         timestamp=ts, commands=commands, predicted_deviation=deviation, solver=solver,
-        deadline_met=deadline_met, fallback=fallback)
+        deadline_met=deadline_met, fallback=fallback, advisory=advisory)
     result = PostResult(resp, None, False)
     record = StageRecord(
         stage=k, timestamp=ts, model_version=model.version, measurements=req.measurements,
