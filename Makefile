@@ -38,7 +38,7 @@ lint: venv
 test: venv services
 	$(VENV)/bin/ruff check .
 	@bash tests/ensure_loadgen.sh $(PY); rc=$$?; \
-	  if [ $$rc -eq 0 ]; then export KOOPLINE_REQUIRE_LOADGEN=1; elif [ $$rc -ne 3 ]; then exit $$rc; fi; \
+	  if [ $$rc -eq 0 ]; then export KLTEST_REQUIRE_LOADGEN=1; elif [ $$rc -ne 3 ]; then exit $$rc; fi; \
 	  echo "$(PY) -m pytest -q"; $(PY) -m pytest -q
 
 # The main job: the closed loop of simulator <-> service on the shipped reference bundle.

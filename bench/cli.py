@@ -5,7 +5,6 @@ handlers)."""
 from __future__ import annotations
 
 import argparse
-import os
 
 from koopline.simulator.cli import _positive_int, duration
 
@@ -64,8 +63,8 @@ def _register_loadtest(sub: argparse._SubParsersAction) -> None:
                    help="noise std as a fraction of each input's physical range")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--line-id", default="default")
-    p.add_argument("--token-env", default="KOOPLINE_LOADTEST_TOKEN",
-                   help="env var holding the bearer token (fallback: first of KOOPLINE_API_TOKENS)")
+    p.add_argument("--token", help="bearer token (default: the settings' KOOPLINE_API_TOKEN, "
+                   "else the first of KOOPLINE_API_TOKENS)")
     p.add_argument("--spawn", action="store_true", help="start and stop `koopline serve` itself")
     p.add_argument("--floor", action="store_true",
                    help="instead of a service, measure the gRPC latency floor: the same load "
@@ -83,16 +82,16 @@ def _register_loadtest(sub: argparse._SubParsersAction) -> None:
 def _loadtest(args: argparse.Namespace) -> int:
     from koopline.bench.loadtest import LoadtestConfig, run_loadtest
 
-    token = os.environ.get(args.token_env) or next(
-        (t.strip() for t in os.environ.get("KOOPLINE_API_TOKENS", "").split(",") if t.strip()),
-        None)
+    settings = args.settings
     protocols = [x.strip() for x in args.protocols.split(",") if x.strip()]
     cfg = LoadtestConfig(
         url=args.url, grpc=args.grpc, protocols=protocols, rate_rps=args.rate,
         duration_s=args.duration, warmup_s=args.warmup, connections=args.connections,
         dataset=args.dataset, noise=args.noise, seed=args.seed, line_id=args.line_id,
-        token=token, spawn=args.spawn, serve_pid=args.serve_pid, out=args.out,
-        grpc_client=args.grpc_client)
+        token=args.token or settings.client_token(), spawn=args.spawn,
+        serve_pid=args.serve_pid, out=args.out, grpc_client=args.grpc_client,
+        model_store=settings.model_store, serve_log=settings.loadtest_serve_log,
+        tools_dir=settings.tools_dir)
     if args.floor:
         from koopline.bench.loadtest import FLOOR_SERVERS, floor_summary, run_floor
 
@@ -122,13 +121,16 @@ def _register_controller(sub: argparse._SubParsersAction) -> None:
         "(uncompiled MX), IPOPT (compiled) and the fast path; p50/p99/max and the objective gap "
         "to a multi-start tight-tolerance IPOPT reference.  Uses the registry's active bundle and "
         "the simulator's test trials; --synthetic uses a random R2R-sized model instead.")
-    b.add_argument("--model-store", help="bundle registry (default: KOOPLINE_MODEL_STORE or model_store/bundles)")
+    b.add_argument("--model-store", help="bundle registry (default: KOOPLINE_MODEL_STORE, else "
+                   "the user's; the shipped bundles are the fallback)")
     b.add_argument("--model-version", help="bundle version (default: the active one)")
-    b.add_argument("--data", default="data/r2r/test", help="test dataset directory (dataset.parquet)")
+    b.add_argument("--data", help="test dataset directory (dataset.parquet; default: "
+                   "<datasets>/r2r/test)")
     b.add_argument("--synthetic", action="store_true", help="random model and cases (no bundle/data)")
     b.add_argument("-n", type=int, default=1000, help="number of solves per variant (default 1000)")
     b.add_argument("--config", help="ControllerConfig file (.json/.toml)")
-    b.add_argument("--cache-dir", help="compiled-solver cache (default KOOPLINE_SOLVER_CACHE or .cache/solvers)")
+    b.add_argument("--cache-dir", help="compiled-solver cache (default: KOOPLINE_SOLVER_CACHE, "
+                   "else user_cache_dir('koopline')/solvers)")
     b.add_argument("--out", default="bench/results/solver.json", help="result JSON (a .md is written next to it)")
     b.set_defaults(func=_controller_bench)
 
@@ -149,15 +151,17 @@ def _controller_bench(args: argparse.Namespace) -> int:
         model = _SyntheticBundle(synthetic_mean_path(schema), schema, NOMINAL)
         data = None
     else:
-        from koopline.model_store.registry import Registry
+        from koopline.model_store.registry import SHIPPED_ROOT, Registry
 
-        reg = Registry(args.model_store)
+        reg = Registry(args.model_store or args.settings.model_store,
+                       shipped=SHIPPED_ROOT if args.settings.shipped_bundles else None)
         model = reg.open(args.model_version) if args.model_version else reg.open_active()
-        data = Path(args.data)
+        data = Path(args.data) if args.data else args.settings.r2r_data("test")
         if not (data / "dataset.parquet").is_file():
             raise ValueError(f"{data}: no dataset.parquet (generate the test trials, or use --synthetic)")
     doc = run_solver_bench(model, n=args.n, dataset_dir=data, config=cfg,
-                           cache_dir=Path(args.cache_dir) if args.cache_dir else None)
+                           cache_dir=Path(args.cache_dir or args.settings.solver_cache),
+                           progress=args.settings.progress)
     js, md = write_results(doc, Path(args.out))
     print(md.read_text())
     print(f"wrote {js} and {md}")

@@ -66,6 +66,13 @@ class LoadtestConfig:
     serve_pid: int | None = None
     out: str | None = None
     grpc_client: str = "auto"  # native | python | auto (native where it builds)
+    #: the registry --floor reads the active bundle's schema from (the shipped bundles
+    #: are its fallback); None: the user's default registry
+    model_store: Path | None = None
+    #: the spawned service's log (None: a file in the temporary directory)
+    serve_log: Path | None = None
+    #: where the compiled load tools are built (None: the user's cache)
+    tools_dir: Path | None = None
 
 
 @dataclass
@@ -522,7 +529,7 @@ def _run_grpc_native(cfg: LoadtestConfig, source: ProductSource, prefix: str, ex
     return res
 
 
-def _grpc_generator(choice: str) -> Path | None:
+def _grpc_generator(choice: str, tools_dir: Path | None) -> Path | None:
     """The compiled generator's path, or None for the Python client (``auto``: where the
     compiled one cannot be built, with a warning saying why)."""
     if choice not in ("auto", "native", "python"):
@@ -532,7 +539,7 @@ def _grpc_generator(choice: str) -> Path | None:
     from koopline.bench.loadgen import LoadgenUnavailable, ensure_built
 
     try:
-        return ensure_built()
+        return ensure_built(tools_dir=tools_dir)
     except LoadgenUnavailable as e:
         if choice == "native":
             raise ValueError(f"--grpc-client native: {e}") from None
@@ -617,15 +624,17 @@ def run_floor(cfg: LoadtestConfig) -> dict:
     server costs before any work) and a C++ gRPC server (transport and machine alone).
     Writes ``cfg.out`` (JSON and .md) when set; returns the document."""
     from koopline.bench.loadgen import CANNED, LoadgenUnavailable, ensure_built
-    from koopline.model_store.registry import Registry
+    from koopline.model_store.registry import SHIPPED_ROOT, Registry
+    from koopline.model_store.settings import default_registry_root
 
     _check_rates(cfg)
     try:
-        generator = ensure_built()
-        canned_cxx = ensure_built(CANNED)
+        generator = ensure_built(tools_dir=cfg.tools_dir)
+        canned_cxx = ensure_built(CANNED, cfg.tools_dir)
     except LoadgenUnavailable as e:
         raise ValueError(f"--floor needs the compiled gRPC programs: {e}") from None
-    bundle = Registry().open_active(verify=False)
+    bundle = Registry(cfg.model_store or default_registry_root(),
+                      shipped=SHIPPED_ROOT).open_active(verify=False)
     schema_resp = SchemaResponse(model_version=bundle.version,
                                  schema_=bundle.schema.model_dump(mode="json"),
                                  nominal_inputs={k: dict(d) for k, d in
@@ -699,27 +708,6 @@ def _get(url: str, token: str | None, timeout: float = 5.0):
     return httpx.get(url, headers=headers, timeout=timeout)
 
 
-def _wait_ready(url: str, spawned: _Spawned | None, timeout: float = 900.0) -> float:
-    """Seconds until ``/readyz`` answers 200 (a first start may compile the solver)."""
-    import httpx
-
-    t0 = time.monotonic()
-    with httpx.Client(timeout=1.0) as client:
-        while time.monotonic() - t0 < timeout:
-            if spawned is not None and spawned.proc.poll() is not None:
-                spawned.log.flush()
-                tail = Path(spawned.log_path).read_text()[-2000:]
-                raise RuntimeError(f"koopline serve exited with status {spawned.proc.returncode}; "
-                                   f"its log ({spawned.log_path}) ends:\n{tail}")
-            try:
-                if client.get(f"{url}/readyz").status_code == 200:
-                    return time.monotonic() - t0
-            except httpx.TransportError:
-                pass
-            time.sleep(0.02)
-    raise TimeoutError(f"{url} not ready after {timeout} s")
-
-
 _BUCKET = re.compile(r'^(koopline_(?:http|grpc)_request_duration_seconds)_bucket\{(.*)\} (\S+)$', re.M)
 
 
@@ -775,23 +763,20 @@ def _rss_from_metrics(url: str) -> float | None:
     return round(float(m.group(1)) / 2**20, 1) if m else None
 
 
-class _Spawned:
-    """`koopline serve` started by the load test, on the ports of its URLs."""
+_READY_TIMEOUT_S = 900.0  # a first start may compile the solver
 
-    def __init__(self, cfg: LoadtestConfig) -> None:
-        u = urlsplit(cfg.url)
-        env = {**os.environ, "KOOPLINE_HTTP_PORT": str(u.port or 8000),
-               "KOOPLINE_GRPC_PORT": cfg.grpc.rsplit(":", 1)[1], "KOOPLINE_HOST": u.hostname}
-        env.setdefault("KOOPLINE_ACCESS_LOG", "false")
-        self.log_path = os.environ.get("KOOPLINE_LOADTEST_SERVE_LOG") or os.path.join(
-            tempfile.gettempdir(), f"koopline-loadtest-serve-{os.getpid()}.log")
-        self.log = open(self.log_path, "a")
-        self.proc = subprocess.Popen([sys.executable, "-m", "koopline", "serve"], env=env,
-                                     stdout=self.log, stderr=subprocess.STDOUT)
 
-    def stop(self) -> None:
-        _stop(self.proc, 30)
-        self.log.close()
+def _spawn(cfg: LoadtestConfig):
+    """`koopline serve` on the ports and host of the run's URLs (the rest of its settings
+    from the environment), access log off; its log appended to ``cfg.serve_log``."""
+    from koopline.serve_process import ServeProcess
+
+    u = urlsplit(cfg.url)
+    log_path = cfg.serve_log or (Path(tempfile.gettempdir())
+                                 / f"koopline-loadtest-serve-{os.getpid()}.log")
+    return ServeProcess({"http_port": u.port or 8000, "grpc_port": int(cfg.grpc.rsplit(":", 1)[1]),
+                         "host": u.hostname, "access_log": False},
+                        log_path=log_path, append_log=True)
 
 
 def _stop(proc: subprocess.Popen, grace_s: float) -> None:
@@ -827,7 +812,8 @@ def run_loadtest(cfg: LoadtestConfig) -> LoadtestReport:
         if p not in ("http", "grpc"):
             raise ValueError(f"unknown protocol {p!r}; use http and/or grpc")
     _check_rates(cfg)
-    generator = _grpc_generator(cfg.grpc_client) if "grpc" in cfg.protocols else None
+    generator = (_grpc_generator(cfg.grpc_client, cfg.tools_dir) if "grpc" in cfg.protocols
+                 else None)
     wakeup = _run_probe(cfg)  # before anything runs
     spawned = None
     ready_s = None
@@ -836,14 +822,11 @@ def run_loadtest(cfg: LoadtestConfig) -> LoadtestReport:
         if cfg.spawn:
             # first start compiles (or loads) the solver; the second measures start-up to
             # ready with the cached compiled solver, as a restart in production would
-            first = _Spawned(cfg)
-            try:
-                _wait_ready(cfg.url, first)
-            finally:
-                first.stop()
-            spawned = _Spawned(cfg)
-            ready_s = round(_wait_ready(cfg.url, spawned), 3)
-            pid = spawned.proc.pid
+            with _spawn(cfg) as first:
+                first.wait_ready(_READY_TIMEOUT_S)
+            spawned = _spawn(cfg)
+            ready_s = round(spawned.wait_ready(_READY_TIMEOUT_S), 3)
+            pid = spawned.pid
         r = _get(f"{cfg.url}/schema", cfg.token)
         if r.status_code != 200:
             raise RuntimeError(f"GET /schema answered {r.status_code}: {r.text[:300]}")
@@ -876,7 +859,7 @@ def run_loadtest(cfg: LoadtestConfig) -> LoadtestReport:
                                 model_version=schema_resp.model_version, idle_wakeup=wakeup)
     finally:
         if spawned is not None:
-            spawned.stop()
+            spawned.stop(30.0)
     if cfg.out:
         doc = report.to_json()
         _write_results(cfg.out, doc, report.markdown(doc))

@@ -20,11 +20,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from koopline.model_store.settings import progress_disable
+from koopline.service.controller.config import ControllerConfig
+from koopline.service.controller.controller import FeedforwardController
+from koopline.service.controller.solvers import IpoptSolver
 from tqdm import tqdm
-
-from .config import ControllerConfig
-from .controller import FeedforwardController
-from .solvers import IpoptSolver
 
 __all__ = ["BenchCase", "run_solver_bench", "write_results"]
 
@@ -99,8 +99,9 @@ def _reference(ctl: FeedforwardController, case: BenchCase, candidates: list[np.
 
 def run_solver_bench(model, *, n: int = 1000, dataset_dir: Path | None = None,
                      cache_dir: Path | None = None, config: ControllerConfig | None = None,
-                     seed: int = 0) -> dict:
-    """Run the benchmark and return the result document (see benchmarks.md "Result files")."""
+                     seed: int = 0, progress: bool | None = None) -> dict:
+    """Run the benchmark and return the result document (see benchmarks.md "Result files");
+    `progress`: bars, None = only on a terminal."""
     base = config or ControllerConfig()
     if cache_dir is not None:
         base = base.model_copy(update={"cache_dir": cache_dir})
@@ -130,12 +131,14 @@ def run_solver_bench(model, *, n: int = 1000, dataset_dir: Path | None = None,
     results: dict[str, list] = {}
     for v in VARIANTS:
         results[v] = []
-        for case in tqdm(cases, desc=f"solver bench: {v}", unit="solve"):
+        for case in tqdm(cases, desc=f"solver bench: {v}", unit="solve",
+                         disable=progress_disable(progress)):
             c0 = time.thread_time()
             r = ctls[v].solve(case.k, case.h, tracked=case.tracked, deadline_s=math.inf)
             cpu[v].append((time.thread_time() - c0) * 1e3)
             results[v].append(r)
-    for i, case in enumerate(tqdm(cases, desc="solver bench: reference", unit="case")):
+    for i, case in enumerate(tqdm(cases, desc="solver bench: reference", unit="case",
+                                          disable=progress_disable(progress))):
         pr = ref_ctl.problems[case.k]
         cands = [np.array([results[v][i].delta[d.stage][d.name] for d in pr.decisions]) / pr.scales
                  for v in VARIANTS if not results[v][i].fallback]

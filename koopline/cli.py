@@ -37,6 +37,22 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def edge_settings():
+    """The offline/client settings of this process, after refusing unknown ``KOOPLINE_*``
+    variables (known: every field of every koopline settings class)."""
+    from pydantic import ValidationError
+
+    from koopline.model_store.schema import validation_summary
+    from koopline.model_store.settings import KooplineSettings, check_environment
+    from koopline.service.settings import ServiceSettings
+
+    check_environment((KooplineSettings, ServiceSettings))
+    try:
+        return KooplineSettings()
+    except ValidationError as e:
+        raise CliError(f"invalid KOOPLINE_* settings: {validation_summary(e)}") from None
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -47,6 +63,7 @@ def main(argv: list[str] | None = None) -> int:
     if not args.verbose:  # one line per HTTP request drowns the progress bars
         logging.getLogger("httpx").setLevel(logging.WARNING)
     try:
+        args.settings = edge_settings()
         rc = args.func(args)
     except (CliError, ValueError, FileNotFoundError) as e:
         # ValueError covers SchemaError, BundleError and friends: messages meant for people.

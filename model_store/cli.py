@@ -14,9 +14,12 @@ __all__ = ["register"]
 
 
 def _registry(args):
-    from koopline.model_store.registry import Registry
+    """--registry, else the settings' (KOOPLINE_MODEL_STORE or the user's data dir); the
+    shipped reference bundles are the fallback."""
+    from koopline.model_store.registry import SHIPPED_ROOT, Registry
 
-    return Registry(args.registry)
+    return Registry(args.registry or args.settings.model_store,
+                    shipped=SHIPPED_ROOT if args.settings.shipped_bundles else None)
 
 
 def _overrides(args) -> dict:
@@ -59,7 +62,7 @@ def _cmd_train(args) -> int:
     train = load_dataset(args.data, args.schema, check_ranges=not args.no_range_check)
     test = load_dataset(args.test, train.schema) if args.test else None
     res = train_bundle(train, args.out, kind=args.kind, seed=args.seed, overrides=overrides,
-                       test=test, version=args.version)
+                       test=test, version=args.version, progress=args.settings.progress)
     print(f"bundle written to {res.bundle_path} ({res.fit_seconds:.1f} s, {res.epochs} epochs)")
     if args.publish:
         reg = _registry(args)
@@ -74,8 +77,9 @@ def _cmd_train(args) -> int:
 def _cmd_train_reference(args) -> int:
     from koopline.model_store.training import train_reference
 
-    versions = train_reference(args.train, args.test, _registry(args), args.results,
-                               _overrides(args))
+    versions = train_reference(args.train or args.settings.r2r_data("train"),
+                               args.test or args.settings.r2r_data("test"), _registry(args),
+                               args.results, _overrides(args), progress=args.settings.progress)
     for kind, v in versions.items():
         print(f"{kind}: {v}")
     print(f"active: {versions['sdk']}")
@@ -93,12 +97,15 @@ def _cmd_evaluate(args) -> int:
         raise ValueError(f"unknown models {unknown}; choose from {', '.join(MODELS)}")
     if args.seeds < 1:
         raise ValueError("--seeds must be ≥ 1")
-    train = load_dataset(args.train, args.schema)
-    test = load_dataset(args.test, train.schema)
+    train_dir = args.train or args.settings.r2r_data("train")
+    test_dir = args.test or args.settings.r2r_data("test")
+    train = load_dataset(train_dir, args.schema)
+    test = load_dataset(test_dir, train.schema)
     overrides = {**R2R_SDK_DEFAULTS, **_overrides(args)}
     keep: dict = {}
-    report = evaluate(train, test, models, range(args.seeds), overrides, keep=keep)
-    extra = {"train": str(args.train), "test": str(args.test), "n_train": len(train),
+    report = evaluate(train, test, models, range(args.seeds), overrides, keep=keep,
+                      progress=args.settings.progress)
+    extra = {"train": str(train_dir), "test": str(test_dir), "n_train": len(train),
              "n_test": len(test), "sdk_config": overrides}
     jpath, mpath = write_report(report, args.out, extra=extra, name=args.name)
     png = plot_predictions(test, keep, Path(args.out) / f"{args.name}_fig4.png")
@@ -108,15 +115,18 @@ def _cmd_evaluate(args) -> int:
 
 
 def _cmd_list(args) -> int:
-    rows = _registry(args).list()
+    reg = _registry(args)
+    rows = reg.list()
+    print(f"registry: {reg.root}" + (f" (fallback: shipped {reg.shipped})" if reg.shipped else ""))
     if not rows:
-        print(f"no bundles in {_registry(args).root}")
+        print("no bundles")
     for s in rows:
         flag = "*" if s.active else " "
+        where = f"shipped  {s.path}" if s.shipped else f"user     {s.path}"
         if s.problem:
-            print(f"{flag} {s.version}  BROKEN: {s.problem}")
+            print(f"{flag} {s.version}  BROKEN: {s.problem}  [{where}]")
         else:
-            print(f"{flag} {s.version}  {s.kind:<7} {s.line}  {s.created}")
+            print(f"{flag} {s.version}  {s.kind:<7} {s.line}  {s.created}  [{where}]")
     return 0
 
 
@@ -161,8 +171,14 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     def with_registry(q):
         q.add_argument("--registry", type=Path, default=None,
-                       help="bundle store directory (default: $KOOPLINE_MODEL_STORE or model_store/bundles)")
+                       help="the user's bundle registry (default: $KOOPLINE_MODEL_STORE, else "
+                       "user_data_dir('koopline')/models; the shipped bundles are the fallback)")
         return q
+
+    def with_data(q):
+        q.add_argument("--train", type=Path, help="training dataset (default: "
+                       "<datasets>/r2r/train; KOOPLINE_DATASETS, else user_data_dir/datasets)")
+        q.add_argument("--test", type=Path, help="test dataset (default: <datasets>/r2r/test)")
 
     def with_sdk_settings(q):
         q.add_argument("--config", help="JSON file of SDK settings (see model_store.sdk.SDKConfig)")
@@ -186,15 +202,13 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     q = with_registry(msub.add_parser(
         "train-reference", help="train, publish and activate the reference R2R bundles (sdk, linear)"))
-    q.add_argument("--train", type=Path, default=Path("data/r2r/train"))
-    q.add_argument("--test", type=Path, default=Path("data/r2r/test"))
+    with_data(q)
     q.add_argument("--results", type=Path, default=Path("bench/results"), help="where training.json goes")
     with_sdk_settings(q)
     q.set_defaults(func=_cmd_train_reference)
 
     q = msub.add_parser("evaluate", help="Table-1 comparison of all models over several seeds")
-    q.add_argument("--train", type=Path, default=Path("data/r2r/train"))
-    q.add_argument("--test", type=Path, default=Path("data/r2r/test"))
+    with_data(q)
     q.add_argument("--schema", type=Path)
     q.add_argument("--models", default="sdk,ann,rf,linear,hybrid")
     q.add_argument("--seeds", type=int, default=10)

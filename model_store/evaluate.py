@@ -114,7 +114,7 @@ class EvaluationReport:
 
 def evaluate(train: LineDataset, test: LineDataset, models: tuple[str, ...] | list[str] = MODELS,
              seeds: list[int] | range = range(10), sdk_overrides: dict | None = None,
-             progress: bool = True, keep: dict | None = None) -> EvaluationReport:
+             progress: bool | None = None, keep: dict | None = None) -> EvaluationReport:
     """Fit every model once per seed on `train`, score it on `test`.
 
     Deterministic models (``linear``) are fitted once.  A model that does not apply to the
@@ -122,12 +122,13 @@ def evaluate(train: LineDataset, test: LineDataset, models: tuple[str, ...] | li
     receives the seed-0 (first seed) predictions per model for plotting.
     """
     from koopline.model_store.sdk import Normaliser
+    from koopline.model_store.settings import progress_disable
     from tqdm.auto import tqdm
 
     scale = Normaliser.fit(train.X, train.Y).y_std
     report = EvaluationReport(list(normalised_rmse(train.Y, train, scale)), list(seeds))
     jobs = [(m, s) for m in models for s in (list(seeds)[:1] if m == "linear" else seeds)]
-    for name, seed in tqdm(jobs, desc="evaluate", disable=not progress):
+    for name, seed in tqdm(jobs, desc="evaluate", disable=progress_disable(progress)):
         try:
             model = make_model(name, train.schema, seed, sdk_overrides)
         except ValueError as e:

@@ -1,15 +1,21 @@
-"""A registry of bundles over one directory (torch-free).
+"""A registry of bundles over one directory, with the shipped ones as fallback (torch-free).
 
-Layout::
+Layout of the user's registry (``root``)::
 
     <root>/<version>/        one published bundle per version (immutable)
     <root>/active            text file naming the active version (replaced atomically)
     <root>/.publish-*        temporary directories of publishes in progress (never listed)
 
-The default root is ``$KOOPLINE_MODEL_STORE`` if set, else ``model_store/bundles`` inside
-the project (where the shipped reference bundles live).  Publishing copies a verified
-bundle into a hidden temporary directory of the root, fsyncs it and renames it into place,
-so a reader sees either no bundle or a complete one.
+The shipped reference bundles (:data:`SHIPPED_ROOT`, read-only package data with its own
+``active`` alias) are the fallback: a version is looked up in ``root`` first, then there;
+while ``root`` holds no bundle and no alias, the shipped alias is the active version, so a
+fresh install serves out of the box.  Publishing and activating always write to ``root``
+(activation may name a shipped bundle); the shipped directory is never written.
+
+Publishing copies a verified bundle into a hidden temporary directory of the root, fsyncs
+it and renames it into place, so a reader sees either no bundle or a complete one.  The
+default root comes from the settings (:mod:`koopline.model_store.settings`), never from
+here.
 """
 
 from __future__ import annotations
@@ -24,19 +30,14 @@ from pathlib import Path
 
 from koopline.model_store.bundle import VERSION_PATTERN, Bundle, BundleError, fsync_dir, fsync_tree
 
-__all__ = ["ACTIVE_FILE", "BundleSummary", "Registry", "default_root"]
+__all__ = ["ACTIVE_FILE", "SHIPPED_ROOT", "BundleSummary", "Registry"]
 
 log = logging.getLogger(__name__)
 
 ACTIVE_FILE = "active"
-ENV_ROOT = "KOOPLINE_MODEL_STORE"
+#: the reference bundles shipped in the package (read-only)
+SHIPPED_ROOT = Path(__file__).resolve().parent / "bundles"
 _TMP_PREFIX = ".publish-"
-
-
-def default_root() -> Path:
-    """``$KOOPLINE_MODEL_STORE``, else ``<project>/model_store/bundles``."""
-    env = os.environ.get(ENV_ROOT)
-    return Path(env) if env else Path(__file__).resolve().parent / "bundles"
 
 
 @dataclass(frozen=True)
@@ -50,48 +51,76 @@ class BundleSummary:
     active: bool
     metrics: dict
     problem: str | None = None
+    path: Path | None = None
+    shipped: bool = False  #: one of the shipped reference bundles (read-only)
 
 
 class Registry:
-    """Bundles under `root` (see the module doc for the layout)."""
+    """Bundles under `root`, then under `shipped` (see the module doc); ``shipped=None``:
+    no fallback."""
 
-    def __init__(self, root: str | Path | None = None) -> None:
-        self.root = Path(root) if root is not None else default_root()
+    def __init__(self, root: str | Path, *, shipped: str | Path | None = None) -> None:
+        self.root = Path(root)
+        self.shipped = Path(shipped) if shipped is not None else None
+        if self.shipped is not None and _same_dir(self.root, self.shipped):
+            self.shipped = None  # the shipped directory itself (regenerating it)
 
     def __repr__(self) -> str:
-        return f"Registry({str(self.root)!r})"
+        return f"Registry({str(self.root)!r}, shipped={self.shipped and str(self.shipped)!r})"
 
     # --- reading -------------------------------------------------------------------
-    def versions(self) -> list[str]:
-        """Published versions, sorted by name (temporary directories are never included)."""
-        if not self.root.is_dir():
+    def _own(self, root: Path) -> list[str]:
+        if not root.is_dir():
             return []
         return sorted(
-            p.name for p in self.root.iterdir()
+            p.name for p in root.iterdir()
             if p.is_dir() and not p.name.startswith(".") and (p / "manifest.json").is_file()
         )
+
+    def _using_shipped_alias(self) -> bool:
+        return self.shipped is not None and not (self.root / ACTIVE_FILE).exists() \
+            and not self._own(self.root)
+
+    def versions(self) -> list[str]:
+        """Published versions (the user's and the shipped ones), sorted by name (temporary
+        directories are never included)."""
+        shipped = self._own(self.shipped) if self.shipped is not None else []
+        return sorted(set(self._own(self.root)) | set(shipped))
+
+    def _locate(self, version: str) -> Path | None:
+        for root in (self.root, self.shipped):
+            if root is not None and (root / version / "manifest.json").is_file():
+                return root / version
+        return None
+
+    def is_shipped(self, version: str) -> bool:
+        """Whether `version` resolves to a shipped bundle (not shadowed by the user's)."""
+        p = self._locate(version)
+        return p is not None and self.shipped is not None and p.parent == self.shipped
 
     def list(self) -> list[BundleSummary]:
         """A summary per published bundle (structure checked, file hashes not: see verify)."""
         active = self.active_version()
         out = []
         for v in self.versions():
+            path = self._locate(v)
+            where = dict(path=path, shipped=self.is_shipped(v))
             try:
-                m = Bundle.open(self.root / v, verify=False).manifest
-                out.append(BundleSummary(v, m.kind, m.created, m.schema.line, v == active, m.metrics))
+                m = Bundle.open(path, verify=False).manifest
+                out.append(BundleSummary(v, m.kind, m.created, m.schema.line, v == active,
+                                         m.metrics, **where))
             except BundleError as e:
-                out.append(BundleSummary(v, None, None, None, v == active, {}, str(e)))
+                out.append(BundleSummary(v, None, None, None, v == active, {}, str(e), **where))
         return out
 
     def path_of(self, version: str) -> Path:
         """Directory of a published version; BundleError naming the known ones if unknown."""
         _check_version(version)
-        p = self.root / version
-        if not (p / "manifest.json").is_file():
+        p = self._locate(version)
+        if p is None:
             known = self.versions()
-            raise BundleError(
-                f"no bundle {version!r} in {self.root}; published: {known or 'none'}"
-            )
+            where = f"{self.root}" + (f" or {self.shipped}" if self.shipped else "")
+            raise BundleError(f"no bundle {version!r} in {where}; published: {known or 'none'}")
         return p
 
     def open(self, version: str, verify: bool = True) -> Bundle:
@@ -107,7 +136,8 @@ class Registry:
         return b
 
     def active_version(self) -> str | None:
-        f = self.root / ACTIVE_FILE
+        """The user's alias; while the user's registry is empty, the shipped one."""
+        f = (self.shipped if self._using_shipped_alias() else self.root) / ACTIVE_FILE
         if not f.is_file():
             return None
         v = f.read_text().strip()
@@ -133,7 +163,7 @@ class Registry:
         version = src.version
         _check_version(version)
         dest = self.root / version
-        if dest.exists():
+        if dest.exists() or self._locate(version) is not None:
             return self._same_or_refuse(version, src)
         self.root.mkdir(parents=True, exist_ok=True)
         tmp = self.root / f"{_TMP_PREFIX}{version}-{uuid.uuid4().hex[:8]}"
@@ -155,8 +185,10 @@ class Registry:
         return version
 
     def activate(self, version: str) -> None:
-        """Make `version` the active bundle (verified first; the alias is replaced atomically)."""
+        """Make `version` (the user's or a shipped one) the active bundle: verified first,
+        the user's alias is replaced atomically."""
         self.verify(version)
+        self.root.mkdir(parents=True, exist_ok=True)
         tmp = self.root / f".{ACTIVE_FILE}-{uuid.uuid4().hex[:8]}"
         with open(tmp, "w") as f:
             f.write(version + "\n")
@@ -167,13 +199,20 @@ class Registry:
         log.info("active bundle in %s is now %s", self.root, version)
 
     def _same_or_refuse(self, version: str, src: Bundle) -> str:
-        existing = Bundle.open(self.root / version, verify=True)
+        existing = Bundle.open(self.path_of(version), verify=True)
         if existing.content_hash != src.content_hash:
             raise BundleError(
                 f"version {version!r} is already published with different content; bundles are "
                 "immutable: publish under a new version"
             )
         return version
+
+
+def _same_dir(a: Path, b: Path) -> bool:
+    try:
+        return a.resolve() == b.resolve()
+    except OSError:
+        return False
 
 
 def _check_version(version: str) -> None:

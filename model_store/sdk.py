@@ -86,7 +86,7 @@ class SDKConfig(BaseModel):
     threads: int | None = Field(
         default=1, ge=1, description="torch CPU threads; 1 is fastest for these small networks "
         "(more threads only add contention); None: torch's default")
-    progress: bool = True
+    progress: bool | None = None  # None: a bar only on a terminal
 
     @model_validator(mode="after")
     def _positive_dims(self) -> SDKConfig:
@@ -347,6 +347,7 @@ class SDKRegressor:
         return self
 
     def _train_phase(self, Xn, Yn, tr, val, params, label, rng) -> None:
+        from koopline.model_store.settings import progress_disable
         from tqdm.auto import tqdm
 
         c, net, d = self.config, self.net_, self._dims
@@ -362,7 +363,7 @@ class SDKRegressor:
         xv = [x[val] for x in Xn]
         yv = [y[val] for y in Yn]
         best, best_state, since = float("inf"), None, 0
-        bar = tqdm(range(c.max_epochs), desc=f"SDK {label}", disable=not c.progress, leave=False,
+        bar = tqdm(range(c.max_epochs), desc=f"SDK {label}", disable=progress_disable(c.progress), leave=False,
                    mininterval=0.5)
         for epoch in bar:
             net.train()

@@ -31,7 +31,6 @@ __all__ = ["R2R_SDK_DEFAULTS", "TrainResult", "describe", "train_bundle", "train
 
 log = logging.getLogger(__name__)
 
-PROJECT = Path(__file__).resolve().parents[1]
 
 # The R2R reference settings: the paper's latent 40 and loss weights (SDKConfig defaults);
 # batch and epochs sized for the 5-minute / 2-core training budget.  Selected on the 10 %
@@ -57,10 +56,10 @@ def peak_rss_mb() -> float:
     return kb / 1024 if sys.platform != "darwin" else kb / 2**20
 
 
-def _fit(kind: str, train: LineDataset, overrides: dict, seed: int):
+def _fit(kind: str, train: LineDataset, overrides: dict, seed: int, progress: bool | None):
     from koopline.model_store.evaluate import make_model
 
-    model = make_model(kind, train.schema, seed, {"progress": True, **overrides})
+    model = make_model(kind, train.schema, seed, {"progress": progress, **overrides})
     t0 = time.perf_counter()
     model.fit(train)
     return model, time.perf_counter() - t0
@@ -105,8 +104,9 @@ def _metrics(model, train: LineDataset, test: LineDataset | None, coupling, nomi
 
 def train_bundle(train: LineDataset, out: str | Path, *, kind: str = "sdk", seed: int = 0,
                  overrides: dict | None = None, test: LineDataset | None = None,
-                 version: str | None = None) -> TrainResult:
-    """Fit a model of `kind` ('sdk' or 'linear') on `train` and write it as a bundle at `out`."""
+                 version: str | None = None, progress: bool | None = None) -> TrainResult:
+    """Fit a model of `kind` ('sdk' or 'linear') on `train` and write it as a bundle at `out`
+    (`progress`: the training bar, None = only on a terminal)."""
     from koopline.model_store.baselines import export_linear_bundle
     from koopline.model_store.sdk import export_bundle
 
@@ -114,7 +114,7 @@ def train_bundle(train: LineDataset, out: str | Path, *, kind: str = "sdk", seed
         raise ValueError(f"bundles can be made of kind 'sdk' or 'linear', not {kind!r}")
     from koopline.model_store.coupling import fit_input_coupling
 
-    model, secs = _fit(kind, train, overrides or {}, seed)
+    model, secs = _fit(kind, train, overrides or {}, seed, progress)
     coupling = fit_input_coupling(train)
     mp = model.to_mean_path()
     nominal = [{n: float(v) for n, v in zip(st.input_names, w.x_mean, strict=True)}
@@ -132,14 +132,13 @@ def train_bundle(train: LineDataset, out: str | Path, *, kind: str = "sdk", seed
     return TrainResult(Path(path), secs, epochs, metrics)
 
 
-def train_reference(train_dir: str | Path = PROJECT / "data/r2r/train",
-                    test_dir: str | Path | None = PROJECT / "data/r2r/test",
-                    registry: Registry | None = None, results_dir: str | Path | None = PROJECT / "bench/results",
-                    overrides: dict | None = None) -> dict[str, str]:
-    """Train, publish and activate the reference bundles; returns kind -> version."""
+def train_reference(train_dir: str | Path, test_dir: str | Path | None, registry: Registry,
+                    results_dir: str | Path | None = None, overrides: dict | None = None,
+                    progress: bool | None = None) -> dict[str, str]:
+    """Train, publish and activate the reference bundles in `registry`; returns kind ->
+    version."""
     from koopline.model_store.provenance import machine_info, timestamp
 
-    registry = registry or Registry()
     train = load_dataset(train_dir)
     test = load_dataset(test_dir) if test_dir is not None else None
     line = train.schema.line
@@ -152,7 +151,8 @@ def train_reference(train_dir: str | Path = PROJECT / "data/r2r/train",
             if kind == "sdk":  # the settings are part of what a version names
                 version += "-" + hashlib.sha256(json.dumps(overrides, sort_keys=True).encode()).hexdigest()[:6]
             res = train_bundle(train, Path(tmp) / kind, kind=kind, seed=0,
-                               overrides=overrides if kind == "sdk" else {}, test=test, version=version)
+                               overrides=overrides if kind == "sdk" else {}, test=test, version=version,
+                               progress=progress)
             size = sum(p.stat().st_size for p in res.bundle_path.rglob("*") if p.is_file())
             log.info("%s bundle: %.2f MB", kind, size / 1e6)
             versions[kind] = registry.publish(res.bundle_path)

@@ -17,6 +17,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 _SERVE_FLAGS = (
     "host", "http_port", "grpc_port", "model_store", "model_version", "state_backend",
     "redis_url", "latency_budget_ms", "auth", "log_level", "controller_config", "drain_s",
+    "solver_cache",
 )
 
 
@@ -30,7 +31,10 @@ def _register_serve(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--host", help="bind address (default 127.0.0.1)")
     p.add_argument("--http-port", type=int, help="HTTP port (default 8000)")
     p.add_argument("--grpc-port", type=int, help="gRPC port (default 50051)")
-    p.add_argument("--model-store", help="bundle registry directory")
+    p.add_argument("--model-store", help="the user's bundle registry directory (default: "
+                   "user_data_dir('koopline')/models; the shipped bundles are the fallback)")
+    p.add_argument("--solver-cache", help="compiled-controller cache (default: "
+                   "user_cache_dir('koopline')/solvers)")
     p.add_argument("--model-version", help="bundle version (default: the registry's active one)")
     p.add_argument("--state-backend", choices=["memory", "redis"])
     p.add_argument("--redis-url", help="e.g. redis://127.0.0.1:6379/0")

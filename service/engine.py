@@ -130,10 +130,12 @@ class ModelSlot:
 
     def __init__(self, registry: Registry, *, latency_budget_s: float,
                  controller_config_path: Path | None = None,
+                 solver_cache: Path | None = None,
                  metrics: ServiceMetrics | None = None) -> None:
         self.registry = registry
         self.latency_budget_s = latency_budget_s
         self.controller_config_path = controller_config_path
+        self.solver_cache = solver_cache  # where the config file names none
         self.metrics = metrics
         self._current: ServedModel | None = None
         self._switch = threading.Lock()
@@ -150,11 +152,10 @@ class ModelSlot:
         return m
 
     def _build(self, bundle: Bundle) -> ServedModel:
-        if self.controller_config_path is not None:
-            cfg = ControllerConfig.load(self.controller_config_path)
-            cfg = cfg.model_copy(update={"deadline_s": self.latency_budget_s})
-        else:
-            cfg = ControllerConfig(deadline_s=self.latency_budget_s)
+        cfg = (ControllerConfig.load(self.controller_config_path)
+               if self.controller_config_path is not None else ControllerConfig())
+        cfg = cfg.model_copy(update={"deadline_s": self.latency_budget_s,
+                                     "cache_dir": cfg.cache_dir or self.solver_cache})
         t0 = time.perf_counter()
         ctrl = FeedforwardController(bundle, cfg)
         ctrl.build()

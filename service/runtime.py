@@ -13,7 +13,7 @@ import threading
 import time
 from collections.abc import Callable
 
-from koopline.model_store.registry import Registry
+from koopline.model_store.registry import SHIPPED_ROOT, Registry
 from koopline.service.contracts import (
     ActivationResponse,
     ModelEntry,
@@ -55,9 +55,11 @@ class ServiceRuntime:
                                 max_objects=settings.state_max_objects,
                                 on_evict=self.metrics.evictions.inc)
         self.metrics.count_products_with(self.store.n_products)
-        self.slot = ModelSlot(Registry(settings.model_store),
-                              latency_budget_s=settings.latency_budget_ms / 1e3,
+        registry = Registry(settings.model_store,
+                            shipped=SHIPPED_ROOT if settings.shipped_bundles else None)
+        self.slot = ModelSlot(registry, latency_budget_s=settings.latency_budget_ms / 1e3,
                               controller_config_path=settings.controller_config,
+                              solver_cache=settings.solver_cache,
                               metrics=self.metrics)
         self.engine = ControlEngine(self.slot, self.store, self.metrics, lines=settings.lines)
         self.offload = settings.offload == "always" or (

@@ -10,6 +10,7 @@ import logging
 from pathlib import Path
 from typing import Annotated, Literal
 
+from koopline.model_store.settings import default_registry_root, default_solver_cache
 from koopline.service.state import DEFAULT_MAX_OBJECTS, DEFAULT_MAX_PRODUCTS, redact_url
 from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
@@ -41,8 +42,18 @@ class ServiceSettings(BaseSettings):
                                       validate_default=True)
 
     # --- model ---------------------------------------------------------------------------
-    model_store: Path | None = Field(
-        default=None, description="bundle registry directory (default: the registry's own)")
+    model_store: Path = Field(
+        default_factory=default_registry_root,
+        description="the user's bundle registry directory (default: "
+        "user_data_dir('koopline')/models); activation writes its alias here")
+    shipped_bundles: bool = Field(
+        default=True, description="fall back to the shipped reference bundles: versions "
+        "not in model_store are looked up there, and their own active alias applies while "
+        "model_store is empty")
+    solver_cache: Path = Field(
+        default_factory=default_solver_cache,
+        description="compiled-controller cache directory (default: "
+        "user_cache_dir('koopline')/solvers); processes may share it")
     model_version: str | None = Field(
         default=None, description="bundle version to serve (default: the registry's active one)")
 

@@ -17,6 +17,7 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
+from koopline.model_store.settings import progress_disable
 from koopline.simulator.line import STAGE_INPUTS, STAGE_QUALITIES
 from koopline.simulator.params import R2RParams
 from koopline.simulator.plant import (
@@ -114,21 +115,25 @@ def run_scenarios(
     scenarios: list[Scenario],
     seed: int,
     workers: int | None = None,
-    progress: bool = False,
+    progress: bool | None = False,
     keep_recording: bool = False,
 ) -> list[TrialResult]:
     """Simulate every scenario (trial i = ``scenarios[i]``), vectorised in `workers`
-    parallel chunks (default: the available cores), with a tqdm bar in trial-seconds."""
+    parallel chunks (default: the available cores), with a tqdm bar in trial-seconds
+    (`progress`: None = only on a terminal, True = always, False = never)."""
     if not scenarios:
         raise ValueError("no scenarios to run")
     avail = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     workers = max(1, min(workers or avail or 1, len(scenarios)))
     total = sum(s.duration_s for s in scenarios)
     bar = None
-    if progress:
+    if progress is not False:
         from tqdm import tqdm
 
-        bar = tqdm(total=round(total), unit="trial·s", desc="simulating", smoothing=0.1)
+        bar = tqdm(total=round(total), unit="trial·s", desc="simulating", smoothing=0.1,
+                   disable=progress_disable(progress))
+        if bar.disable:
+            bar = None
     trials = list(range(len(scenarios)))
     # chunks of one duration, split as evenly as possible over the workers
     by_dur: dict[float, list[int]] = {}

@@ -50,7 +50,8 @@ def register(sub: argparse._SubParsersAction) -> argparse._SubParsersAction:
     ss = sim.add_subparsers(dest="sim_command", metavar="SIM_COMMAND", required=True)
 
     g = ss.add_parser("generate", help="simulate the training campaign into a dataset folder")
-    g.add_argument("--out", default="data/r2r/train", help="dataset folder (created)")
+    g.add_argument("--out", help="dataset folder (created; default: <datasets>/r2r/train, "
+                   "KOOPLINE_DATASETS, else user_data_dir/datasets)")
     g.add_argument("--trials", type=_positive_int, default=200)
     g.add_argument("--duration", type=duration, default=100.0, help="seconds per trial")
     g.add_argument("--seed", type=_seed, default=0)
@@ -59,7 +60,7 @@ def register(sub: argparse._SubParsersAction) -> argparse._SubParsersAction:
     g.set_defaults(func=_generate)
 
     s = ss.add_parser("scenarios", help="the three 300 s Gamma1-disturbance test trials")
-    s.add_argument("--out", default="data/r2r/test", help="dataset folder (created)")
+    s.add_argument("--out", help="dataset folder (created; default: <datasets>/r2r/test)")
     s.add_argument("--seed", type=_seed, default=1)
     s.add_argument("--workers", type=_positive_int, default=None)
     s.set_defaults(func=_scenarios)
@@ -85,8 +86,8 @@ def register(sub: argparse._SubParsersAction) -> argparse._SubParsersAction:
     c.add_argument("--grpc", default=None, metavar="HOST:PORT",
                    help="talk gRPC to this address instead of HTTP")
     c.add_argument("--token", default=None,
-                   help="bearer token (default: env KOOPLINE_API_TOKEN, else the first of "
-                   "KOOPLINE_API_TOKENS)")
+                   help="bearer token (default: the settings' KOOPLINE_API_TOKEN, else the "
+                   "first of KOOPLINE_API_TOKENS)")
     c.add_argument("--label", default="sdk",
                    help="name of the service's controller in the results (sdk, linear, ...)")
     c.add_argument("--line-id", default="default", help="line id the service serves")
@@ -98,8 +99,9 @@ def register(sub: argparse._SubParsersAction) -> argparse._SubParsersAction:
     c.add_argument("--cycle", type=_seconds, default=10.0, help="supervisory cycle [s]")
     c.add_argument("--lead", type=_seconds, default=0.5,
                    help="apply a product's set point this long before its sample [s]")
-    c.add_argument("--test-data", default="data/r2r/test",
-                   help="test dataset whose manifest holds the calibrated trials")
+    c.add_argument("--test-data",
+                   help="test dataset whose manifest holds the calibrated trials "
+                   "(default: <datasets>/r2r/test)")
     c.add_argument("--out", default="out/closed_loop", help="folder for the table and plots")
     c.add_argument("--results", action="store_true",
                    help="also write bench/results/closed_loop.{json,md}")
@@ -128,7 +130,6 @@ def _seconds(s: str) -> float:
 
 
 def _closed_loop(args) -> int:
-    import os
     from pathlib import Path
 
     from koopline.simulator.closed_loop import (
@@ -149,8 +150,8 @@ def _closed_loop(args) -> int:
         raise ValueError(f"--controllers: unknown {unknown}; use none, oracle, service")
     if "service" in wanted and not has_service:
         raise ValueError("controller 'service' needs --service URL or --grpc HOST:PORT")
-    token = args.token or os.environ.get("KOOPLINE_API_TOKEN") or (
-        os.environ.get("KOOPLINE_API_TOKENS", "").split(",")[0] or None)
+    token = args.token or args.settings.client_token()
+    test_data = args.test_data or args.settings.r2r_data("test")
     p = R2RParams()
     make = {"none": NoSupervisor, "oracle": lambda: OracleSupervisor(p),
             "service": lambda: ServiceSupervisor.connect(
@@ -159,9 +160,10 @@ def _closed_loop(args) -> int:
     cfg = ClosedLoopConfig(cycle_s=args.cycle, lead_s=args.lead)
     try:
         payload, errors = compare_and_report(
-            p, calibrated_test_trials(p, args.test_data), sups, trials=args.trials, config=cfg,
+            p, calibrated_test_trials(p, str(test_data)), sups, trials=args.trials, config=cfg,
             duration_s=args.duration, meta={"transport": "grpc" if args.grpc else "http"},
-            out_dir=Path(args.out), results_dir=Path("bench/results") if args.results else None)
+            out_dir=Path(args.out), results_dir=Path("bench/results") if args.results else None,
+            progress=args.settings.progress)
     finally:
         for s in sups:
             s.close()
@@ -169,10 +171,10 @@ def _closed_loop(args) -> int:
     return 1 if errors else 0
 
 
-def _check_out_dir(path: str):
+def _check_out_dir(path: str | None, settings, part: str):
     from pathlib import Path
 
-    out = Path(path)
+    out = Path(path) if path else settings.r2r_data(part)
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out} exists and is not a folder")
     return out
@@ -186,11 +188,12 @@ def _generate(args) -> int:
     from koopline.simulator.params import R2RParams
     from koopline.simulator.scenarios import training_campaign
 
-    out = _check_out_dir(args.out)
+    out = _check_out_dir(args.out, args.settings, "train")
     p = R2RParams()
     scenarios = training_campaign(p, args.trials, args.duration, args.seed)
     t0 = time.perf_counter()
-    res = run_scenarios(p, scenarios, args.seed, workers=args.workers, progress=True)
+    res = run_scenarios(p, scenarios, args.seed, workers=args.workers,
+                        progress=args.settings.progress)
     wall = time.perf_counter() - t0
     write_dataset(out, res, p, args.seed, "training", {"simulate_s": round(wall, 2)})
     log.info("wrote %s: %d trials in %.1f s", out, len(res), wall)
@@ -205,10 +208,11 @@ def _scenarios(args) -> int:
     from koopline.simulator.dataset import write_dataset
     from koopline.simulator.params import R2RParams
 
-    out = _check_out_dir(args.out)
+    out = _check_out_dir(args.out, args.settings, "test")
     p = R2RParams()
     scenarios, cal = disturbance_test_trials(p, workers=args.workers)
-    res = run_scenarios(p, scenarios, args.seed, workers=args.workers, progress=True)
+    res = run_scenarios(p, scenarios, args.seed, workers=args.workers,
+                        progress=args.settings.progress)
     write_dataset(out, res, p, args.seed, "test", {"calibration": asdict(cal)})
     from koopline.simulator.dataset import load_dataset
 

@@ -427,15 +427,17 @@ def run_comparison(
     trials: list[int] | None = None,
     config: ClosedLoopConfig = ClosedLoopConfig(),
     duration_s: float | None = None,
-    progress: bool = True,
+    progress: bool | None = None,
 ) -> list[TrialOutcome]:
-    """Every selected trial (0-based indices) under every supervisor."""
+    """Every selected trial (0-based indices) under every supervisor (a progress bar:
+    None = only on a terminal, True = always, False = never)."""
+    from koopline.model_store.settings import progress_disable
     from tqdm import tqdm
 
     trials = list(range(len(scenarios))) if trials is None else trials
     jobs = [(i, s) for i in trials for s in supervisors]
     out = []
-    for i, sup in tqdm(jobs, desc="closed loop", unit="trial", disable=not progress):
+    for i, sup in tqdm(jobs, desc="closed loop", unit="trial", disable=progress_disable(progress)):
         o = run_trial(params, scenarios[i], sup, seed=TEST_SEED, trial=i, config=config,
                       duration_s=duration_s)
         s = o.summary()

@@ -15,4 +15,4 @@ if ! have; then  # exit 3: unavailable here (2 and 1: the build itself failed)
   echo "loadgen: NOT available (install $PKGS); koopline loadtest falls back to the Python gRPC client" >&2
   exit 3
 fi
-exec "$PY" -c "from koopline.bench.loadgen import ensure_built; print('loadgen:', ensure_built())"
+exec "$PY" -c "from koopline.bench.loadgen import ensure_built; from koopline.model_store.settings import KooplineSettings; print('loadgen:', ensure_built(tools_dir=KooplineSettings().tools_dir))"

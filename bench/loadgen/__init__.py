@@ -5,9 +5,9 @@ The Python gRPC client costs a fraction of a millisecond of CPU and several thre
 per call on the same 2 cores as the service, which the benchmark then books as service
 latency.  ``koopline-grpc-loadgen`` drives the same load (open loop, product sequences)
 through gRPC's C++ callback API.  :func:`ensure_built` compiles both programs once per
-sources, .proto and compiler into ``<project>/.cache/loadgen/<hash>/`` with ``protoc``,
-``grpc_cpp_plugin``
-and ``pkg-config grpc++`` (Debian: ``make loadgen`` installs :data:`DEBIAN_PACKAGES` when
+sources, .proto and compiler into ``<tools_dir>/loadgen/<hash>/`` (the settings'
+``tools_dir``: ``KOOPLINE_TOOLS_DIR``, else ``user_cache_dir('koopline')/tools``) with
+``protoc``, ``grpc_cpp_plugin`` and ``pkg-config grpc++`` (Debian: ``make loadgen`` installs :data:`DEBIAN_PACKAGES` when
 missing, then builds).
 """
 
@@ -21,6 +21,8 @@ import subprocess
 import uuid
 from pathlib import Path
 
+from koopline.model_store.settings import default_tools_dir
+
 __all__ = ["CANNED", "DEBIAN_PACKAGES", "GENERATOR", "LoadgenUnavailable", "ensure_built",
            "missing_tools"]
 
@@ -29,7 +31,6 @@ GENERATOR = "koopline-grpc-loadgen"
 CANNED = "koopline-grpc-canned"
 _SOURCES = {GENERATOR: HERE / "grpc_loadgen.cc", CANNED: HERE / "canned_server.cc"}
 PROTO = HERE.parents[1] / "service" / "grpc_api" / "koopline.proto"
-_ROOT = HERE.parents[1] / ".cache" / "loadgen"
 #: what the build needs, as Debian packages
 DEBIAN_PACKAGES = ("libgrpc++-dev protobuf-compiler-grpc libprotobuf-dev protobuf-compiler "
                    "pkg-config g++")
@@ -73,18 +74,19 @@ def missing_tools() -> str | None:
     return None
 
 
-def ensure_built(name: str = GENERATOR) -> Path:
+def ensure_built(name: str = GENERATOR, tools_dir: Path | None = None) -> Path:
     """The path of program `name` (:data:`GENERATOR` or :data:`CANNED`), compiling both
-    first when needed (about 30 s; the tools are probed once per process).
+    first when needed into `tools_dir` (default: the user's cache; about 30 s; the tools
+    are probed once per process).
 
     Raises :class:`LoadgenUnavailable` naming what is missing or what failed."""
     if name not in _SOURCES:
         raise ValueError(f"unknown program {name!r}; known: {sorted(_SOURCES)}")
-    return _built() / name
+    return _built(Path(tools_dir) if tools_dir is not None else default_tools_dir()) / name
 
 
 @functools.cache
-def _built() -> Path:
+def _built(tools_dir: Path) -> Path:
     """The build directory holding every program, built now where it is not yet."""
     protoc, plugin, pkg, cxx = _tools()
     versions = _run([protoc, "--version"], "protoc --version") + _run(
@@ -92,7 +94,7 @@ def _built() -> Path:
         [cxx, "--version"], f"{cxx} --version").splitlines()[0]
     h = hashlib.sha256(b"".join(src.read_bytes() for src in _SOURCES.values())
                        + PROTO.read_bytes() + versions.encode()).hexdigest()
-    directory = _ROOT / h[:20]
+    directory = tools_dir / "loadgen" / h[:20]
     if all((directory / exe).is_file() for exe in _SOURCES):
         return directory
     work = directory / f"tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"

@@ -16,18 +16,10 @@ from pathlib import Path
 from typing import Literal
 
 from koopline.model_store.schema import QualityTarget, validation_summary
+from koopline.model_store.settings import default_solver_cache
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-__all__ = ["CACHE_ENV", "ControllerConfig", "default_cache_dir"]
-
-CACHE_ENV = "KOOPLINE_SOLVER_CACHE"
-_PROJECT_ROOT = Path(__file__).resolve().parents[2]
-
-
-def default_cache_dir() -> Path:
-    """``$KOOPLINE_SOLVER_CACHE`` if set, else ``<project>/.cache/solvers``."""
-    env = os.environ.get(CACHE_ENV)
-    return Path(env) if env else _PROJECT_ROOT / ".cache" / "solvers"
+__all__ = ["ControllerConfig"]
 
 
 class ControllerConfig(BaseModel):
@@ -65,7 +57,8 @@ class ControllerConfig(BaseModel):
     )
     deadline_s: float = Field(default=0.005, gt=0, description="wall-time budget of one solve, s")
     cache_dir: Path | None = Field(
-        default=None, description=f"compiled-solver cache; None = ${CACHE_ENV} or <project>/.cache/solvers"
+        default=None, description="compiled-solver cache; None = user_cache_dir('koopline')/solvers "
+        "(the settings' solver_cache, KOOPLINE_SOLVER_CACHE, is passed in here)"
     )
     compile: bool = Field(default=True, description="C-compile the problem functions (else uncompiled)")
     compiler: str = Field(default="gcc", description="C compiler command ($CC overrides when set)")
@@ -86,7 +79,7 @@ class ControllerConfig(BaseModel):
     )
 
     def resolved_cache_dir(self) -> Path:
-        return self.cache_dir if self.cache_dir is not None else default_cache_dir()
+        return self.cache_dir if self.cache_dir is not None else default_solver_cache()
 
     def resolved_compiler(self) -> str:
         return os.environ.get("CC") or self.compiler

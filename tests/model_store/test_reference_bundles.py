@@ -5,13 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from koopline.model_store.registry import Registry
+from koopline.model_store.registry import SHIPPED_ROOT, Registry
 from koopline.model_store.sdk import load_from_bundle
 
 
 @pytest.fixture(scope="module")
 def registry():
-    reg = Registry()
+    reg = Registry(SHIPPED_ROOT)
     if reg.active_version() is None:
         pytest.skip(f"no reference bundles in {reg.root} (run `koopline model train-reference`)")
     return reg

@@ -3,13 +3,6 @@ processes on free loopback ports (imported by the tests as ``servicekit``)."""
 
 from __future__ import annotations
 
-import json
-import os
-import signal
-import socket
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import httpx
@@ -17,6 +10,12 @@ from koopline.model_store.bundle import write_bundle
 from koopline.model_store.mean_path import random_mean_path
 from koopline.model_store.registry import Registry
 from koopline.model_store.schema import StageSchema
+
+from koopline import serve_process
+from koopline.serve_process import free_port
+
+__all__ = ["ADMIN", "ADMIN_TOKEN", "API_TOKEN", "API_TOKEN_2", "AUTH", "ROOT", "ServeProcess",
+           "free_port", "post", "stage_inputs", "toy_schema", "write_toy_bundle"]
 
 ROOT = Path(__file__).resolve().parents[2]
 API_TOKEN = "tok-api-0123456789abcdef"
@@ -63,88 +62,20 @@ def write_toy_bundle(root: Path, version: str, seed: int) -> None:
     reg.publish(staged)
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-class ServeProcess:
-    """A real `koopline serve` child process on free loopback ports."""
+class ServeProcess(serve_process.ServeProcess):
+    """A real `koopline serve` child process on free loopback ports, serving `registry`
+    with the test tokens; `env`: more KOOPLINE_* (or other) variables."""
 
     def __init__(self, registry: Path, solver_cache: Path, log_dir: Path, **env: str) -> None:
-        self.http_port, self.grpc_port = free_port(), free_port()
-        self.url = f"http://127.0.0.1:{self.http_port}"
-        self.grpc = f"127.0.0.1:{self.grpc_port}"
-        self.env = {
-            **os.environ,
-            "KOOPLINE_MODEL_STORE": str(registry),
-            "KOOPLINE_SOLVER_CACHE": str(solver_cache),
-            "KOOPLINE_HTTP_PORT": str(self.http_port),
-            "KOOPLINE_GRPC_PORT": str(self.grpc_port),
-            "KOOPLINE_API_TOKENS": f"{API_TOKEN},{API_TOKEN_2}",
-            "KOOPLINE_ADMIN_TOKEN": ADMIN_TOKEN,
-            "KOOPLINE_DRAIN_S": "0.5",
-            "PYTHONUNBUFFERED": "1",
-            **env,
-        }
-        log_dir.mkdir(parents=True, exist_ok=True)
-        self.log_path = log_dir / f"serve-{self.http_port}.log"
-        self._log = open(self.log_path, "w")
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "koopline", "serve"], cwd=ROOT, env=self.env,
-            stdout=self._log, stderr=subprocess.STDOUT)
+        http_port = free_port()
+        super().__init__(
+            {"model_store": registry, "solver_cache": solver_cache, "http_port": http_port,
+             "api_tokens": [API_TOKEN, API_TOKEN_2], "admin_token": ADMIN_TOKEN,
+             "drain_s": 0.5},
+            env=env, log_path=log_dir / f"serve-{http_port}.log", cwd=ROOT)
 
     def wait_ready(self, timeout: float = 60.0) -> float:
-        """Seconds until /readyz answers 200 (raises if the process dies or times out)."""
-        t0 = time.monotonic()
-        while time.monotonic() - t0 < timeout:
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"serve exited with {self.proc.returncode}:\n{self.logs()}")
-            try:
-                if httpx.get(f"{self.url}/readyz", timeout=1.0).status_code == 200:
-                    return time.monotonic() - t0
-            except httpx.TransportError:
-                pass
-            time.sleep(0.05)
-        raise TimeoutError(f"serve not ready after {timeout} s:\n{self.logs()}")
-
-    def wait_listening(self, timeout: float = 30.0) -> None:
-        t0 = time.monotonic()
-        while time.monotonic() - t0 < timeout:
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"serve exited with {self.proc.returncode}:\n{self.logs()}")
-            try:
-                httpx.get(f"{self.url}/healthz", timeout=1.0)
-                return
-            except httpx.TransportError:
-                time.sleep(0.05)
-        raise TimeoutError(f"serve not listening after {timeout} s:\n{self.logs()}")
-
-    def logs(self) -> str:
-        self._log.flush()
-        return self.log_path.read_text()
-
-    def log_records(self) -> list[dict]:
-        out = []
-        for line in self.logs().splitlines():
-            try:
-                out.append(json.loads(line))
-            except json.JSONDecodeError:
-                pass
-        return out
-
-    def stop(self, timeout: float = 20.0) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5)
-        self._log.close()
-        return self.proc.returncode
-
+        return super().wait_ready(timeout)
 
 
 def post(svc: ServeProcess, k: int, body: dict, headers: dict | None = None, **kw) -> httpx.Response:

@@ -13,8 +13,6 @@ from koopline.service.settings import ServiceSettings
 from prometheus_client import CollectorRegistry
 
 DEPLOY = Path(__file__).resolve().parents[2] / "deploy"
-# read by other parts of koopline (the registry, the controller), not by ServiceSettings
-OTHER_ENV = {"KOOPLINE_SOLVER_CACHE"}
 
 
 def _env_names() -> set[str]:
@@ -27,7 +25,7 @@ def _env_names() -> set[str]:
 
 def test_every_env_var_in_deploy_is_a_setting():
     fields = {f"KOOPLINE_{name.upper()}" for name in ServiceSettings.model_fields}
-    unknown = sorted(_env_names() - fields - OTHER_ENV)
+    unknown = sorted(_env_names() - fields)
     assert not unknown, f"deploy files set unknown settings: {unknown}"
 
 

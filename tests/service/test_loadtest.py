@@ -53,13 +53,13 @@ def test_product_j_is_the_same_in_every_run_of_one_configuration():
 
 @pytest.fixture(scope="module")
 def native_generator():
-    """The compiled gRPC load generator; `make test` (KOOPLINE_REQUIRE_LOADGEN=1) requires it."""
+    """The compiled gRPC load generator; `make test` (KLTEST_REQUIRE_LOADGEN=1) requires it."""
     from koopline.bench.loadgen import LoadgenUnavailable, ensure_built
 
     try:
         return ensure_built()
     except LoadgenUnavailable as e:
-        if os.environ.get("KOOPLINE_REQUIRE_LOADGEN"):
+        if os.environ.get("KLTEST_REQUIRE_LOADGEN"):
             pytest.fail(f"the compiled load generator must build here: {e}")
         pytest.skip(f"compiled load generator unavailable: {e}")
 

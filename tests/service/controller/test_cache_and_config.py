@@ -91,12 +91,16 @@ def test_no_compiler_falls_back_with_a_warning(tmp_path, caplog):
     assert not list(tmp_path.glob("*/*.tmp*"))  # no half-built leftovers
 
 
-def test_cache_dir_from_environment(tmp_path, monkeypatch):
-    monkeypatch.setenv("KOOPLINE_SOLVER_CACHE", str(tmp_path / "env-cache"))
+def test_default_cache_dir_is_the_users_cache_not_the_package(tmp_path, monkeypatch):
+    """No cache_dir: the user's cache directory (platformdirs; KOOPLINE_SOLVER_CACHE is read
+    by the settings and passed in as cache_dir, never by the controller)."""
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    monkeypatch.setenv("KOOPLINE_SOLVER_CACHE", str(tmp_path / "ignored-here"))
     schema, mp, nominal = linear_toy(seed=1)
     ctl = FeedforwardController(mp, ControllerConfig(), schema=schema, nominal_inputs=nominal)
     info = ctl.warm()
-    assert info.directory.parent == tmp_path / "env-cache"
+    assert info.directory.parent == tmp_path / "xdg" / "koopline" / "solvers"
+    assert not (tmp_path / "ignored-here").exists()
 
 
 def test_config_files_json_and_toml(tmp_path):
