@@ -5,10 +5,11 @@ tests all start the service this one way).
         svc.wait_ready()
         httpx.get(svc.url + "/schema")
 
-The child gets the current environment, then ``env``, then one ``KOOPLINE_<FIELD>``
-variable per ``settings`` entry (a :class:`~koopline.service.settings.ServiceSettings`
+The child gets the current environment (unless ``inherit_env=False``), then ``env``, then
+one ``KOOPLINE_<FIELD>`` variable per ``settings`` entry (a :class:`~koopline.service.settings.ServiceSettings`
 field name; unknown names are refused here, before anything starts).  Ports not given are
-free loopback ports.  :meth:`stop` sends SIGTERM (the service drains, then stops) and
+free loopback ports; ``command`` replaces ``python -m koopline serve`` (e.g. an installed
+``koopline`` script, run as another user).  :meth:`stop` sends SIGTERM (the service drains, then stops) and
 SIGKILL after a grace period.
 """
 
@@ -48,8 +49,9 @@ class ServeProcess:
     """One ``koopline serve`` child process; its log goes to `log_path`."""
 
     def __init__(self, settings: Mapping[str, object] | None = None, *, log_path: str | Path,
-                 env: Mapping[str, str] | None = None, cwd: str | Path | None = None,
-                 append_log: bool = False, command: list[str] | None = None) -> None:
+                 env: Mapping[str, str] | None = None, inherit_env: bool = True,
+                 cwd: str | Path | None = None, append_log: bool = False,
+                 command: list[str] | None = None) -> None:
         from koopline.service.settings import ServiceSettings
 
         settings = dict(settings or {})
@@ -63,7 +65,7 @@ class ServeProcess:
         host = "127.0.0.1" if host in ("0.0.0.0", "") else host
         self.url = f"http://{host}:{self.http_port}"
         self.grpc = f"{host}:{self.grpc_port}"
-        self.env = {**os.environ, "PYTHONUNBUFFERED": "1", **(env or {}),
+        self.env = {**(os.environ if inherit_env else {}), "PYTHONUNBUFFERED": "1", **(env or {}),
                     **{f"KOOPLINE_{k.upper()}": _env_value(v) for k, v in settings.items()}}
         self.log_path = Path(log_path)
         self.log_path.parent.mkdir(parents=True, exist_ok=True)

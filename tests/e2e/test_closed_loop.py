@@ -4,11 +4,13 @@ process (shipped reference bundle), over HTTP and gRPC, on a shortened test tria
 from __future__ import annotations
 
 import json
+import secrets
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+from koopline.model_store.registry import SHIPPED_ROOT
 from koopline.simulator.closed_loop import (
     ClosedLoopConfig,
     NoSupervisor,
@@ -19,20 +21,22 @@ from koopline.simulator.closed_loop import (
 from koopline.simulator.closed_loop_report import write_report
 from koopline.simulator.params import R2RParams
 
-from koopline.demo import ROOT, _bundles, running_service
+from koopline.demo import _bundles, running_service
 
 pytestmark = [pytest.mark.e2e, pytest.mark.slow]
 
-STORE = ROOT / "model_store" / "bundles"
+ROOT = Path(__file__).resolve().parents[2]
+STORE = SHIPPED_ROOT
 
 
 def test_sdk_feedforward_removes_most_of_the_deviation_over_http_and_grpc(tmp_path: Path):
     p = R2RParams()
     scenarios = calibrated_test_trials(p, str(ROOT / "data" / "r2r" / "test"))
-    version = _bundles(STORE)["sdk"]
-    with running_service("sdk", version, STORE, tmp_path) as svc:
-        sups = [NoSupervisor(), ServiceSupervisor.connect("sdk", url=svc.url, token=svc.token),
-                ServiceSupervisor.connect("sdk-grpc", grpc=svc.grpc, token=svc.token)]
+    version = _bundles(STORE, shipped=True)["sdk"]
+    token = "e2e-" + secrets.token_hex(16)
+    with running_service("sdk", version, STORE, tmp_path, token) as svc:
+        sups = [NoSupervisor(), ServiceSupervisor.connect("sdk", url=svc.url, token=token),
+                ServiceSupervisor.connect("sdk-grpc", grpc=svc.grpc, token=token)]
         try:
             # trial 1: Γ1 step at 40 s; by 110 s the uncontrolled deviation is ≈ 50 µm
             outcomes = run_comparison(p, scenarios, sups, trials=[0], duration_s=110.0,

@@ -37,7 +37,7 @@ def registry_copy(toy_registry, tmp_path):
 def test_readiness_and_health_transitions(spawn, tmp_path):
     empty = tmp_path / "empty-registry"
     empty.mkdir()
-    svc = spawn(registry=empty)
+    svc = spawn(registry=empty, KOOPLINE_SHIPPED_BUNDLES="false")  # no fallback either
     svc.wait_listening()
     # live, not ready: no bundle yet
     assert httpx.get(f"{svc.url}/healthz").status_code == 200
