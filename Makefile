@@ -41,6 +41,11 @@ test: venv services
 	  if [ $$rc -eq 0 ]; then export KLTEST_REQUIRE_LOADGEN=1; elif [ $$rc -ne 3 ]; then exit $$rc; fi; \
 	  echo "$(PY) -m pytest -q"; $(PY) -m pytest -q
 
+# The repository's own targets keep their datasets in data/ (the default is the user's data
+# directory); `make bench` retrains into the shipped bundles' folder and serves from it.
+demo demo-full bench: export KOOPLINE_DATASETS := $(CURDIR)/data
+bench: export KOOPLINE_MODEL_STORE := $(CURDIR)/model_store/bundles
+
 # The main job: the closed loop of simulator <-> service on the shipped reference bundle.
 demo: venv
 	$(PY) -m koopline demo
