@@ -69,23 +69,15 @@ class Registry:
         return f"Registry({str(self.root)!r}, shipped={self.shipped and str(self.shipped)!r})"
 
     # --- reading -------------------------------------------------------------------
-    def _own(self, root: Path) -> list[str]:
-        if not root.is_dir():
-            return []
-        return sorted(
-            p.name for p in root.iterdir()
-            if p.is_dir() and not p.name.startswith(".") and (p / "manifest.json").is_file()
-        )
-
     def _using_shipped_alias(self) -> bool:
         return self.shipped is not None and not (self.root / ACTIVE_FILE).exists() \
-            and not self._own(self.root)
+            and not _published(self.root)
 
     def versions(self) -> list[str]:
         """Published versions (the user's and the shipped ones), sorted by name (temporary
         directories are never included)."""
-        shipped = self._own(self.shipped) if self.shipped is not None else []
-        return sorted(set(self._own(self.root)) | set(shipped))
+        shipped = _published(self.shipped) if self.shipped is not None else []
+        return sorted(set(_published(self.root)) | set(shipped))
 
     def _locate(self, version: str) -> Path | None:
         for root in (self.root, self.shipped):
@@ -206,6 +198,16 @@ class Registry:
                 "immutable: publish under a new version"
             )
         return version
+
+
+def _published(root: Path) -> list[str]:
+    """The versions published under one directory (temporary ones never)."""
+    if not root.is_dir():
+        return []
+    return sorted(
+        p.name for p in root.iterdir()
+        if p.is_dir() and not p.name.startswith(".") and (p / "manifest.json").is_file()
+    )
 
 
 def _same_dir(a: Path, b: Path) -> bool:
