@@ -14,9 +14,12 @@ __all__ = ["register"]
 
 
 def _registry(args):
-    from koopline.model_store.registry import Registry
+    """--registry, else the settings' (KOOPLINE_MODEL_STORE or the user's data dir); the
+    shipped reference bundles are the fallback."""
+    from koopline.model_store.registry import SHIPPED_ROOT, Registry
 
-    return Registry(args.registry)
+    return Registry(args.registry or args.settings.model_store,
+                    shipped=SHIPPED_ROOT if args.settings.shipped_bundles else None)
 
 
 def _overrides(args) -> dict:
@@ -59,7 +62,8 @@ def _cmd_train(args) -> int:
     train = load_dataset(args.data, args.schema, check_ranges=not args.no_range_check)
     test = load_dataset(args.test, train.schema) if args.test else None
     res = train_bundle(train, args.out, kind=args.kind, seed=args.seed, overrides=overrides,
-                       test=test, version=args.version, preset=args.preset)
+                       test=test, version=args.version, preset=args.preset,
+                       progress=args.settings.progress)
     print(f"bundle written to {res.bundle_path} ({res.fit_seconds:.1f} s, {res.epochs} epochs)")
     if args.publish:
         reg = _registry(args)
@@ -74,8 +78,10 @@ def _cmd_train(args) -> int:
 def _cmd_train_reference(args) -> int:
     from koopline.model_store.training import train_reference
 
-    versions = train_reference(args.train, args.test, _registry(args), args.results,
-                               _overrides(args), preset=args.preset)
+    versions = train_reference(args.train or args.settings.r2r_data("train"),
+                               args.test or args.settings.r2r_data("test"), _registry(args),
+                               args.results, _overrides(args), preset=args.preset,
+                               progress=args.settings.progress)
     for kind, v in versions.items():
         print(f"{kind}: {v}")
     print(f"active: {versions['sdk']}")
@@ -97,7 +103,8 @@ def _cmd_evaluate(args) -> int:
     test = load_dataset(args.test, train.schema)
     overrides = recipe(args.preset, _overrides(args))
     keep: dict = {}
-    report = evaluate(train, test, models, range(args.seeds), overrides, keep=keep)
+    report = evaluate(train, test, models, range(args.seeds), overrides, keep=keep,
+                      progress=args.settings.progress)
     extra = {"train": str(args.train), "test": str(args.test), "n_train": len(train),
              "n_test": len(test), "preset": args.preset, "sdk_config": overrides}
     jpath, mpath = write_report(report, args.out, extra=extra, name=args.name)
@@ -127,15 +134,18 @@ def _cmd_score(args) -> int:
 
 
 def _cmd_list(args) -> int:
-    rows = _registry(args).list()
+    reg = _registry(args)
+    rows = reg.list()
+    print(f"registry: {reg.root}" + (f" (fallback: shipped {reg.shipped})" if reg.shipped else ""))
     if not rows:
-        print(f"no bundles in {_registry(args).root}")
+        print("no bundles")
     for s in rows:
         flag = "*" if s.active else " "
+        where = f"shipped  {s.path}" if s.shipped else f"user     {s.path}"
         if s.problem:
-            print(f"{flag} {s.version}  BROKEN: {s.problem}")
+            print(f"{flag} {s.version}  BROKEN: {s.problem}  [{where}]")
         else:
-            print(f"{flag} {s.version}  {s.kind:<7} {s.line}  {s.created}")
+            print(f"{flag} {s.version}  {s.kind:<7} {s.line}  {s.created}  [{where}]")
     return 0
 
 
@@ -180,7 +190,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     def with_registry(q):
         q.add_argument("--registry", type=Path, default=None,
-                       help="bundle store directory (default: $KOOPLINE_MODEL_STORE or model_store/bundles)")
+                       help="the user's bundle registry (default: $KOOPLINE_MODEL_STORE, else "
+                       "user_data_dir('koopline')/models; the shipped bundles are the fallback)")
         return q
 
     def with_sdk_settings(q, default_preset="default"):
@@ -211,10 +222,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     q = with_registry(msub.add_parser(
         "train-reference", help="R2R only: train, publish and activate the reference R2R bundles "
         "(sdk, linear) with preset r2r"))
-    q.add_argument("--train", type=Path, default=Path("data/r2r/train"),
-                   help="R2R training campaign (default: data/r2r/train)")
-    q.add_argument("--test", type=Path, default=Path("data/r2r/test"),
-                   help="R2R test trials (default: data/r2r/test)")
+    q.add_argument("--train", type=Path, help="R2R training campaign (default: "
+                   "<datasets>/r2r/train; KOOPLINE_DATASETS, else user_data_dir/datasets)")
+    q.add_argument("--test", type=Path, help="R2R test trials (default: <datasets>/r2r/test)")
     q.add_argument("--results", type=Path, default=Path("bench/results"), help="where training.json goes")
     with_sdk_settings(q, default_preset="r2r")
     q.set_defaults(func=_cmd_train_reference)

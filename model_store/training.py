@@ -32,7 +32,6 @@ __all__ = ["DEFAULT_PRESET", "PRESETS", "R2R_SDK_DEFAULTS", "TrainResult", "desc
 
 log = logging.getLogger(__name__)
 
-PROJECT = Path(__file__).resolve().parents[1]
 
 # The R2R reference settings: the paper's latent 40 and loss weights (SDKConfig defaults);
 # batch and epochs sized for the 5-minute / 2-core training budget.  Selected on the 10 %
@@ -74,10 +73,10 @@ def peak_rss_mb() -> float:
     return kb / 1024 if sys.platform != "darwin" else kb / 2**20
 
 
-def _fit(kind: str, train: LineDataset, overrides: dict, seed: int):
+def _fit(kind: str, train: LineDataset, overrides: dict, seed: int, progress: bool | None):
     from koopline.model_store.evaluate import make_model
 
-    model = make_model(kind, train.schema, seed, {"progress": True, **overrides})
+    model = make_model(kind, train.schema, seed, {"progress": progress, **overrides})
     t0 = time.perf_counter()
     model.fit(train)
     return model, time.perf_counter() - t0
@@ -122,11 +121,13 @@ def _metrics(model, train: LineDataset, test: LineDataset | None, coupling, nomi
 
 def train_bundle(train: LineDataset, out: str | Path, *, kind: str = "sdk", seed: int = 0,
                  overrides: dict | None = None, test: LineDataset | None = None,
-                 version: str | None = None, preset: str = DEFAULT_PRESET) -> TrainResult:
+                 version: str | None = None, preset: str = DEFAULT_PRESET,
+                 progress: bool | None = None) -> TrainResult:
     """Fit a model of `kind` ('sdk' or 'linear') on `train` and write it as a bundle at `out`.
 
     An SDK is trained with the recipe ``recipe(preset, overrides)``; both are recorded in
-    the manifest (``training.recipe``)."""
+    the manifest (``training.recipe``).  `progress`: the training bar, None = only on a
+    terminal."""
     from koopline.model_store.baselines import export_linear_bundle
     from koopline.model_store.sdk import export_bundle
 
@@ -135,7 +136,7 @@ def train_bundle(train: LineDataset, out: str | Path, *, kind: str = "sdk", seed
     from koopline.model_store.coupling import fit_input_coupling
 
     settings = recipe(preset, overrides) if kind == "sdk" else {}
-    model, secs = _fit(kind, train, settings, seed)
+    model, secs = _fit(kind, train, settings, seed, progress)
     coupling = fit_input_coupling(train)
     mp = model.to_mean_path()
     nominal = [{n: float(v) for n, v in zip(st.input_names, w.x_mean, strict=True)}
@@ -154,15 +155,13 @@ def train_bundle(train: LineDataset, out: str | Path, *, kind: str = "sdk", seed
     return TrainResult(Path(path), secs, epochs, metrics)
 
 
-def train_reference(train_dir: str | Path = PROJECT / "data/r2r/train",
-                    test_dir: str | Path | None = PROJECT / "data/r2r/test",
-                    registry: Registry | None = None, results_dir: str | Path | None = PROJECT / "bench/results",
-                    overrides: dict | None = None, preset: str = "r2r") -> dict[str, str]:
-    """Train, publish and activate the reference bundles of the R2R line (preset ``r2r``);
-    returns kind -> version."""
+def train_reference(train_dir: str | Path, test_dir: str | Path | None, registry: Registry,
+                    results_dir: str | Path | None = None, overrides: dict | None = None,
+                    preset: str = "r2r", progress: bool | None = None) -> dict[str, str]:
+    """Train, publish and activate the reference bundles of the R2R line (preset ``r2r``) in
+    `registry`; returns kind -> version."""
     from koopline.model_store.provenance import machine_info, timestamp
 
-    registry = registry or Registry()
     train = load_dataset(train_dir)
     test = load_dataset(test_dir) if test_dir is not None else None
     line = train.schema.line
@@ -175,7 +174,7 @@ def train_reference(train_dir: str | Path = PROJECT / "data/r2r/train",
             if kind == "sdk":  # the settings are part of what a version names
                 version += "-" + hashlib.sha256(json.dumps(overrides, sort_keys=True).encode()).hexdigest()[:6]
             res = train_bundle(train, Path(tmp) / kind, kind=kind, seed=0, overrides=overrides,
-                               test=test, version=version, preset=preset)
+                               test=test, version=version, preset=preset, progress=progress)
             size = sum(p.stat().st_size for p in res.bundle_path.rglob("*") if p.is_file())
             log.info("%s bundle: %.2f MB", kind, size / 1e6)
             versions[kind] = registry.publish(res.bundle_path)
