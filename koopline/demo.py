@@ -68,6 +68,9 @@ class ServiceProcess:
                    KOOPLINE_HTTP_PORT=str(self.http_port), KOOPLINE_GRPC_PORT=str(self.grpc_port),
                    KOOPLINE_API_TOKENS=self.token, KOOPLINE_ADMIN_TOKEN=self.admin,
                    KOOPLINE_ACCESS_LOG="false")
+        # one line posting one product at a time never overloads the service: a post it
+        # refused could only be the host's own hiccup (a shared machine), not a queue
+        env.setdefault("KOOPLINE_DEFAULT_DEADLINE_MS", "1000")
         log_dir.mkdir(parents=True, exist_ok=True)
         self.log_path = log_dir / f"service-{label}.log"
         self._log = open(self.log_path, "wb")  # noqa: SIM115 - closed in stop()

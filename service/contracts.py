@@ -33,6 +33,7 @@ __all__ = [
     "SolverReport",
     "SolverStatus",
     "StageRecord",
+    "StateHealth",
 ]
 
 #: product and line ids: printable, no spaces or slashes (they appear in URL paths)
@@ -185,7 +186,23 @@ class ActivationResponse(_Wire):
     warm_s: float = Field(description="seconds spent loading and warming the solver")
 
 
+class StateHealth(_Wire):
+    """The product state store as the last background check found it (never waited on)."""
+
+    backend: str = Field(description="'memory' or 'redis'")
+    up: bool = Field(description="the store answered its last check")
+    checked_s_ago: float | None = Field(
+        default=None, description="seconds since that check (None: checked on every call)")
+    state_lost: int = Field(
+        default=0, description="times the store was found to have lost its contents (a new "
+        "store epoch: e.g. Redis restarted without persistence)")
+    state_lost_s_ago: float | None = Field(
+        default=None, description="seconds since the last such loss; within a TTL of it, "
+        "products missing from the store get 409 state_lost")
+
+
 class ReadinessResponse(_Wire):
     ready: bool
     model_version: str | None = None
     reason: str | None = None
+    state: StateHealth | None = Field(default=None, description="the state store's health")

@@ -18,6 +18,7 @@ from __future__ import annotations
 import datetime as _dt
 import functools
 import hashlib
+import json
 import logging
 import math
 import threading
@@ -312,7 +313,23 @@ def check_idempotency_key(key: str | None) -> str | None:
 
 
 def _fingerprint(k: int, req: MeasurementRequest) -> str:
-    return hashlib.sha256(f"{k}|{req.model_dump_json()}".encode()).hexdigest()
+    return request_fingerprint(k, req)
+
+
+def request_fingerprint(k: int, req: MeasurementRequest) -> str:
+    """sha256 of the stage and the parsed request in a canonical form: names sorted in
+    every map, absent and empty maps alike, the timestamp in UTC; so the same post gives the
+    same fingerprint whatever order its names arrived in, and over HTTP or gRPC."""
+    d = req.model_dump(mode="python", exclude_none=True)
+    for name in ("quality", "downstream_nominal"):
+        if not d.get(name):
+            d.pop(name, None)
+    if "downstream_nominal" in d:
+        d["downstream_nominal"] = {str(j): v for j, v in d["downstream_nominal"].items()}
+    if "timestamp" in d:
+        d["timestamp"] = d["timestamp"].astimezone(_dt.UTC).isoformat()
+    text = json.dumps(d, sort_keys=True, separators=(",", ":"), allow_nan=False)
+    return hashlib.sha256(f"{k}|{text}".encode()).hexdigest()
 
 
 class ControlEngine:
@@ -338,8 +355,9 @@ class ControlEngine:
         try:
             out = self._post(k, req, idempotency_key)
         except ServiceError as e:
+            e = self._state_lost(e, k, req)
             self.metrics.child(self.metrics.measurements, api, stage_label, e.code).inc()
-            raise
+            raise e from None
         self.metrics.child(self.metrics.measurements, api, stage_label,
                            "replayed" if out.replayed else "ok").inc()
         return out
@@ -494,6 +512,18 @@ class ControlEngine:
                         idempotency=IdempotencyRecord(fp, result.body) if idem_key is not None
                         else None, complete=k == n)
         return commit, result
+
+    def _state_lost(self, e: ServiceError, k: int, req: MeasurementRequest) -> ServiceError:
+        """A product with no state at a later stage, soon after the store lost its contents,
+        was most likely in the line then: say so (409 ``state_lost``), not ``missing_stage``."""
+        if e.code != "missing_stage" or e.body.expected_stage != 1 or k <= 1 \
+                or not self.store.lost_recently():
+            return e
+        return ServiceError(
+            409, "state_lost", f"product {req.product_id!r} has no recorded stage, and the "
+            "state store lost its contents recently (see /readyz): its earlier stages were "
+            "most likely recorded and are gone; it cannot be controlled from here on (post its "
+            "next product from stage 1)", field="product_id", stage=k, expected_stage=1)
 
     def _nominal(self, model: ServedModel, req: MeasurementRequest, k: int
                  ) -> dict[int, dict[str, float]]:

@@ -9,6 +9,8 @@ in its worker threads, off the event loop).
 
 from __future__ import annotations
 
+import functools
+import json
 import logging
 import time
 from contextlib import asynccontextmanager
@@ -17,6 +19,7 @@ from typing import Annotated
 from fastapi import APIRouter, Depends, FastAPI, Header, Path, Query, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
+from koopline.service.admission import Refused, parse_deadline_header
 from koopline.service.contracts import (
     ID_PATTERN,
     ActivationResponse,
@@ -35,13 +38,80 @@ from koopline.service.runtime import ServiceRuntime
 from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.requests import ClientDisconnect
+from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
 
-__all__ = ["create_app"]
+__all__ = ["create_app", "http_protocol"]
 
 log = logging.getLogger("koopline.service")
 access_log = logging.getLogger("koopline.access")
 
 _ERRORS = {s: {"model": ErrorBody} for s in (401, 403, 404, 409, 413, 422, 503)}
+_RETRY_AFTER = {"Retry-After": {"description": "seconds to wait before retrying (a post "
+                                "refused by admission control)", "schema": {"type": "integer"}}}
+_POST_ERRORS = {**_ERRORS, 415: {"model": ErrorBody},
+                503: {"model": ErrorBody, "headers": _RETRY_AFTER}}
+
+#: scope keys set by :func:`http_protocol`'s protocol
+ARRIVAL = "koopline.arrival"  # time.perf_counter() when the loop read the request's first byte
+TIMED_OUT = "koopline.timed_out"  # the server closed the connection: the body was too slow
+
+
+def http_protocol(header_timeout_s: float, body_timeout_s: float) -> type[HttpToolsProtocol]:
+    """uvicorn's httptools protocol with read timeouts and an arrival time stamp.
+
+    A connection that has not sent a complete request head within `header_timeout_s` of
+    opening (or of the first byte of a request) is closed, and so is one whose body is not
+    complete within `body_timeout_s` of its head (a slowloris connection costs a socket for
+    seconds, not forever; uvicorn's own keep-alive timeout covers only idle connections).
+    Each request's scope carries :data:`ARRIVAL`, when the loop read its first byte: the
+    admission check counts a post's wait from there."""
+
+    class KooplineHttpProtocol(HttpToolsProtocol):
+        def connection_made(self, transport) -> None:  # type: ignore[override]
+            self._read_timer = None
+            super().connection_made(transport)
+            self._arm(header_timeout_s, head=True)
+
+        def _arm(self, seconds: float, *, head: bool) -> None:
+            self._disarm()
+            self._read_timer = self.loop.call_later(seconds, self._read_timeout, head)
+
+        def _disarm(self) -> None:
+            if self._read_timer is not None:
+                self._read_timer.cancel()
+                self._read_timer = None
+
+        def _read_timeout(self, head: bool) -> None:
+            self._read_timer = None
+            if self.transport.is_closing():
+                return
+            if not head and self.cycle is not None:
+                self.cycle.scope[TIMED_OUT] = True
+            log.info("closing a connection: %s not complete within %g s",
+                     "request head" if head else "request body",
+                     header_timeout_s if head else body_timeout_s)
+            self.transport.close()
+
+        def on_message_begin(self) -> None:
+            super().on_message_begin()
+            self.scope[ARRIVAL] = time.perf_counter()  # type: ignore[typeddict-unknown-key]
+            if self._read_timer is None:
+                self._arm(header_timeout_s, head=True)
+
+        def on_headers_complete(self) -> None:
+            super().on_headers_complete()
+            self._arm(body_timeout_s, head=False)
+
+        def on_message_complete(self) -> None:
+            super().on_message_complete()
+            self._disarm()
+
+        def connection_lost(self, exc) -> None:
+            self._disarm()
+            super().connection_lost(exc)
+
+    return KooplineHttpProtocol
 
 
 def _error_response(status: int, body: ErrorBody, headers: dict | None = None) -> JSONResponse:
@@ -108,6 +178,9 @@ class _RequestContext:
                 await self.app(scope, limited_receive, send_with_id)
             except _BodyTooLarge:
                 await self._reject_413(send_with_id)
+            except ClientDisconnect:  # the client went away mid-body (or was too slow):
+                # nothing to answer; 499 (nginx's "client closed request") or 408 in metrics
+                status_holder[0] = 408 if scope.get(TIMED_OUT) else 499
         finally:
             dt = time.perf_counter() - t0
             route = scope.get("route")
@@ -173,31 +246,109 @@ StageNo = Annotated[int, Path(description="1-based stage number", ge=-(2**31), l
 measurements = APIRouter(tags=["measurements"], dependencies=[ApiToken])
 
 
-_REQUEST_SCHEMA = MeasurementRequest.model_json_schema()
+
+def _downstream_keys_are_integers(schema: dict) -> dict:
+    """The request schema with ``downstream_nominal``'s keys declared as they are parsed:
+    plain stage numbers (pydantic writes any string for a dict[int, ...])."""
+    prop = schema["properties"]["downstream_nominal"]
+    for alt in prop.get("anyOf", [prop]):
+        if alt.get("type") == "object":
+            alt["propertyNames"] = {"pattern": r"^[0-9]+$"}
+    return schema
+
+
+_REQUEST_SCHEMA = _downstream_keys_are_integers(MeasurementRequest.model_json_schema())
+
+
+class _Pairs(list):
+    """A JSON object as its (key, value) pairs, duplicates kept (json.loads' pairs hook)."""
+
+
+def _duplicate_key(node, path: str = "") -> str | None:
+    """The dotted path of the first key that occurs twice in one JSON object, if any."""
+    if isinstance(node, _Pairs):
+        seen = set()
+        for key, value in node:
+            where = f"{path}.{key}" if path else key
+            if key in seen:
+                return where
+            seen.add(key)
+            found = _duplicate_key(value, where)
+            if found:
+                return found
+    elif isinstance(node, list):
+        for i, value in enumerate(node):
+            found = _duplicate_key(value, f"{path}.{i}" if path else str(i))
+            if found:
+                return found
+    return None
+
+
+def _check_unique_keys(raw: bytes) -> None:
+    """422 ``duplicate_key`` for a body with a name twice in one object (JSON parsers
+    disagree on which one wins, and an out-of-range first value must not pass unseen)."""
+    try:
+        tree = json.loads(raw, object_pairs_hook=_Pairs)
+    except ValueError:  # not JSON: pydantic's parser says where
+        return
+    where = _duplicate_key(tree)
+    if where is not None:
+        raise ServiceError(422, "duplicate_key",
+                           f"{where}: this key occurs twice in the JSON body", field=where)
+
+
+def _check_json_content_type(request: Request) -> None:
+    ctype = request.headers.get("content-type", "")
+    media = ctype.split(";", 1)[0].strip().lower()
+    if media != "application/json":
+        raise ServiceError(415, "unsupported_media_type",
+                           f"Content-Type must be application/json, not {ctype or 'missing'!r}",
+                           field="Content-Type")
 
 
 @measurements.post(
     "/stages/{k}/measurements", operation_id="post_stage_measurements",
-    response_model=MeasurementResponse, responses=_ERRORS,
+    response_model=MeasurementResponse, responses=_POST_ERRORS,
     openapi_extra={"requestBody": {"required": True, "content": {
         "application/json": {"schema": _REQUEST_SCHEMA}}}},
     summary="Post a product's stage-k measurements; get the downstream commands")
 async def post_stage_measurements(
     k: StageNo, request: Request, rt: Runtime,
     idempotency_key: Annotated[str | None, Header(alias="Idempotency-Key")] = None,
+    x_deadline_ms: Annotated[str | None, Header(
+        alias="X-Deadline-Ms", pattern=r"^[0-9]{1,9}(\.[0-9]{1,6})?$",
+        description="milliseconds from the request's arrival by which the answer is still "
+        "of use (default: KOOPLINE_DEFAULT_DEADLINE_MS, else the latency budget); a post "
+        "that cannot start in time is refused at once (503)")] = None,
+    request_timeout: Annotated[str | None, Header(
+        alias="Request-Timeout", pattern=r"^[0-9]{1,9}(\.[0-9]{1,6})?$",
+        description="the same in seconds (the smaller of both applies)")] = None,
 ) -> Response:
-    # the body is parsed and validated in one pass by pydantic's JSON parser, which also
-    # reads the non-standard NaN/Infinity tokens so that they are refused naming the field
-    raw = await request.body()
+    if request.path_params.get("k") != str(k):  # " 1", "01", "+1" are not stage numbers
+        raise ServiceError(404, "unknown_stage", f"stage {request.path_params.get('k')!r} "
+                           "is not a stage number (a plain integer)", field="k")
+    _check_json_content_type(request)
+    deadline_s = parse_deadline_header(x_deadline_ms, request_timeout)
+    arrival = request.scope.get(ARRIVAL) or time.perf_counter()
+    gate = rt.admission
+    gate.enter("http")
     try:
-        body = MeasurementRequest.model_validate_json(raw)
-    except ValidationError as e:
-        raise ServiceError(422, **pydantic_error(e.errors(), where="body")) from None
-    if rt.offload:  # the store does blocking network I/O: keep it off the event loop
-        out = await run_in_threadpool(rt.engine.post, k, body,
-                                      idempotency_key=idempotency_key, api="http")
-    else:  # in-process store: the sub-millisecond CPU work is cheaper than a thread hop
-        out = rt.engine.post(k, body, idempotency_key=idempotency_key, api="http")
+        # the body is parsed and validated in one pass by pydantic's JSON parser, which also
+        # reads the non-standard NaN/Infinity tokens so that they are refused naming the field
+        raw = await request.body()
+        _check_unique_keys(raw)
+        try:
+            body = MeasurementRequest.model_validate_json(raw)
+        except ValidationError as e:
+            raise ServiceError(422, **pydantic_error(e.errors(), where="body")) from None
+        run = functools.partial(gate.run, "http", arrival, deadline_s, functools.partial(
+            rt.engine.post, k, body, idempotency_key=idempotency_key, api="http"))
+        if rt.offload:  # the store does blocking network I/O: keep it off the event loop
+            out = await run_in_threadpool(run)
+        else:  # in-process store: the sub-millisecond CPU work is cheaper than a thread hop
+            out = run()
+    finally:
+        gate.leave()
     headers = {"Idempotent-Replayed": "true"} if out.replayed else None
     return Response(out.body, media_type="application/json", headers=headers)
 
@@ -261,7 +412,10 @@ def readyz(rt: Runtime) -> JSONResponse:
     return JSONResponse(r.model_dump(exclude_none=True), status_code=200 if r.ready else 503)
 
 
-@ops.get("/metrics", operation_id="metrics", summary="Prometheus metrics")
+@ops.get("/metrics", operation_id="metrics", summary="Prometheus metrics",
+         response_class=Response, responses={200: {"content": {
+             "text/plain": {"schema": {"type": "string"}}},
+             "description": "Prometheus text exposition format"}})
 def metrics(rt: Runtime) -> Response:
     return Response(rt.metrics.exposition(), media_type=CONTENT_TYPE)
 
@@ -306,6 +460,8 @@ def create_app(runtime: ServiceRuntime) -> FastAPI:
     @app.exception_handler(ServiceError)
     async def _service_error(request: Request, exc: ServiceError):
         headers = {"WWW-Authenticate": "Bearer"} if exc.status == 401 else None
+        if isinstance(exc, Refused):
+            headers = {"Retry-After": str(exc.retry_after_s)}
         return _error_response(exc.status, exc.body, headers)
 
     @app.exception_handler(RequestValidationError)

@@ -80,6 +80,22 @@ class ServiceMetrics:
         self.model_warm = Gauge(
             "koopline_model_warm_seconds", "Seconds the last model load and solver warm-up took",
             registry=r)
+        # --- overload and state health (issue 17) ---
+        self.refused = Counter(
+            "koopline_refused_total", "Stage posts refused at once without being computed "
+            "(reason in_flight: the process's bound on posts in flight; deadline: the post "
+            "could not start before its deadline)", ["protocol", "reason"], registry=r)
+        self.queue_wait = Histogram(
+            "koopline_queue_wait_seconds", "From a post's arrival (HTTP: the loop read its "
+            "first byte; gRPC: the handler started) to its admission", ["protocol"],
+            buckets=LATENCY_BUCKETS_S, registry=r)
+        self.in_flight = Gauge("koopline_posts_in_flight", "Stage posts admitted and not yet "
+                               "answered", registry=r)
+        self.state_up = Gauge("koopline_state_store_up", "1 when the state store answered its "
+                              "last check (and its breaker is closed)", registry=r)
+        self.state_lost = Counter(
+            "koopline_state_lost_total", "Times the state store was found to have lost its "
+            "contents (a new store epoch: e.g. Redis restarted without persistence)", registry=r)
 
         self._children: dict[tuple, object] = {}
 

@@ -14,18 +14,20 @@ import time
 from collections.abc import Callable
 
 from koopline.model_store.registry import Registry
+from koopline.service.admission import AdmissionGate
 from koopline.service.contracts import (
     ActivationResponse,
     ModelEntry,
     ModelsResponse,
     ReadinessResponse,
     SchemaResponse,
+    StateHealth,
 )
 from koopline.service.engine import ControlEngine, ModelSlot, ServedModel
 from koopline.service.errors import ServiceError
 from koopline.service.metrics import ServiceMetrics
 from koopline.service.settings import ServiceSettings
-from koopline.service.state import make_store
+from koopline.service.state import StateStoreError, make_store
 from prometheus_client import CollectorRegistry
 
 __all__ = ["ServiceRuntime"]
@@ -53,8 +55,21 @@ class ServiceRuntime:
                                 redis_url=settings.redis_url, namespace=settings.state_namespace,
                                 max_products=settings.state_max_products,
                                 max_objects=settings.state_max_objects,
-                                on_evict=self.metrics.evictions.inc)
-        self.metrics.count_products_with(self.store.n_products)
+                                on_evict=self.metrics.evictions.inc,
+                                timeout_s=settings.redis_timeout_s,
+                                breaker_s=settings.state_breaker_s)
+        self.store.on_lost = self.metrics.state_lost.inc
+        self.admission = AdmissionGate(settings.max_in_flight, settings.deadline_s, self.metrics)
+        # a remote store's health and product count are read by a background thread:
+        # /readyz, /metrics and gRPC health report its last result and never wait on it
+        self._store_up = True
+        self._store_checked: float | None = None
+        self._store_products = 0
+        self._stop_monitor = threading.Event()
+        self._monitor: threading.Thread | None = None
+        self.metrics.state_up.set(1)
+        self.metrics.count_products_with(
+            (lambda: self._store_products) if self.store.remote else self.store.n_products)
         self.slot = ModelSlot(Registry(settings.model_store),
                               latency_budget_s=settings.latency_budget_ms / 1e3,
                               controller_config_path=settings.controller_config,
@@ -85,26 +100,60 @@ class ServiceRuntime:
                 log.exception("readiness listener failed")
 
     def is_ready(self) -> bool:
-        return self.slot.current is not None and not self.draining
+        return self.slot.current is not None and not self.draining and self._store_up
+
+    def state_health(self) -> StateHealth:
+        now = time.monotonic()
+        lost = self.store.lost_at
+        checked = self._store_checked
+        return StateHealth(
+            backend=self.settings.state_backend, up=self._store_up,
+            checked_s_ago=round(now - checked, 3) if checked is not None else None,
+            state_lost=self.store.losses,
+            state_lost_s_ago=round(now - lost, 3) if lost is not None else None)
 
     def readiness(self) -> ReadinessResponse:
         m = self.slot.current
+        state = self.state_health()
         if self.draining:
             return ReadinessResponse(ready=False, model_version=m.version if m else None,
-                                     reason="shutting down")
+                                     reason="shutting down", state=state)
         if m is None:
             reason = self.slot.last_error or "loading the model"
-            return ReadinessResponse(ready=False, reason=reason)
-        if not self.store.ping():
+            return ReadinessResponse(ready=False, reason=reason, state=state)
+        if not state.up:
             return ReadinessResponse(ready=False, model_version=m.version,
-                                     reason="the state store does not answer")
-        return ReadinessResponse(ready=True, model_version=m.version)
+                                     reason="the state store does not answer", state=state)
+        return ReadinessResponse(ready=True, model_version=m.version, state=state)
+
+    def _watch_store(self) -> None:
+        """Background check of a remote store every ``state_probe_s`` (bounded by its
+        timeouts): reachability (readiness follows it), epoch (lost contents), product count."""
+        while not self._stop_monitor.is_set():
+            up = self.store.check()
+            if up:
+                try:
+                    self._store_products = self.store.n_products()
+                except StateStoreError:
+                    up = False
+            self._store_checked = time.monotonic()
+            if up != self._store_up:
+                self._store_up = up
+                self.metrics.state_up.set(1 if up else 0)
+                (log.info if up else log.error)(
+                    "state store %s", "answers again" if up else "does not answer: not ready")
+                self._notify()
+            self._stop_monitor.wait(self.settings.state_probe_s)
 
     # --- lifecycle -------------------------------------------------------------------
     def start(self) -> None:
         """Load the configured model in a background thread (the servers answer meanwhile)."""
         if self._loader is not None:
             return
+        if self.store.remote and self._monitor is None:
+            self._monitor = threading.Thread(target=self._watch_store, daemon=True,
+                                             name="koopline-state-watch")
+            self._monitor.start()
 
         def load() -> None:
             try:
@@ -137,6 +186,9 @@ class ServiceRuntime:
             self._notify()
 
     def close(self) -> None:
+        self._stop_monitor.set()
+        if self._monitor is not None:
+            self._monitor.join(5.0)
         self.store.close()
 
     # --- models ----------------------------------------------------------------------

@@ -31,7 +31,7 @@ log = logging.getLogger("koopline.service")
 def serve(settings: ServiceSettings) -> int:
     """Run both servers until a signal stops them; returns the exit status."""
     from koopline.service.grpc_api.server import GrpcServer
-    from koopline.service.http_api import create_app
+    from koopline.service.http_api import create_app, http_protocol
 
     configure_logging(settings.log_level)
     sys.setswitchinterval(settings.switch_interval_ms / 1e3)
@@ -50,7 +50,9 @@ def serve(settings: ServiceSettings) -> int:
     grpc_port = grpc_server.start()
     app = create_app(runtime)
     config = uvicorn.Config(app, host=settings.host, port=settings.http_port, loop="uvloop",
-                            http="httptools", lifespan="on", log_config=None, access_log=False,
+                            http=http_protocol(settings.http_header_timeout_s,
+                                               settings.http_body_timeout_s),
+                            lifespan="on", log_config=None, access_log=False,
                             server_header=False, timeout_graceful_shutdown=10)
     server = _DrainingServer(config, runtime)
     log.info("listening", extra={"http": f"{settings.host}:{settings.http_port}",

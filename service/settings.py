@@ -98,6 +98,36 @@ class ServiceSettings(BaseSettings):
         "still in the line kept as objects (~14 KB each for the R2R line: their next post "
         "reads them without parsing); the others as JSON")
 
+    # --- overload, deadlines and bounded waits (issue 17) ---------------------------------
+    max_in_flight: int = Field(
+        default=32, ge=1, le=10_000, description="stage posts admitted and not yet answered, "
+        "per process (HTTP and gRPC together); one more is refused at once (HTTP 503 + "
+        "Retry-After, gRPC RESOURCE_EXHAUSTED)")
+    default_deadline_ms: float | None = Field(
+        default=None, gt=0, description="a post's deadline, ms from its arrival, when the "
+        "request names none (HTTP X-Deadline-Ms / Request-Timeout, the gRPC deadline); "
+        "default: the latency budget.  A post that cannot start in time is refused at once")
+    grpc_max_pending: int = Field(
+        default=16, ge=1, description="gRPC calls the gRPC core holds before the server picks "
+        "them up; beyond, the core cancels a call at once (the wait there is invisible to the "
+        "service)")
+    redis_timeout_ms: float | None = Field(
+        default=None, gt=0, description="Redis connect and socket timeout, ms (default: the "
+        "latency budget)")
+    state_breaker_s: float = Field(
+        default=1.0, gt=0, description="after a state store failure, seconds posts are "
+        "refused at once (503 state_unavailable) before the store is tried again")
+    state_probe_s: float = Field(
+        default=0.5, gt=0, description="seconds between background checks of the state store "
+        "(reachable, epoch, product count): /readyz, /metrics and gRPC health read the last "
+        "result and never wait on the store")
+    http_header_timeout_s: float = Field(
+        default=5.0, gt=0, description="an HTTP connection that has not sent a complete "
+        "request head this long after it opened or began a request is closed")
+    http_body_timeout_s: float = Field(
+        default=5.0, gt=0, description="an HTTP request whose body is not complete this long "
+        "after its head is closed (counted as status 408)")
+
     # --- process -------------------------------------------------------------------------
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
     access_log: bool = Field(default=True, description="one JSON log line per request")
@@ -133,6 +163,15 @@ class ServiceSettings(BaseSettings):
                    for t in self.api_tokens):
                 raise ValueError("KOOPLINE_ADMIN_TOKEN must differ from every API token")
         return self
+
+    @property
+    def deadline_s(self) -> float:
+        """A post's default deadline, seconds from its arrival."""
+        return (self.default_deadline_ms or self.latency_budget_ms) / 1e3
+
+    @property
+    def redis_timeout_s(self) -> float:
+        return (self.redis_timeout_ms or self.latency_budget_ms) / 1e3
 
     def api_token_values(self) -> list[str]:
         return [t.get_secret_value() for t in self.api_tokens]

@@ -20,9 +20,12 @@ every commit one Lua script (atomic on the server).
 
 from __future__ import annotations
 
+import contextlib
 import json
+import logging
 import threading
 import time
+import uuid
 from abc import ABC, abstractmethod
 from collections import OrderedDict
 from collections.abc import Callable
@@ -50,6 +53,8 @@ __all__ = [
 #: state for the R2R line (measured: 30,000 complete products ≈ 90 MB as JSON, and 4,096 in
 #: the line kept as objects ≈ +46 MB), so one serve process stays under the 300 MB footprint
 DEFAULT_MAX_PRODUCTS = 30_000
+
+log = logging.getLogger("koopline.service")
 #: products still in the line kept as objects (the rest of the bound as JSON)
 DEFAULT_MAX_OBJECTS = 4096
 
@@ -139,6 +144,23 @@ class StateStore(ABC):
     @abstractmethod
     def ping(self) -> bool:
         """True if the backend answers."""
+
+    #: the store does network I/O (its health is checked in the background, not per call)
+    remote = False
+    #: monotonic time the store last found its contents lost (a new epoch), or None
+    lost_at: float | None = None
+    #: times the contents were found lost
+    losses = 0
+
+    def lost_recently(self) -> bool:
+        """The contents were lost within a TTL: a product missing now may have been in the
+        line (its next stage gets 409 ``state_lost``, not ``missing_stage``)."""
+        t = self.lost_at
+        return t is not None and time.monotonic() - t < self.ttl_s
+
+    def check(self) -> bool:
+        """One background health check (reachable, contents not lost); True if up."""
+        return self.ping()
 
     def close(self) -> None:  # noqa: B027 - optional hook
         """Release connections."""
@@ -250,10 +272,12 @@ class MemoryStateStore(StateStore):
         return True
 
 
-# KEYS: product hash, idempotency key, line-settings hash, products zset
+# KEYS: product hash, idempotency key, line-settings hash, products zset, store epoch
 # ARGV: expected rev, state JSON, ttl ms, idempotency JSON or '', stage, stage inputs JSON,
-#       zset member, expiry score (ms since epoch)
+#       zset member, expiry score (ms since epoch), expected store epoch
+# returns 1 (stored), 0 (revision moved), -1 (the store's epoch is not ours: contents lost)
 _COMMIT_LUA = """
+if redis.call('GET', KEYS[5]) ~= ARGV[9] then return -1 end
 local cur = redis.call('HGET', KEYS[1], 'rev')
 if not cur then cur = '0' end
 if cur ~= ARGV[1] then return 0 end
@@ -282,29 +306,108 @@ class RedisStateStore(StateStore):
     idempotency record, line settings and expiry together, or nothing.
     """
 
-    def __init__(self, url: str, ttl_s: float, namespace: str = "koopline") -> None:
+    remote = True
+
+    def __init__(self, url: str, ttl_s: float, namespace: str = "koopline", *,
+                 timeout_s: float = 2.0, breaker_s: float = 1.0) -> None:
         super().__init__(ttl_s)
         import redis
+        from redis.backoff import NoBackoff
+        from redis.retry import Retry
 
         self._redis_mod = redis
-        self._r = redis.Redis.from_url(url, socket_timeout=2.0, socket_connect_timeout=2.0,
-                                       health_check_interval=30)
+        # every wait bounded: one connect or read takes at most timeout_s, and only a dropped
+        # connection (e.g. after a restart) is retried, once, at once (redis-py's default
+        # retries timeouts three times with back-off: seconds against a stalled server)
+        self._r = redis.Redis.from_url(
+            url, socket_timeout=timeout_s, socket_connect_timeout=timeout_s,
+            health_check_interval=30, retry_on_timeout=False,
+            retry=Retry(NoBackoff(), 1, supported_errors=(redis.ConnectionError,)))
         self._ns = "{" + namespace + "}"
+        self._epoch_key = f"{self._ns}:epoch"
         self._commit = self._r.register_script(_COMMIT_LUA)
         self.url = url
+        self.breaker_s = float(breaker_s)
+        self._open_until = 0.0  # circuit breaker: calls fail at once until then
+        self._failures = 0
+        self._epoch_lock = threading.Lock()
+        self.epoch: str | None = None
+        with contextlib.suppress(StateStoreError):
+            self._adopt_epoch()
 
     def _key(self, kind: str, line_id: str, rest: str | None = None) -> str:
         return f"{self._ns}:{kind}:{line_id}" + (f"|{rest}" if rest is not None else "")
 
     def _call(self, fn, *a, **kw):
+        if time.monotonic() < self._open_until:
+            raise StateStoreError("state store (Redis) unavailable: it failed moments ago "
+                                  f"(circuit open for {self.breaker_s:g} s); not tried")
         try:
-            return fn(*a, **kw)
+            out = fn(*a, **kw)
         except self._redis_mod.RedisError as e:
+            self._failures += 1
+            if self._failures >= _BREAKER_FAILURES:
+                if self._open_until == 0.0:
+                    log.warning("state store (Redis) failing (%s): refusing posts at once "
+                                "for %g s at a time until it answers", e, self.breaker_s)
+                self._open_until = time.monotonic() + self.breaker_s
             raise StateStoreError(f"state store (Redis) unavailable: {e}") from None
+        self._failures = 0
+        return out
+
+    # --- the store epoch: a random id kept in Redis; another one (or none) means the
+    # server lost its contents (restarted without persistence, flushed, failed over) ----
+    def _adopt_epoch(self) -> None:
+        """Set a new epoch if the server has none (one replica wins), then use the server's."""
+        pipe = self._r.pipeline(transaction=True)
+        pipe.set(self._epoch_key, uuid.uuid4().hex, nx=True)
+        pipe.get(self._epoch_key)
+        epoch = self._call(pipe.execute)[1]
+        self.epoch = epoch.decode() if isinstance(epoch, bytes) else epoch
+
+    def _saw_epoch(self, epoch: bytes | str | None) -> None:
+        """Compare the server's epoch with ours; on a change, record the loss and adopt."""
+        if isinstance(epoch, bytes):
+            epoch = epoch.decode()
+        if epoch is not None and epoch == self.epoch:
+            return
+        with self._epoch_lock:
+            if epoch is not None and epoch == self.epoch:
+                return
+            known = self.epoch
+            self._adopt_epoch()
+            if known is None:  # first contact (the server was down at start): nothing lost
+                return
+            self.lost_at = time.monotonic()
+            self.losses += 1
+        log.error("state store (Redis) lost its contents: its epoch changed (%s -> %s; "
+                  "restarted without persistence, flushed or failed over); every product "
+                  "in the line and every idempotency record is gone: their next stages get "
+                  "409 state_lost", known, self.epoch)
+        if self.on_lost is not None:
+            self.on_lost()
+
+    on_lost: Callable[[], None] | None = None
+
+    def check(self) -> bool:
+        """Ping and compare the epoch, bypassing (and on success closing) the breaker."""
+        try:
+            epoch = self._r.get(self._epoch_key)
+        except self._redis_mod.RedisError:
+            return False
+        self._open_until, self._failures = 0.0, 0
+        try:
+            self._saw_epoch(epoch)
+        except StateStoreError:
+            return False
+        return True
 
     def load(self, line_id: str, product_id: str) -> tuple[ProductState | None, int]:
-        rev, data = self._call(self._r.hmget, self._key("product", line_id, product_id),
-                               ["rev", "data"])
+        pipe = self._r.pipeline(transaction=False)
+        pipe.hmget(self._key("product", line_id, product_id), ["rev", "data"])
+        pipe.get(self._epoch_key)
+        (rev, data), epoch = self._call(pipe.execute)
+        self._saw_epoch(epoch)
         if rev is None or data is None:
             return None, 0
         return ProductState.from_json(data), int(rev)
@@ -318,11 +421,15 @@ class RedisStateStore(StateStore):
         ok = self._call(
             self._commit,
             keys=[self._key("product", line, pid), idem_key, self._key("line", line),
-                  f"{self._ns}:products"],
+                  f"{self._ns}:products", self._epoch_key],
             args=[str(c.expected_rev), c.state.to_json(), ttl_ms, idem, str(c.stage),
-                  json.dumps(c.stage_inputs), f"{line}|{pid}", int(time.time() * 1000) + ttl_ms],
+                  json.dumps(c.stage_inputs), f"{line}|{pid}", int(time.time() * 1000) + ttl_ms,
+                  self.epoch or ""],
         )
-        return bool(ok)
+        if ok == -1:  # contents lost since the load: adopt the new epoch, re-decide the post
+            self._saw_epoch(self._call(self._r.get, self._epoch_key))
+            return False
+        return ok == 1
 
     def idempotent(self, line_id: str, key: str) -> IdempotencyRecord | None:
         raw = self._call(self._r.get, self._key("idem", line_id, key))
@@ -349,6 +456,10 @@ class RedisStateStore(StateStore):
         self._r.close()
 
 
+#: consecutive failed Redis calls that open the circuit breaker
+_BREAKER_FAILURES = 2
+
+
 def redact_url(url: str) -> str:
     """`url` with any password replaced by ``***`` (for logs and error messages)."""
     parts = urlsplit(url)
@@ -361,12 +472,14 @@ def redact_url(url: str) -> str:
 
 def make_store(backend: str, *, ttl_s: float, redis_url: str = "", namespace: str = "koopline",
                max_products: int = DEFAULT_MAX_PRODUCTS, on_evict: Callable[[], None] | None = None,
-               max_objects: int = DEFAULT_MAX_OBJECTS) -> StateStore:
+               max_objects: int = DEFAULT_MAX_OBJECTS, timeout_s: float = 2.0,
+               breaker_s: float = 1.0) -> StateStore:
     """The store a service's settings ask for."""
     if backend == "memory":
         return MemoryStateStore(ttl_s, max_products, on_evict, max_objects)
     if backend == "redis":
-        store = RedisStateStore(redis_url, ttl_s, namespace)
+        store = RedisStateStore(redis_url, ttl_s, namespace, timeout_s=timeout_s,
+                                breaker_s=breaker_s)
         if not store.ping():
             raise StateStoreError(
                 f"KOOPLINE_STATE_BACKEND=redis but {redact_url(redis_url)} does not answer")

@@ -22,6 +22,7 @@ from concurrent import futures
 import grpc
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
+from koopline.service.admission import Refused
 from koopline.service.contracts import MeasurementRequest, MeasurementResponse
 from koopline.service.errors import ServiceError, check_bearer, pydantic_error
 from koopline.service.grpc_api.codegen import stubs
@@ -102,19 +103,33 @@ class QualityControlServicer(pb2_grpc.QualityControlServicer):
                 req = MeasurementRequest.model_validate(body)
             except ValidationError as e:
                 raise ServiceError(422, **pydantic_error(e.errors())) from None
-            post = functools.partial(self.rt.engine.post, k, req,
-                                     idempotency_key=md.get("idempotency-key"), api="grpc")
-            if self.workers is None:
-                out = post()
-            else:  # the worker sees this call's request id (log lines)
-                ctx = contextvars.copy_context()
-                out = await asyncio.get_running_loop().run_in_executor(self.workers, ctx.run, post)
+            # the deadline: the client's (gRPC core counts it from the call's arrival, so it
+            # includes any wait in the core's queue), else the default from handler entry
+            remaining = context.time_remaining()
+            gate = self.rt.admission
+            gate.enter("grpc")
+            try:
+                post = functools.partial(
+                    gate.run, "grpc", t0, remaining, functools.partial(
+                        self.rt.engine.post, k, req, idempotency_key=md.get("idempotency-key"),
+                        api="grpc"))
+                if self.workers is None:
+                    out = post()
+                else:  # the worker sees this call's request id (log lines)
+                    ctx = contextvars.copy_context()
+                    out = await asyncio.get_running_loop().run_in_executor(
+                        self.workers, ctx.run, post)
+            finally:
+                gate.leave()
             if out.replayed:
                 context.set_trailing_metadata((("idempotent-replayed", "true"),))
             return response_to_proto(out.response)
         except ServiceError as e:
-            code = _STATUS.get(e.status, grpc.StatusCode.UNKNOWN)
+            code = (grpc.StatusCode.RESOURCE_EXHAUSTED if isinstance(e, Refused)
+                    else _STATUS.get(e.status, grpc.StatusCode.UNKNOWN))
             trailing = [("koopline-error", e.code)]
+            if isinstance(e, Refused):
+                trailing.append(("retry-after", str(e.retry_after_s)))
             if e.body.field:
                 trailing.append(("koopline-field", e.body.field))
             if e.body.expected_stage is not None:
@@ -203,8 +218,12 @@ class GrpcServer:
 
     async def _serve(self) -> None:
         s = self.rt.settings
-        server = grpc.aio.server(options=[("grpc.max_receive_message_length", s.max_body_bytes),
-                                          ("grpc.so_reuseport", 0)])
+        # calls wait in the gRPC core's queue until this loop picks them up, unseen by the
+        # admission gate: the core cancels calls beyond grpc_max_pending at once
+        server = grpc.aio.server(options=[
+            ("grpc.max_receive_message_length", s.max_body_bytes), ("grpc.so_reuseport", 0),
+            ("grpc.server.max_pending_requests", max(1, s.grpc_max_pending // 2)),
+            ("grpc.server.max_pending_requests_hard_limit", s.grpc_max_pending)])
         pb2_grpc.add_QualityControlServicer_to_server(
             QualityControlServicer(self.rt, self._workers), server)
         health_servicer = health.aio.HealthServicer()

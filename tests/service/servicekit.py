@@ -85,6 +85,9 @@ class ServeProcess:
             "KOOPLINE_API_TOKENS": f"{API_TOKEN},{API_TOKEN_2}",
             "KOOPLINE_ADMIN_TOKEN": ADMIN_TOKEN,
             "KOOPLINE_DRAIN_S": "0.5",
+            # the test machine is shared: no post is refused for its load (a test of
+            # admission control sets its own deadline)
+            "KOOPLINE_DEFAULT_DEADLINE_MS": "10000",
             "PYTHONUNBUFFERED": "1",
             **env,
         }

@@ -206,8 +206,9 @@ def test_schema_models_and_health(service):
     by = {e["version"]: e for e in m["models"]}
     assert by["v1"]["serving"] and by["v1"]["active_in_registry"]
     assert httpx.get(f"{service.url}/healthz", timeout=10).json() == {"status": "ok"}
-    assert httpx.get(f"{service.url}/readyz", timeout=10).json() == {"ready": True,
-                                                                     "model_version": "v1"}
+    assert httpx.get(f"{service.url}/readyz", timeout=10).json() == {
+        "ready": True, "model_version": "v1",
+        "state": {"backend": "memory", "up": True, "state_lost": 0}}
     spec = httpx.get(f"{service.url}/openapi.json", timeout=10).json()
     op = spec["paths"]["/stages/{k}/measurements"]["post"]
     assert op["operationId"] == "post_stage_measurements"

@@ -161,8 +161,8 @@ def test_redis_keys_are_namespaced():
     try:
         s.commit(Commit(_state("p", 1), 0, 1, {}, "key", IdempotencyRecord("f", "{}")))
         keys = sorted(k.decode() for k in s._r.keys("{" + ns + "}*"))
-        assert keys == [f"{{{ns}}}:idem:L|key", f"{{{ns}}}:line:L", f"{{{ns}}}:product:L|p",
-                        f"{{{ns}}}:products"]
+        assert keys == [f"{{{ns}}}:epoch", f"{{{ns}}}:idem:L|key", f"{{{ns}}}:line:L",
+                        f"{{{ns}}}:product:L|p", f"{{{ns}}}:products"]
         assert 0 < s._r.pttl(f"{{{ns}}}:product:L|p") <= 60_000
     finally:
         s._r.delete(*s._r.keys("{" + ns + "}*"))

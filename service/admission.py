@@ -1,0 +1,127 @@
+"""Admission control: refuse a stage post at once instead of queueing it.
+
+A line gains nothing from an answer that arrives after its product moved on, so past
+saturation the service refuses fast.  Every post carries a deadline (the client's: gRPC
+deadline, HTTP ``X-Deadline-Ms`` / ``Request-Timeout``; else ``KOOPLINE_DEFAULT_DEADLINE_MS``,
+by default the latency budget), counted from its arrival.  :class:`AdmissionGate` admits a
+post only while fewer than ``max_in_flight`` are in flight in the process (both protocols) and
+only if it can still start in time: the time it already waited plus the recent service time
+of a post must fit in its deadline.  A refused post is answered 503 + ``Retry-After`` (HTTP) /
+``RESOURCE_EXHAUSTED`` (gRPC), counted in ``koopline_refused_total{protocol,reason}``, and
+stores nothing (it never reaches the engine).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+from typing import TypeVar
+
+from koopline.service.errors import ServiceError
+from koopline.service.metrics import ServiceMetrics
+
+__all__ = ["AdmissionGate", "Refused", "parse_deadline_header"]
+
+T = TypeVar("T")
+
+#: seconds a refused client is told to wait (HTTP Retry-After is whole seconds)
+RETRY_AFTER_S = 1
+#: weight of the latest post in the running mean of the service time
+_EWMA = 0.05
+
+
+class Refused(ServiceError):
+    """A post refused by admission control (503 ``overloaded`` / ``deadline_exceeded``)."""
+
+    def __init__(self, code: str, message: str, reason: str) -> None:
+        super().__init__(503, code, message)
+        self.reason = reason
+        self.retry_after_s = RETRY_AFTER_S
+
+
+def parse_deadline_header(x_deadline_ms: str | None, request_timeout: str | None) -> float | None:
+    """The client's deadline in seconds from `X-Deadline-Ms` (milliseconds) or
+    `Request-Timeout` (seconds), the smaller of both; None when neither is sent.
+
+    Raises ServiceError 422 ``invalid_deadline`` for anything but a positive finite number."""
+    out = None
+    for name, raw, scale in (("X-Deadline-Ms", x_deadline_ms, 1e-3),
+                             ("Request-Timeout", request_timeout, 1.0)):
+        if raw is None:
+            continue
+        try:
+            v = float(raw)
+        except ValueError:
+            v = float("nan")
+        if not (v > 0 and v < 1e9):
+            raise ServiceError(422, "invalid_deadline",
+                               f"{name} must be a positive number ({'ms' if scale < 1 else 's'})",
+                               field=name)
+        out = v * scale if out is None else min(out, v * scale)
+    return out
+
+
+class AdmissionGate:
+    """The process's bound on posts in flight, and the start-in-time check (thread-safe)."""
+
+    def __init__(self, max_in_flight: int, default_deadline_s: float,
+                 metrics: ServiceMetrics) -> None:
+        self.max_in_flight = int(max_in_flight)
+        self.default_deadline_s = float(default_deadline_s)
+        self.metrics = metrics
+        self._lock = threading.Lock()
+        self._in_flight = 0
+        self.service_s = 0.0  # running mean of an admitted post's duration
+
+    @property
+    def in_flight(self) -> int:
+        return self._in_flight
+
+    def _refuse(self, protocol: str, reason: str, code: str, message: str) -> Refused:
+        self.metrics.child(self.metrics.refused, protocol, reason).inc()
+        return Refused(code, message, reason)
+
+    def enter(self, protocol: str) -> None:
+        """Count one more post in flight, or raise :class:`Refused` when the bound is hit."""
+        with self._lock:
+            if self._in_flight >= self.max_in_flight:
+                full = True
+            else:
+                full = False
+                self._in_flight += 1
+                n = self._in_flight
+        if full:
+            raise self._refuse(protocol, "in_flight", "overloaded",
+                               f"refused at once: {self.max_in_flight} posts are in flight "
+                               "(KOOPLINE_MAX_IN_FLIGHT); retry later")
+        self.metrics.in_flight.set(n)
+
+    def leave(self) -> None:
+        with self._lock:
+            self._in_flight -= 1
+            n = self._in_flight
+        self.metrics.in_flight.set(n)
+
+    def run(self, protocol: str, arrival: float, deadline_s: float | None,
+            fn: Callable[[], T]) -> T:
+        """Run `fn` (the post) if it can start in time, on the calling thread; raise
+        :class:`Refused` otherwise.  `arrival`: ``time.perf_counter()`` at the post's arrival;
+        `deadline_s`: the client's deadline from then (None: the default)."""
+        deadline = self.default_deadline_s if deadline_s is None else deadline_s
+        now = time.perf_counter()
+        waited = now - arrival
+        self.metrics.child(self.metrics.queue_wait, protocol).observe(waited)
+        # never let a slow spell lock the gate: a post may always use half its deadline
+        need = min(self.service_s, deadline / 2)
+        if waited + need > deadline:
+            raise self._refuse(
+                protocol, "deadline", "deadline_exceeded",
+                f"refused at once: the post waited {waited * 1e3:.1f} ms of its "
+                f"{deadline * 1e3:.1f} ms deadline and a post takes about {need * 1e3:.1f} ms; "
+                "retry later")
+        try:
+            return fn()
+        finally:
+            dt = time.perf_counter() - now
+            self.service_s += _EWMA * (dt - self.service_s)
