@@ -5,7 +5,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 
-.PHONY: venv test lint demo demo-full bench data services proto loadgen clean
+.PHONY: venv test lint demo demo-full bench bench-overload bench-scaling data services proto loadgen clean
 
 venv: $(STAMP)
 
@@ -64,8 +64,17 @@ bench: venv services data loadgen
 	$(PY) -m koopline controller bench -n 1000
 	$(BENCH_TOKENS) KOOPLINE_ACCESS_LOG=false $(PY) -m koopline loadtest --spawn --rate 300 --duration 60 --grpc-client native --out bench/results/service.json
 	$(PY) -m koopline loadtest --floor --rate 300 --duration 60 --grpc 127.0.0.1:50061 --out bench/results/grpc_floor.json
+	@$(MAKE) --no-print-directory bench-overload bench-scaling
 	$(PY) -m koopline demo --results --out out/bench-closed-loop
 	-$(PY) ../shared/tools/check_results.py
+
+# The overload benchmark (saturation per protocol, 30 s at twice it, then normal load) and
+# the scaling one (solve time by line size, bytes per stored product); time themselves too.
+bench-overload: venv
+	$(BENCH_TOKENS) KOOPLINE_ACCESS_LOG=false $(PY) -m koopline loadtest --overload --spawn --rate 300 --out bench/results/overload.json
+
+bench-scaling: venv
+	$(PY) -m koopline controller scaling --out bench/results/scaling.json
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .ruff_cache

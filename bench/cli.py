@@ -71,6 +71,18 @@ def _register_loadtest(sub: argparse._SubParsersAction) -> None:
                    help="instead of a service, measure the gRPC latency floor: the same load "
                    "(compiled generator) against canned-answer servers, grpcio's Python one "
                    "and a C++ one, on the --grpc address")
+    p.add_argument("--overload", action="store_true",
+                   help="instead: the overload benchmark (benchmarks.md): the saturation rate "
+                   "of each protocol, then twice that rate for --overload-s, then normal load "
+                   "(--rate); writes --out (bench/results/overload.json)")
+    p.add_argument("--overload-s", type=float, default=30.0,
+                   help="--overload: seconds at twice the saturation rate (default 30)")
+    p.add_argument("--probe-s", type=float, default=5.0,
+                   help="--overload: seconds per rate of the saturation search (default 5)")
+    p.add_argument("--start-rate", type=float, default=200.0,
+                   help="--overload: first rate of the saturation search (default 200)")
+    p.add_argument("--saturation", type=float, default=None,
+                   help="--overload: take this saturation rate instead of searching for it")
     p.add_argument("--serve-pid", type=int, help="pid of the serve process (for rss_mb)")
     p.add_argument("--out", help="write the results JSON here (and a .md next to it)")
     p.add_argument("--max-errors", type=int, default=None,
@@ -93,6 +105,8 @@ def _loadtest(args: argparse.Namespace) -> int:
         dataset=args.dataset, noise=args.noise, seed=args.seed, line_id=args.line_id,
         token=token, spawn=args.spawn, serve_pid=args.serve_pid, out=args.out,
         grpc_client=args.grpc_client)
+    if args.overload:
+        return _overload(args, token, protocols)
     if args.floor:
         from koopline.bench.loadtest import FLOOR_SERVERS, floor_summary, run_floor
 
@@ -109,6 +123,19 @@ def _loadtest(args: argparse.Namespace) -> int:
         print(f"FAIL: solve p99 {report.max_solve_p99_ms:.3f} ms > {args.max_solve_p99_ms} ms")
         ok = False
     return 0 if ok else 1
+
+
+def _overload(args: argparse.Namespace, token: str | None, protocols: list[str]) -> int:
+    from koopline.bench.overload import OverloadConfig, markdown, run_overload
+
+    cfg = OverloadConfig(url=args.url, grpc=args.grpc, protocols=tuple(protocols), token=token,
+                         start_rps=args.start_rate, probe_s=args.probe_s, normal_rps=args.rate,
+                         overload_s=args.overload_s, saturation_rps=args.saturation,
+                         warmup_s=args.warmup, seed=args.seed, line_id=args.line_id,
+                         spawn=args.spawn, out=args.out)
+    doc = run_overload(cfg)
+    print(markdown(doc))
+    return 0
 
 
 # --- koopline controller (the feed-forward OCP: service/controller/) -----------------------
@@ -131,6 +158,46 @@ def _register_controller(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--cache-dir", help="compiled-solver cache (default KOOPLINE_SOLVER_CACHE or .cache/solvers)")
     b.add_argument("--out", default="bench/results/solver.json", help="result JSON (a .md is written next to it)")
     b.set_defaults(func=_controller_bench)
+    sc = csub.add_parser(
+        "scaling", help="scaling benchmark -> bench/results/scaling.json",
+        description="Fast-path solve time on synthetic R2R-like lines of --stages stages x "
+        "--latent latent sizes (random mean paths), and the bytes the in-process store holds "
+        "per product posted through the real engine.")
+    sc.add_argument("--stages", default="3,6,10", help="comma-separated stage counts")
+    sc.add_argument("--latent", default="40,80,160", help="comma-separated latent sizes")
+    sc.add_argument("-n", type=int, default=1000, help="solves per line (default 1000)")
+    sc.add_argument("--products", type=int, default=2000,
+                    help="products posted for the memory figure (default 2000)")
+    sc.add_argument("--cache-dir", help="compiled-solver cache (default KOOPLINE_SOLVER_CACHE or .cache/solvers)")
+    sc.add_argument("--out", default="bench/results/scaling.json")
+    sc.set_defaults(func=_controller_scaling)
+
+
+def _int_list(text: str, name: str, least: int) -> list[int]:
+    try:
+        out = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise ValueError(f"{name}: comma-separated whole numbers, got {text!r}") from None
+    if not out or min(out) < least:
+        raise ValueError(f"{name}: every value must be ≥ {least}, got {text!r}")
+    return out
+
+
+def _controller_scaling(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from koopline.bench.scaling import markdown, run_scaling, write
+
+    if args.n < 1 or args.products < 1:
+        raise ValueError("-n and --products must be ≥ 1")
+    doc = run_scaling(stages=_int_list(args.stages, "--stages", 2),
+                      latents=_int_list(args.latent, "--latent", 1), n=args.n,
+                      products=args.products,
+                      cache_dir=Path(args.cache_dir) if args.cache_dir else None)
+    js, md = write(doc, Path(args.out))
+    print(markdown(doc))
+    print(f"wrote {js} and {md}")
+    return 0
 
 
 def _controller_bench(args: argparse.Namespace) -> int:
@@ -143,10 +210,15 @@ def _controller_bench(args: argparse.Namespace) -> int:
         raise ValueError(f"-n must be ≥ 1, got {args.n}")
     cfg = ControllerConfig.load(args.config) if args.config else ControllerConfig()
     if args.synthetic:
-        from koopline.bench.synthetic import NOMINAL, r2r_like_schema, synthetic_mean_path
+        from koopline.bench.synthetic import (
+            NOMINAL,
+            SyntheticBundle,
+            r2r_like_schema,
+            synthetic_mean_path,
+        )
 
         schema = r2r_like_schema()
-        model = _SyntheticBundle(synthetic_mean_path(schema), schema, NOMINAL)
+        model = SyntheticBundle(synthetic_mean_path(schema), schema, NOMINAL)
         data = None
     else:
         from koopline.model_store.registry import Registry
@@ -163,10 +235,3 @@ def _controller_bench(args: argparse.Namespace) -> int:
     print(f"wrote {js} and {md}")
     return 0
 
-
-class _SyntheticBundle:
-    """The parts of a bundle the controller reads, for the synthetic line."""
-
-    def __init__(self, mean_path, schema, nominal_inputs) -> None:
-        self.mean_path, self.schema, self.nominal_inputs = mean_path, schema, nominal_inputs
-        self.version = "synthetic"

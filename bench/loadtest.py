@@ -353,7 +353,6 @@ def _run_http(cfg: LoadtestConfig, seq: Sequencer, duration: float) -> ProtocolR
         pool: asyncio.Queue[_HttpConn] = asyncio.Queue()
         for _ in range(cfg.connections):
             pool.put_nowait(_HttpConn(host, port, hdr))
-        tasks: set[asyncio.Task] = set()
 
         async def one(pid, k, item, prod):
             conn = await pool.get()
@@ -378,7 +377,7 @@ def _run_http(cfg: LoadtestConfig, seq: Sequencer, duration: float) -> ProtocolR
             finally:
                 pool.put_nowait(conn)
 
-        await _fixed_rate(cfg, seq, res, duration, one, tasks)
+        await _fixed_rate(cfg, seq, res, duration, one)
         while not pool.empty():
             pool.get_nowait().close()
 
@@ -390,27 +389,42 @@ def _run_http(cfg: LoadtestConfig, seq: Sequencer, duration: float) -> ProtocolR
 # gRPC
 # --------------------------------------------------------------------------------------
 
-async def _fixed_rate(cfg: LoadtestConfig, seq: Sequencer, res: ProtocolResult,
-                      duration: float, one, tasks: set) -> None:
-    """Open-loop load: start `one(product, stage, item, prod)` at `cfg.rate_rps` for
-    `duration` seconds, whatever the answers' latency, then wait for the stragglers."""
+async def open_loop(schedule: list[tuple[float, float]], seq: Sequencer, start
+                    ) -> tuple[int, float, float]:
+    """Open-loop load over segments of (rate per second, seconds): post i of a segment is
+    due at the segment's start + i / rate, whatever the answers' latency; at each due time
+    `start(due, due_s, product, stage, item, prod)` gives the post's coroutine (`due`: its
+    ``time.perf_counter()``, `due_s`: seconds from the run's start).  Waits for the
+    stragglers (30 s at most); returns (posts sent, max schedule lag ms, elapsed s)."""
+    tasks: set[asyncio.Task] = set()
     t0 = time.perf_counter()
-    n = int(duration * cfg.rate_rps)
-    for i in range(n):
-        due = t0 + i / cfg.rate_rps
-        now = time.perf_counter()
-        if due > now:
-            await asyncio.sleep(due - now)
+    seg_start, sent, lag = 0.0, 0, 0.0
+    for rate, secs in schedule:
+        for i in range(int(secs * rate)):
+            due_s = seg_start + i / rate
+            due = t0 + due_s
             now = time.perf_counter()
-        res.max_lag_ms = max(res.max_lag_ms, (now - due) * 1e3)
-        pid, k, item, prod = seq.next(now)
-        t = asyncio.ensure_future(one(pid, k, item, prod))
-        tasks.add(t)
-        t.add_done_callback(tasks.discard)
-    res.sent = n
+            if due > now:
+                await asyncio.sleep(due - now)
+                now = time.perf_counter()
+            lag = max(lag, (now - due) * 1e3)
+            t = asyncio.ensure_future(start(due, due_s, *seq.next(now)))
+            tasks.add(t)
+            t.add_done_callback(tasks.discard)
+            sent += 1
+        seg_start += secs
     if tasks:
         await asyncio.wait(tasks, timeout=30)
-    res.duration_s = time.perf_counter() - t0
+    return sent, lag, time.perf_counter() - t0
+
+
+async def _fixed_rate(cfg: LoadtestConfig, seq: Sequencer, res: ProtocolResult,
+                      duration: float, one) -> None:
+    """Open-loop load: start `one(product, stage, item, prod)` at `cfg.rate_rps` for
+    `duration` seconds, whatever the answers' latency, then wait for the stragglers."""
+    res.sent, lag, res.duration_s = await open_loop(
+        [(cfg.rate_rps, duration)], seq, lambda due, due_s, *post: one(*post))
+    res.max_lag_ms = max(res.max_lag_ms, lag)
 
 
 def _run_grpc(cfg: LoadtestConfig, seq: Sequencer, duration: float) -> ProtocolResult:
@@ -426,8 +440,6 @@ def _run_grpc(cfg: LoadtestConfig, seq: Sequencer, duration: float) -> ProtocolR
         async with grpc.aio.insecure_channel(cfg.grpc) as channel:
             await asyncio.wait_for(channel.channel_ready(), 10)
             stub = pb2_grpc.QualityControlStub(channel)
-            tasks: set[asyncio.Task] = set()
-
             async def one(pid, k, item, prod):
                 msg = pb2.MeasurementRequest(stage=k, product_id=pid, line_id=cfg.line_id,
                                              measurements=item["x"], quality=item["y"])
@@ -444,7 +456,7 @@ def _run_grpc(cfg: LoadtestConfig, seq: Sequencer, duration: float) -> ProtocolR
                 res.fallbacks += bool(r.fallback)
                 seq.done(pid, k, prod, time.perf_counter())
 
-            await _fixed_rate(cfg, seq, res, duration, one, tasks)
+            await _fixed_rate(cfg, seq, res, duration, one)
 
     asyncio.run(main())
     return res

@@ -20,11 +20,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from koopline.service.controller.config import ControllerConfig
+from koopline.service.controller.controller import FeedforwardController
+from koopline.service.controller.solvers import IpoptSolver
 from tqdm import tqdm
-
-from .config import ControllerConfig
-from .controller import FeedforwardController
-from .solvers import IpoptSolver
 
 __all__ = ["BenchCase", "run_solver_bench", "write_results"]
 
@@ -64,7 +63,7 @@ def real_cases(ctl: FeedforwardController, dataset_dir: Path, n: int) -> list[Be
 
 
 def synthetic_cases(ctl: FeedforwardController, n: int, seed: int = 0) -> list[BenchCase]:
-    from .synthetic import random_cases
+    from koopline.bench.synthetic import random_cases
 
     out = []
     for c in random_cases(ctl.schema, n, seed=seed):

@@ -13,28 +13,33 @@ import numpy as np
 from koopline.model_store.mean_path import MeanPath, random_mean_path
 from koopline.model_store.schema import StageSchema
 
-__all__ = ["NOMINAL", "DisturbanceCase", "r2r_like_schema", "random_cases", "synthetic_mean_path"]
+__all__ = ["NOMINAL", "DisturbanceCase", "SyntheticBundle", "nominal_inputs", "r2r_like_schema",
+           "random_cases", "synthetic_mean_path"]
 
 # line speed v [m/s], tension set point t_sp [N], chamber temperature Gamma [degC]
-NOMINAL = [
-    {"v1": 0.1, "t1_sp": 30.0, "Gamma1": 50.0},
-    {"v2": 0.1, "t2_sp": 30.0, "Gamma2": 50.0},
-    {"v3": 0.1, "t3_sp": 30.0, "Gamma3": 50.0},
-]
+NOMINAL = [{f"v{k}": 0.1, f"t{k}_sp": 30.0, f"Gamma{k}": 50.0} for k in (1, 2, 3)]
 
 
-def r2r_like_schema() -> StageSchema:
-    """Three stages; t_sp and Gamma of stages II and III controllable; l2, l3 track l1.
+def nominal_inputs(n_stages: int = 3) -> list[dict[str, float]]:
+    """The nominal operating point of :func:`r2r_like_schema` with `n_stages` stages."""
+    return [{f"v{k}": 0.1, f"t{k}_sp": 30.0, f"Gamma{k}": 50.0} for k in range(1, n_stages + 1)]
+
+
+def r2r_like_schema(n_stages: int = 3) -> StageSchema:
+    """`n_stages` stages shaped like R2R's (three by default); t_sp and Gamma of every stage
+    but the first controllable; every l_k tracks l1.
 
     Physical ranges are centred on the nominal point, so :func:`random_mean_path`'s
     normalisation (range middle, range / 6) is the R2R one: t ≈ 30 ± 10 N, Γ ≈ 50 ± 10 °C,
     l ≈ 1e5 ± 100 µm.
     """
+    if n_stages < 2:
+        raise ValueError(f"a line to control needs at least 2 stages, got {n_stages}")
     stages = []
-    for k in (1, 2, 3):
+    for k in range(1, n_stages + 1):
         ctrl = k > 1
         stages.append({
-            "name": ["I", "II", "III"][k - 1],
+            "name": ["I", "II", "III"][k - 1] if n_stages == 3 else f"S{k}",
             "inputs": [
                 {"name": f"v{k}", "unit": "m/s", "physical_range": [0.0, 0.2]},
                 {"name": f"t{k}_sp", "unit": "N", "physical_range": [0.0, 60.0],
@@ -48,12 +53,24 @@ def r2r_like_schema() -> StageSchema:
                  **({"target": {"kind": "track", "quality": "l1"}} if k > 1 else {})},
             ],
         })
-    return StageSchema.model_validate({"line": "r2r-synthetic", "stages": stages})
+    line = "r2r-synthetic" if n_stages == 3 else f"r2r-synthetic-{n_stages}"
+    return StageSchema.model_validate({"line": line, "stages": stages})
 
 
-def synthetic_mean_path(schema: StageSchema, *, seed: int = 0) -> MeanPath:
-    """A random mean path of the trained R2R model's size (latent 40, hidden 64, tanh)."""
-    return random_mean_path(schema, latent_dim=40, hidden=64, seed=seed)
+def synthetic_mean_path(schema: StageSchema, *, seed: int = 0, latent_dim: int = 40,
+                        hidden: int = 64) -> MeanPath:
+    """A random mean path, by default of the trained R2R model's size (latent 40, hidden 64,
+    tanh)."""
+    return random_mean_path(schema, latent_dim=latent_dim, hidden=hidden, seed=seed)
+
+
+class SyntheticBundle:
+    """The parts of a bundle the controller reads, for a synthetic line."""
+
+    def __init__(self, mean_path: MeanPath, schema: StageSchema,
+                 nominal: list[dict[str, float]]) -> None:
+        self.mean_path, self.schema, self.nominal_inputs = mean_path, schema, nominal
+        self.version = "synthetic"
 
 
 @dataclass(frozen=True)
@@ -72,13 +89,14 @@ def random_cases(schema: StageSchema, n: int, *, seed: int = 0) -> list[Disturba
     for c in range(n):
         k = 1 + c % (schema.n_stages - 1)
         xs = []
+        nominal = nominal_inputs(schema.n_stages)
         for j in range(k):
             x = {}
             for inp in schema.stage(j + 1).inputs:
-                v = NOMINAL[j][inp.name]
+                v = nominal[j][inp.name]
                 v *= 1 + rng.uniform(-0.05, 0.05)
                 if inp.name == "Gamma1":
-                    v = NOMINAL[0]["Gamma1"] + rng.uniform(-30, 30)
+                    v = nominal[0]["Gamma1"] + rng.uniform(-30, 30)
                 lo, hi = inp.bounds or inp.physical_range
                 x[inp.name] = float(np.clip(v, lo, hi))
             xs.append(x)

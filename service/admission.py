@@ -103,15 +103,16 @@ class AdmissionGate:
             n = self._in_flight
         self.metrics.in_flight.set(n)
 
-    def run(self, protocol: str, arrival: float, deadline_s: float | None,
-            fn: Callable[[], T]) -> T:
-        """Run `fn` (the post) if it can start in time, on the calling thread; raise
-        :class:`Refused` otherwise.  `arrival`: ``time.perf_counter()`` at the post's arrival;
-        `deadline_s`: the client's deadline from then (None: the default)."""
+    def check_start(self, protocol: str, arrival: float, deadline_s: float | None, *,
+                    observe: bool = True) -> float:
+        """Raise :class:`Refused` if a post that arrived at `arrival` (``time.perf_counter()``)
+        cannot start now and finish within `deadline_s` of it (None: the default); else
+        return now.  `observe`: record the wait (once per post)."""
         deadline = self.default_deadline_s if deadline_s is None else deadline_s
         now = time.perf_counter()
         waited = now - arrival
-        self.metrics.child(self.metrics.queue_wait, protocol).observe(waited)
+        if observe:
+            self.metrics.child(self.metrics.queue_wait, protocol).observe(waited)
         # never let a slow spell lock the gate: a post may always use half its deadline
         need = min(self.service_s, deadline / 2)
         if waited + need > deadline:
@@ -120,6 +121,14 @@ class AdmissionGate:
                 f"refused at once: the post waited {waited * 1e3:.1f} ms of its "
                 f"{deadline * 1e3:.1f} ms deadline and a post takes about {need * 1e3:.1f} ms; "
                 "retry later")
+        return now
+
+    def run(self, protocol: str, arrival: float, deadline_s: float | None,
+            fn: Callable[[], T]) -> T:
+        """Run `fn` (the post) if it can start in time, on the calling thread; raise
+        :class:`Refused` otherwise.  `arrival`: ``time.perf_counter()`` at the post's arrival;
+        `deadline_s`: the client's deadline from then (None: the default)."""
+        now = self.check_start(protocol, arrival, deadline_s)
         try:
             return fn()
         finally:

@@ -142,6 +142,11 @@ class _RequestContext:
                 offered = v.decode("latin-1")
             elif k == b"content-length":
                 length = v
+        if scope["method"] == "POST" and scope["path"].endswith("/measurements"):
+            refused = self._late(scope)
+            if refused is not None:  # before FastAPI: a refusal must cost far less than a post
+                await self._refuse(send, refused, t0, scope)
+                return
         rid = new_request_id(offered)
         token = request_id_var.set(rid)
         status_holder = [500]
@@ -192,6 +197,39 @@ class _RequestContext:
                     "method": scope["method"], "route": path, "path": scope["path"],
                     "status": status_holder[0], "duration_ms": round(dt * 1e3, 3)})
             request_id_var.reset(token)
+
+    def _late(self, scope) -> Refused | None:
+        """The refusal of a post that can no longer start in time, if it cannot (its deadline
+        header is read here; a malformed one is left to the handler's 422)."""
+        arrival = scope.get(ARRIVAL)
+        if arrival is None:
+            return None
+        x_ms = timeout = None
+        for k, v in scope["headers"]:
+            if k == b"x-deadline-ms":
+                x_ms = v.decode("latin-1")
+            elif k == b"request-timeout":
+                timeout = v.decode("latin-1")
+        try:
+            deadline = parse_deadline_header(x_ms, timeout)
+        except ServiceError:
+            return None
+        try:
+            self.runtime.admission.check_start("http", arrival, deadline, observe=False)
+        except Refused as e:
+            return e
+        return None
+
+    async def _refuse(self, send, e: Refused, t0: float, scope) -> None:
+        body = e.body.model_dump_json(exclude_none=True).encode()
+        await send({"type": "http.response.start", "status": 503,
+                    "headers": [(b"content-type", b"application/json"),
+                                (b"content-length", str(len(body)).encode()),
+                                (b"retry-after", str(e.retry_after_s).encode())]})
+        await send({"type": "http.response.body", "body": body})
+        m = self.runtime.metrics
+        m.child(m.http_duration, "/stages/{k}/measurements", "POST", "503").observe(
+            time.perf_counter() - t0)
 
     async def _reject_413(self, send) -> None:
         body = ErrorBody(error="body_too_large",

@@ -447,7 +447,7 @@ def test_concurrent_refusals_leave_the_service_serving(spawn):
     stop.set()
     for t in threads:
         t.join(30)
-    assert set(codes) <= {200, 503}, set(codes)
+    assert set(codes) == {200, 503}, set(codes)  # some refused, none failed otherwise
     pid = f"after-{uuid.uuid4().hex[:6]}"
     for k in (1, 2, 3):
         r = post(svc, k, {"product_id": pid, "measurements": stage_inputs(k)})

@@ -1,0 +1,374 @@
+"""Overload benchmark (benchmarks.md, "overload"): the saturation rate of each protocol, then
+twice that rate for 30 s, then normal load, against a real `koopline serve`.
+
+- Saturation search: open-loop product sequences (as `koopline loadtest`) at rising rates
+  (x ``step`` from ``start_rps``) for ``probe_s`` seconds each, then a bisection between the
+  last rate that held and the first that did not; a rate holds when ≥ 99.9 % of the posts
+  are accepted (200) and the accepted ones' p99 is ≤ 10 ms.  The saturation rate is the
+  highest rate that held.
+- Overload: one continuous run of ``baseline_s`` at the normal rate, ``overload_s`` at twice
+  the saturation rate, then ``after_s`` at the normal rate again.  Every post is classified:
+  accepted (200), refused (HTTP 503 ``overloaded``/``deadline_exceeded``, gRPC
+  ``RESOURCE_EXHAUSTED``), or another error (anything else, including gRPC ``CANCELLED`` by
+  the gRPC core's bounded queue, reported apart as ``grpc_core_cancelled``).  Latency is
+  measured from the post's scheduled send time (open loop: a client that falls behind books
+  its own delay), end to end.
+- Recovery: the send time of the last post after the overload that was not accepted within
+  the normal latency (2 × the baseline's accepted p99, at least baseline p99 + 1 ms),
+  minus the end of the overload (0 when none).
+
+Both clients are the project's Python asyncio ones (HTTP/1.1 keep-alive pool; grpc.aio), so
+on 2 cores the client's own CPU competes with the server's: the file says so
+(``client``), and the achieved offered rate (``offered_rps``) is what was sent, not what was
+asked for.  Run on a quiet machine.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from urllib.parse import urlsplit
+
+import numpy as np
+
+__all__ = ["OverloadConfig", "run_overload"]
+
+log = logging.getLogger("koopline.loadtest")
+
+ACCEPT_FRACTION = 0.999
+ACCEPTED_P99_MS = 10.0
+TARGETS = {"saturation_rps": 800, "accepted_p99_ms": 10.0, "refused_p99_ms": 2.0,
+           "other_errors": 0, "recovery_s": 1.0}
+
+
+@dataclass(frozen=True)
+class OverloadConfig:
+    url: str = "http://127.0.0.1:8000"
+    grpc: str = "127.0.0.1:50051"
+    protocols: tuple[str, ...] = ("http", "grpc")
+    token: str | None = None
+    start_rps: float = 200.0
+    max_rps: float = 5000.0
+    step: float = 1.5
+    bisect: int = 3
+    probe_s: float = 5.0
+    normal_rps: float = 300.0
+    baseline_s: float = 5.0
+    overload_s: float = 30.0
+    after_s: float = 10.0
+    connections: int = 128
+    warmup_s: float = 3.0  # unrecorded load at the normal rate before each protocol's search
+    saturation_rps: float | None = None  # given: skip the search (e.g. a rerun of the overload)
+    seed: int = 0
+    line_id: str = "default"
+    spawn: bool = False
+    out: str | None = None
+
+
+@dataclass
+class Post:
+    t_due: float  # s from the run's start
+    latency_ms: float
+    outcome: str  # accepted | refused | error
+    detail: str = ""
+
+
+@dataclass
+class Run:
+    posts: list[Post] = field(default_factory=list)
+    sent: int = 0
+    max_lag_ms: float = 0.0
+
+
+async def _drive(schedule: list[tuple[float, float]], seq, one) -> Run:
+    """The schedule's posts (open loop), each `one(run, due, due_s, ...)`, into one Run."""
+    from koopline.bench.loadtest import open_loop
+
+    run = Run()
+    run.sent, run.max_lag_ms, _ = await open_loop(
+        schedule, seq, lambda due, due_s, *post: one(run, due, due_s, *post))
+    return run
+
+
+def _http_runner(cfg: OverloadConfig):
+    import orjson
+    from koopline.bench.loadtest import _body, _HttpConn
+
+    u = urlsplit(cfg.url)
+    host, port = u.hostname or "127.0.0.1", u.port or 80
+    hdr = b"Content-Type: application/json\r\n"
+    if cfg.token:
+        hdr += f"Authorization: Bearer {cfg.token}\r\n".encode()
+
+    async def main(schedule, seq) -> Run:
+        pool: asyncio.Queue = asyncio.Queue()
+        for _ in range(cfg.connections):
+            pool.put_nowait(_HttpConn(host, port, hdr))
+
+        async def one(run, due, due_rel, pid, k, item, prod):
+            conn = await pool.get()
+            try:
+                status, data = await conn.request(
+                    f"/stages/{k}/measurements", orjson.dumps(_body(pid, item, cfg.line_id)))
+                now = time.perf_counter()
+                lat = (now - due) * 1e3
+                if status == 200:
+                    run.posts.append(Post(due_rel, lat, "accepted"))
+                    seq.done(pid, k, prod, now)
+                    return
+                code = ""
+                try:
+                    code = orjson.loads(data).get("error", "")
+                except orjson.JSONDecodeError:
+                    pass
+                refused = status == 503 and code in ("overloaded", "deadline_exceeded")
+                run.posts.append(Post(due_rel, lat, "refused" if refused else "error",
+                                      f"HTTP {status} {code}"))
+            except Exception as e:  # noqa: BLE001 - every failure is an error of the run
+                run.posts.append(Post(due_rel, (time.perf_counter() - due) * 1e3, "error",
+                                      f"{type(e).__name__}: {e}"))
+            finally:
+                pool.put_nowait(conn)
+
+        out = await _drive(schedule, seq, one)
+        while not pool.empty():
+            pool.get_nowait().close()
+        return out
+
+    return main
+
+
+def _grpc_runner(cfg: OverloadConfig):
+    import grpc
+    from koopline.service.grpc_api.codegen import stubs
+
+    pb2, pb2_grpc = stubs()
+    md = (("authorization", f"Bearer {cfg.token}"),) if cfg.token else ()
+
+    async def main(schedule, seq) -> Run:
+        async with grpc.aio.insecure_channel(cfg.grpc) as channel:
+            await asyncio.wait_for(channel.channel_ready(), 10)
+            stub = pb2_grpc.QualityControlStub(channel)
+
+            async def one(run, due, due_rel, pid, k, item, prod):
+                msg = pb2.MeasurementRequest(stage=k, product_id=pid, line_id=cfg.line_id,
+                                             measurements=item["x"], quality=item["y"])
+                try:
+                    await stub.PostMeasurements(msg, metadata=md, timeout=10.0)
+                except grpc.RpcError as e:
+                    code = e.code()
+                    run.posts.append(Post(
+                        due_rel, (time.perf_counter() - due) * 1e3,
+                        "refused" if code == grpc.StatusCode.RESOURCE_EXHAUSTED else "error",
+                        code.name))
+                    return
+                now = time.perf_counter()
+                run.posts.append(Post(due_rel, (now - due) * 1e3, "accepted"))
+                seq.done(pid, k, prod, now)
+
+            return await _drive(schedule, seq, one)
+
+    return main
+
+
+def _p99(values: list[float]) -> float | None:
+    return round(float(np.percentile(values, 99)), 3) if values else None
+
+
+def _holds(run: Run) -> tuple[bool, float, float | None]:
+    acc = [p.latency_ms for p in run.posts if p.outcome == "accepted"]
+    frac = len(acc) / run.sent if run.sent else 0.0
+    p99 = _p99(acc)
+    return frac >= ACCEPT_FRACTION and p99 is not None and p99 <= ACCEPTED_P99_MS, frac, p99
+
+
+def saturation(cfg: OverloadConfig, runner, source, prefix: str) -> tuple[float, list[dict]]:
+    """The highest rate that held (see the module docstring) and every probe's figures."""
+    from koopline.bench.loadtest import Sequencer
+
+    probes = []
+
+    def probe(rate: float) -> bool:
+        seq = Sequencer(source, f"{prefix}-{int(rate)}-{len(probes)}")
+        run = asyncio.run(runner([(rate, cfg.probe_s)], seq))
+        ok, frac, p99 = _holds(run)
+        probes.append({"offered_rps": round(rate, 1), "accepted_fraction": round(frac, 5),
+                       "accepted_p99_ms": p99, "holds": ok,
+                       "max_schedule_lag_ms": round(run.max_lag_ms, 3)})
+        log.info("saturation probe %.0f req/s: accepted %.4f, p99 %s ms -> %s", rate, frac,
+                 p99, "holds" if ok else "does not hold")
+        return ok
+
+    good, bad = 0.0, None
+    rate = cfg.start_rps
+    while rate <= cfg.max_rps:
+        if probe(rate):
+            good = rate
+            rate *= cfg.step
+        else:
+            bad = rate
+            break
+    if bad is not None and good > 0:
+        for _ in range(cfg.bisect):
+            mid = (good + bad) / 2
+            if probe(mid):
+                good = mid
+            else:
+                bad = mid
+    return round(good, 1), probes
+
+
+def overload_run(cfg: OverloadConfig, runner, source, prefix: str, sat_rps: float) -> dict:
+    from koopline.bench.loadtest import Sequencer
+
+    over = 2 * sat_rps
+    schedule = [(cfg.normal_rps, cfg.baseline_s), (over, cfg.overload_s),
+                (cfg.normal_rps, cfg.after_s)]
+    run = asyncio.run(runner(schedule, Sequencer(source, prefix)))
+    t_over, t_end = cfg.baseline_s, cfg.baseline_s + cfg.overload_s
+    base = [p.latency_ms for p in run.posts if p.t_due < t_over and p.outcome == "accepted"]
+    in_over = [p for p in run.posts if t_over <= p.t_due < t_end]
+    after = sorted((p for p in run.posts if p.t_due >= t_end), key=lambda p: p.t_due)
+    base_p99 = _p99(base)
+    normal_ms = None if base_p99 is None else max(2 * base_p99, base_p99 + 1.0)
+    bad_after = [p for p in after if p.outcome != "accepted" or
+                 (normal_ms is not None and p.latency_ms > normal_ms)]
+    recovery = round(max(0.0, bad_after[-1].t_due - t_end), 3) if bad_after else 0.0
+    acc = [p.latency_ms for p in in_over if p.outcome == "accepted"]
+    ref = [p.latency_ms for p in in_over if p.outcome == "refused"]
+    errors = [p for p in in_over if p.outcome == "error"]
+    details: dict[str, int] = {}
+    for p in errors:
+        details[p.detail.split(":", 1)[0]] = details.get(p.detail.split(":", 1)[0], 0) + 1
+    sent_over = int(over * cfg.overload_s)
+    return {
+        "offered_rps": round(len(in_over) / cfg.overload_s, 1),
+        "target_offered_rps": round(over, 1),
+        "duration_s": cfg.overload_s,
+        "sent": sent_over,
+        "accepted": len(acc), "refused": len(ref), "other_errors": len(errors),
+        "other_error_kinds": details,
+        "grpc_core_cancelled": details.get("CANCELLED", 0),
+        "accepted_p50_ms": round(float(np.percentile(acc, 50)), 3) if acc else None,
+        "accepted_p99_ms": _p99(acc),
+        "refused_p99_ms": _p99(ref),
+        "recovery_s": recovery,
+        "normal": {"rate_rps": cfg.normal_rps, "baseline_accepted_p99_ms": base_p99,
+                   "normal_latency_ms": None if normal_ms is None else round(normal_ms, 3),
+                   "after_posts": len(after), "after_not_normal": len(bad_after),
+                   "after_errors": sum(p.outcome != "accepted" for p in after)},
+        "max_schedule_lag_ms": round(run.max_lag_ms, 3),
+        "client": "python",
+    }
+
+
+def run_overload(cfg: OverloadConfig) -> dict:
+    """Saturation and overload per protocol (spawning `koopline serve` if asked)."""
+    from koopline.bench.loadtest import (
+        LoadtestConfig,
+        ProductSource,
+        Sequencer,
+        _get,
+        _Spawned,
+        _wait_ready,
+        _write_results,
+    )
+    from koopline.model_store.provenance import machine_info, timestamp
+    from koopline.service.contracts import SchemaResponse
+
+    for p in cfg.protocols:
+        if p not in ("http", "grpc"):
+            raise ValueError(f"unknown protocol {p!r}; use http and/or grpc")
+    for name in ("start_rps", "max_rps", "probe_s", "normal_rps", "baseline_s", "overload_s",
+                 "after_s"):
+        v = getattr(cfg, name)
+        if not (math.isfinite(v) and v > 0):
+            raise ValueError(f"{name} must be a finite number > 0, got {v}")
+    if not cfg.step > 1:
+        raise ValueError(f"step must be > 1, got {cfg.step}")
+    lt = LoadtestConfig(url=cfg.url, grpc=cfg.grpc, token=cfg.token, seed=cfg.seed,
+                        line_id=cfg.line_id)
+    spawned = None
+    try:
+        if cfg.spawn:
+            spawned = _Spawned(lt)
+            _wait_ready(cfg.url, spawned)
+        r = _get(f"{cfg.url}/schema", cfg.token)
+        if r.status_code != 200:
+            raise RuntimeError(f"GET /schema answered {r.status_code}: {r.text[:300]}")
+        schema = SchemaResponse.model_validate_json(r.text)
+        source = ProductSource(schema, lt)
+        run_id = f"ov{int(time.time())}"
+        sat, over, probes = {}, {}, {}
+        for proto in cfg.protocols:
+            runner = _http_runner(cfg) if proto == "http" else _grpc_runner(cfg)
+            if cfg.warmup_s > 0:
+                asyncio.run(runner([(cfg.normal_rps, cfg.warmup_s)],
+                                   Sequencer(source, f"{run_id}-{proto}-w")))
+            if cfg.saturation_rps is not None:
+                sat[proto], probes[proto] = cfg.saturation_rps, []
+            else:
+                sat[proto], probes[proto] = saturation(cfg, runner, source,
+                                                       f"{run_id}-{proto}-s")
+            if sat[proto] <= 0:
+                log.warning("%s: not even %.0f req/s held; the overload run is skipped",
+                            proto, cfg.start_rps)
+                continue
+            over[proto] = overload_run(cfg, runner, source, f"{run_id}-{proto}-o", sat[proto])
+        refused = _refused_metrics(cfg.url)
+    finally:
+        if spawned is not None:
+            spawned.stop()
+    doc = {"saturation_rps": sat, "overload": over, "probes": probes,
+           "server_refused_total": refused,
+           "criteria": {"accepted_fraction": ACCEPT_FRACTION, "accepted_p99_ms": ACCEPTED_P99_MS},
+           "targets": TARGETS,
+           "config": {k: v for k, v in cfg.__dict__.items() if k not in ("token", "out")},
+           "model_version": schema.model_version, "machine": machine_info(),
+           "timestamp": timestamp()}
+    if cfg.out:
+        _write_results(cfg.out, doc, markdown(doc))
+    return doc
+
+
+def _refused_metrics(url: str) -> dict[str, float]:
+    """``koopline_refused_total`` by protocol and reason, as the server counted them."""
+    import httpx
+
+    try:
+        text = httpx.get(f"{url}/metrics", timeout=5).text
+    except httpx.HTTPError:
+        return {}
+    out = {}
+    for line in text.splitlines():
+        if line.startswith("koopline_refused_total{"):
+            labels, _, value = line.rpartition(" ")
+            out[labels[len("koopline_refused_total"):]] = float(value)
+    return out
+
+
+def markdown(doc: dict) -> str:
+    m = doc["machine"]
+    lines = ["# Overload", "",
+             f"`koopline loadtest --overload` against `koopline serve` over loopback, model "
+             f"`{doc['model_version']}`, {m['cores']} cores ({m['cpu_model']}), "
+             f"{doc['timestamp']}.", "",
+             "| protocol | saturation (req/s) | offered (req/s) | accepted | refused | other "
+             "errors | accepted p99 (ms) | refused p99 (ms) | recovery (s) | client |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for proto, sat in doc["saturation_rps"].items():
+        o = doc["overload"].get(proto, {})
+        lines.append(f"| {proto} | {sat} | {o.get('offered_rps')} | {o.get('accepted')} | "
+                     f"{o.get('refused')} | {o.get('other_errors')} | {o.get('accepted_p99_ms')} "
+                     f"| {o.get('refused_p99_ms')} | {o.get('recovery_s')} | {o.get('client')} |")
+    lines += ["", "Saturation: the highest offered rate with ≥ 99.9 % of posts accepted and "
+              "accepted p99 ≤ 10 ms; then twice that rate for the overload.  Latency from each "
+              "post's scheduled send time, end to end; the Python clients share the 2 cores "
+              "with the server.",
+              f"Targets: {json.dumps(doc['targets'])}.  Rerun on a quiet machine before "
+              "quoting.", ""]
+    return "\n".join(lines)
