@@ -81,6 +81,10 @@ def _register_loadtest(sub: argparse._SubParsersAction) -> None:
                    help="--overload: seconds per rate of the saturation search (default 5)")
     p.add_argument("--start-rate", type=float, default=200.0,
                    help="--overload: first rate of the saturation search (default 200)")
+    p.add_argument("--baseline-s", type=float, default=5.0,
+                   help="--overload: seconds of normal load before the overload (default 5)")
+    p.add_argument("--after-s", type=float, default=10.0,
+                   help="--overload: seconds of normal load after it (default 10)")
     p.add_argument("--saturation", type=float, default=None,
                    help="--overload: take this saturation rate instead of searching for it")
     p.add_argument("--serve-pid", type=int, help="pid of the serve process (for rss_mb)")
@@ -131,6 +135,7 @@ def _overload(args: argparse.Namespace, token: str | None, protocols: list[str])
     cfg = OverloadConfig(url=args.url, grpc=args.grpc, protocols=tuple(protocols), token=token,
                          start_rps=args.start_rate, probe_s=args.probe_s, normal_rps=args.rate,
                          overload_s=args.overload_s, saturation_rps=args.saturation,
+                         baseline_s=args.baseline_s, after_s=args.after_s,
                          warmup_s=args.warmup, seed=args.seed, line_id=args.line_id,
                          spawn=args.spawn, out=args.out)
     doc = run_overload(cfg)

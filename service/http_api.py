@@ -192,6 +192,9 @@ class _RequestContext:
             path = getattr(route, "path", "other")
             m = self.runtime.metrics
             m.child(m.http_duration, path, scope["method"], str(status_holder[0])).observe(dt)
+            arrival = scope.get(ARRIVAL)
+            if arrival is not None:
+                m.child(m.http_residence, path).observe(time.perf_counter() - arrival)
             if self.access:
                 access_log.info("request", extra={
                     "method": scope["method"], "route": path, "path": scope["path"],

@@ -89,6 +89,11 @@ class ServiceMetrics:
             "koopline_queue_wait_seconds", "From a post's arrival (HTTP: the loop read its "
             "first byte; gRPC: the handler started) to its admission", ["protocol"],
             buckets=LATENCY_BUCKETS_S, registry=r)
+        self.http_residence = Histogram(
+            "koopline_http_residence_seconds", "From the loop reading a request's first byte "
+            "to its answer handed to the transport (the request's whole time in the process; "
+            "the client's latency beyond it is spent in the kernel, wake-ups and the client)",
+            ["route"], buckets=LATENCY_BUCKETS_S, registry=r)
         self.in_flight = Gauge("koopline_posts_in_flight", "Stage posts admitted and not yet "
                                "answered", registry=r)
         self.state_up = Gauge("koopline_state_store_up", "1 when the state store answered its "

@@ -108,7 +108,7 @@ class ServiceSettings(BaseSettings):
         "request names none (HTTP X-Deadline-Ms / Request-Timeout, the gRPC deadline); "
         "default: the latency budget.  A post that cannot start in time is refused at once")
     grpc_max_pending: int = Field(
-        default=16, ge=1, description="gRPC calls the gRPC core holds before the server picks "
+        default=32, ge=1, description="gRPC calls the gRPC core holds before the server picks "
         "them up; beyond, the core cancels a call at once (the wait there is invisible to the "
         "service)")
     redis_timeout_ms: float | None = Field(

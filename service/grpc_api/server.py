@@ -103,9 +103,14 @@ class QualityControlServicer(pb2_grpc.QualityControlServicer):
                 req = MeasurementRequest.model_validate(body)
             except ValidationError as e:
                 raise ServiceError(422, **pydantic_error(e.errors())) from None
-            # the deadline: the client's (gRPC core counts it from the call's arrival, so it
-            # includes any wait in the core's queue), else the default from handler entry
+            # the deadline: the default from handler entry, or the client's gRPC deadline
+            # when that is sooner (the core counts it from the call's receipt, so it also
+            # covers the wait in the core's queue).  Not later: client stacks set gRPC
+            # deadlines of seconds for transport reasons, not because so late an answer
+            # would still be of use (HTTP's X-Deadline-Ms is an explicit choice and wins)
             remaining = context.time_remaining()
+            if remaining is not None:
+                remaining = min(remaining, self.rt.admission.default_deadline_s)
             gate = self.rt.admission
             gate.enter("grpc")
             try:

@@ -87,7 +87,7 @@ class ServeProcess:
             "KOOPLINE_DRAIN_S": "0.5",
             # the test machine is shared: no post is refused for its load (a test of
             # admission control sets its own deadline)
-            "KOOPLINE_DEFAULT_DEADLINE_MS": "10000",
+            "KOOPLINE_DEFAULT_DEADLINE_MS": "10000", "KOOPLINE_GRPC_MAX_PENDING": "1000",
             "PYTHONUNBUFFERED": "1",
             **env,
         }

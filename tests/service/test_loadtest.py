@@ -69,7 +69,11 @@ def _loadtest(toy_registry, solver_cache, tmp_path, *args: str, **serve_env: str
     out = tmp_path / "service.json"
     env = {**os.environ, "KOOPLINE_MODEL_STORE": str(toy_registry),
            "KOOPLINE_SOLVER_CACHE": str(solver_cache), "KOOPLINE_API_TOKENS": API_TOKEN,
-           "KOOPLINE_LOADTEST_SERVE_LOG": str(tmp_path / "serve.log"), **serve_env}
+           "KOOPLINE_LOADTEST_SERVE_LOG": str(tmp_path / "serve.log"),
+           # the test machine is shared: no post is refused for its load (admission control
+           # has its own tests)
+           "KOOPLINE_DEFAULT_DEADLINE_MS": "10000", "KOOPLINE_GRPC_MAX_PENDING": "1000",
+           **serve_env}
     r = subprocess.run(
         [sys.executable, "-m", "koopline", "loadtest", "--spawn",
          "--url", f"http://127.0.0.1:{http}", "--grpc", f"127.0.0.1:{grpc_port}",
@@ -213,3 +217,45 @@ def test_floor_measures_canned_python_and_cxx_servers(native_generator, toy_regi
     assert 0 < doc["idle_wakeup"]["p50_us"] <= doc["idle_wakeup"]["p99_us"]
     md = out.with_suffix(".md").read_text()
     assert md.startswith("# gRPC latency floor") and "a thread woken after 10.0 ms idle" in md
+
+
+@pytest.mark.e2e
+@pytest.mark.slow
+@pytest.mark.parametrize("deadline_ms,outcome", [("0.001", "refused"), ("10000", "accepted")])
+def test_overload_benchmark_classifies_every_post(toy_registry, solver_cache, tmp_path,
+                                                  deadline_ms, outcome):
+    """The overload benchmark's document on a short run: a deadline no post can meet makes
+    every post a refusal (HTTP 503, gRPC RESOURCE_EXHAUSTED), a long one none; each post is
+    counted once and the documented fields are there."""
+    http, grpc_port = free_port(), free_port()
+    out = tmp_path / "overload.json"
+    env = {**os.environ, "KOOPLINE_MODEL_STORE": str(toy_registry),
+           "KOOPLINE_SOLVER_CACHE": str(solver_cache), "KOOPLINE_API_TOKENS": API_TOKEN,
+           "KOOPLINE_LOADTEST_SERVE_LOG": str(tmp_path / "serve.log"),
+           "KOOPLINE_DEFAULT_DEADLINE_MS": deadline_ms}
+    r = subprocess.run(
+        [sys.executable, "-m", "koopline", "loadtest", "--overload", "--spawn",
+         "--url", f"http://127.0.0.1:{http}", "--grpc", f"127.0.0.1:{grpc_port}",
+         "--rate", "40", "--saturation", "40", "--overload-s", "1", "--baseline-s", "1",
+         "--after-s", "1", "--warmup", "0.5", "--out", str(out)],
+        cwd=ROOT, env=env, capture_output=True, text=True, timeout=240)
+    assert r.returncode == 0, r.stdout + r.stderr
+    doc = json.loads(out.read_text())
+    assert doc["saturation_rps"] == {"http": 40.0, "grpc": 40.0}
+    for proto in ("http", "grpc"):
+        o = doc["overload"][proto]
+        assert {"offered_rps", "duration_s", "accepted", "refused", "other_errors",
+                "accepted_p99_ms", "refused_p99_ms", "recovery_s"} <= set(o)
+        assert o["sent"] == 80 and o["accepted"] + o["refused"] + o["other_errors"] == 80
+        assert o["other_errors"] == 0, o
+        assert o[outcome] == 80, o
+        if outcome == "refused":
+            assert o["accepted_p99_ms"] is None and o["refused_p99_ms"] > 0
+            assert o["recovery_s"] > 0  # never back to normal: every later post refused too
+        else:
+            assert o["refused_p99_ms"] is None and o["accepted_p99_ms"] > 0
+    refused_server = sum(v for k, v in doc["server_refused_total"].items())
+    # warm-up 20, baseline 40, overload 80, after 40 per protocol
+    assert refused_server == (0 if outcome == "accepted" else 2 * (20 + 40 + 80 + 40))
+    assert doc["machine"]["cores"] >= 1 and doc["timestamp"]
+    assert (tmp_path / "overload.md").read_text().startswith("# Overload")
