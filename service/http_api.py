@@ -12,6 +12,7 @@ from __future__ import annotations
 import functools
 import json
 import logging
+import re
 import time
 from contextlib import asynccontextmanager
 from typing import Annotated
@@ -325,9 +326,26 @@ def _duplicate_key(node, path: str = "") -> str | None:
     return None
 
 
-def _check_unique_keys(raw: bytes) -> None:
+_KEY = re.compile(rb'"\s*:')
+
+
+def _n_keys(body: MeasurementRequest) -> int:
+    """How many object keys the JSON of `body` had, if none was repeated."""
+    n = len(body.model_fields_set) + len(body.measurements) + len(body.quality or ())
+    for values in (body.downstream_nominal or {}).values():
+        n += 1 + len(values)
+    return n
+
+
+def _check_unique_keys(raw: bytes, body: MeasurementRequest) -> None:
     """422 ``duplicate_key`` for a body with a name twice in one object (JSON parsers
-    disagree on which one wins, and an out-of-range first value must not pass unseen)."""
+    disagree on which one wins, and an out-of-range first value must not pass unseen).
+
+    Every key of a JSON text ends with a quote, maybe white space, and a colon; a string
+    value can add such a match but never hide one, so when the matches are no more than the
+    parsed body's keys no key was repeated, and the body is parsed again only otherwise."""
+    if len(_KEY.findall(raw)) <= _n_keys(body):
+        return
     try:
         tree = json.loads(raw, object_pairs_hook=_Pairs)
     except ValueError:  # not JSON: pydantic's parser says where
@@ -377,11 +395,11 @@ async def post_stage_measurements(
         # the body is parsed and validated in one pass by pydantic's JSON parser, which also
         # reads the non-standard NaN/Infinity tokens so that they are refused naming the field
         raw = await request.body()
-        _check_unique_keys(raw)
         try:
             body = MeasurementRequest.model_validate_json(raw)
         except ValidationError as e:
             raise ServiceError(422, **pydantic_error(e.errors(), where="body")) from None
+        _check_unique_keys(raw, body)
         run = functools.partial(gate.run, "http", arrival, deadline_s, functools.partial(
             rt.engine.post, k, body, idempotency_key=idempotency_key, api="http"))
         if rt.offload:  # the store does blocking network I/O: keep it off the event loop
