@@ -174,6 +174,14 @@ def _register_controller(sub: argparse._SubParsersAction) -> None:
     sc.add_argument("--products", type=int, default=2000,
                     help="products posted for the memory figure (default 2000)")
     sc.add_argument("--cache-dir", help="compiled-solver cache (default KOOPLINE_SOLVER_CACHE or .cache/solvers)")
+    sc.add_argument("--throughput", action="store_true",
+                    help="also the service's saturation rate with 1 and 2 serve processes on one "
+                    "port (SO_REUSEPORT, state in Redis: KOOPLINE_REDIS_URL), started here from "
+                    "the KOOPLINE_* environment")
+    sc.add_argument("--url", default="http://127.0.0.1:8000", help="--throughput: HTTP address")
+    sc.add_argument("--grpc", default="127.0.0.1:50051", help="--throughput: gRPC address")
+    sc.add_argument("--probe-s", type=float, default=5.0,
+                    help="--throughput: seconds per rate of the saturation search")
     sc.add_argument("--out", default="bench/results/scaling.json")
     sc.set_defaults(func=_controller_scaling)
 
@@ -195,9 +203,17 @@ def _controller_scaling(args: argparse.Namespace) -> int:
 
     if args.n < 1 or args.products < 1:
         raise ValueError("-n and --products must be ≥ 1")
+    throughput = None
+    if args.throughput:  # the serve processes' own settings: their token and Redis
+        from koopline.service.settings import ServiceSettings
+
+        serve = ServiceSettings()
+        tokens = serve.api_token_values()
+        throughput = {"url": args.url, "grpc": args.grpc, "token": tokens[0] if tokens else None,
+                      "probe_s": args.probe_s, "redis_url": serve.redis_url}
     doc = run_scaling(stages=_int_list(args.stages, "--stages", 2),
                       latents=_int_list(args.latent, "--latent", 1), n=args.n,
-                      products=args.products,
+                      products=args.products, throughput=throughput,
                       cache_dir=Path(args.cache_dir) if args.cache_dir else None)
     js, md = write(doc, Path(args.out))
     print(markdown(doc))

@@ -790,10 +790,11 @@ def _rss_from_metrics(url: str) -> float | None:
 class _Spawned:
     """`koopline serve` started by the load test, on the ports of its URLs."""
 
-    def __init__(self, cfg: LoadtestConfig) -> None:
+    def __init__(self, cfg: LoadtestConfig, env: dict[str, str] | None = None) -> None:
         u = urlsplit(cfg.url)
         env = {**os.environ, "KOOPLINE_HTTP_PORT": str(u.port or 8000),
-               "KOOPLINE_GRPC_PORT": cfg.grpc.rsplit(":", 1)[1], "KOOPLINE_HOST": u.hostname}
+               "KOOPLINE_GRPC_PORT": cfg.grpc.rsplit(":", 1)[1], "KOOPLINE_HOST": u.hostname,
+               **(env or {})}
         env.setdefault("KOOPLINE_ACCESS_LOG", "false")
         self.log_path = os.environ.get("KOOPLINE_LOADTEST_SERVE_LOG") or os.path.join(
             tempfile.gettempdir(), f"koopline-loadtest-serve-{os.getpid()}.log")

@@ -61,6 +61,7 @@ class OverloadConfig:
     overload_s: float = 30.0
     after_s: float = 10.0
     connections: int = 128
+    grpc_channels: int = 4  # each its own connection (several serve processes on one port)
     warmup_s: float = 3.0  # unrecorded load at the normal rate before each protocol's search
     saturation_rps: float | None = None  # given: skip the search (e.g. a rerun of the overload)
     seed: int = 0
@@ -150,13 +151,22 @@ def _grpc_runner(cfg: OverloadConfig):
     md = (("authorization", f"Bearer {cfg.token}"),) if cfg.token else ()
 
     async def main(schedule, seq) -> Run:
-        async with grpc.aio.insecure_channel(cfg.grpc) as channel:
-            await asyncio.wait_for(channel.channel_ready(), 10)
-            stub = pb2_grpc.QualityControlStub(channel)
+        # one connection per channel (no shared subchannel pool): with several serve
+        # processes on one port (SO_REUSEPORT) the kernel spreads connections, not calls
+        channels = [grpc.aio.insecure_channel(cfg.grpc, options=[
+            ("grpc.use_local_subchannel_pool", 1), ("grpc.primary_user_agent", f"ch{i}")])
+            for i in range(max(1, cfg.grpc_channels))]
+        try:
+            for ch in channels:
+                await asyncio.wait_for(ch.channel_ready(), 10)
+            stubs_ = [pb2_grpc.QualityControlStub(ch) for ch in channels]
+            turn = [0]
 
             async def one(run, due, due_rel, pid, k, item, prod):
                 msg = pb2.MeasurementRequest(stage=k, product_id=pid, line_id=cfg.line_id,
                                              measurements=item["x"], quality=item["y"])
+                turn[0] += 1
+                stub = stubs_[turn[0] % len(stubs_)]
                 try:
                     await stub.PostMeasurements(msg, metadata=md, timeout=10.0)
                 except grpc.RpcError as e:
@@ -171,6 +181,9 @@ def _grpc_runner(cfg: OverloadConfig):
                 seq.done(pid, k, prod, now)
 
             return await _drive(schedule, seq, one)
+        finally:
+            for ch in channels:
+                await ch.close()
 
     return main
 

@@ -28,7 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["DEFAULT_LATENTS", "DEFAULT_STAGES", "bytes_per_product", "run_scaling", "solve_times"]
+__all__ = ["DEFAULT_LATENTS", "DEFAULT_STAGES", "bytes_per_product", "run_scaling",
+           "service_throughput", "solve_times"]
 
 log = logging.getLogger("koopline.bench")
 
@@ -127,9 +128,81 @@ def bytes_per_product(products: int = 2000, *, cache_dir: Path | None = None) ->
                         "memory store keeps them"}
 
 
+def _all_ready(url: str, spawned: list, timeout: float = 900.0) -> None:
+    """Until /readyz answers 200 on 20 fresh connections in a row (each may reach any of
+    the processes sharing the port)."""
+    import httpx
+    from koopline.bench.loadtest import _wait_ready
+
+    for p in spawned:
+        _wait_ready(url, p, timeout)
+    t0, ok = time.monotonic(), 0
+    while ok < 20:
+        if time.monotonic() - t0 > timeout:
+            raise TimeoutError(f"{url}: not every serve process ready after {timeout} s")
+        try:
+            ok = ok + 1 if httpx.get(f"{url}/readyz", timeout=2).status_code == 200 else 0
+        except httpx.TransportError:
+            ok = 0
+        time.sleep(0.02)
+
+
+def service_throughput(url: str, grpc: str, token: str | None, *, processes=(1, 2),
+                       redis_url: str = "redis://127.0.0.1:6379/0", probe_s: float = 5.0,
+                       start_rps: float = 200.0, protocols=("http", "grpc")) -> list[dict]:
+    """Saturation rate (the overload benchmark's search) of 1, 2, ... `koopline serve`
+    processes sharing one HTTP and one gRPC port (``KOOPLINE_REUSE_PORT``: the kernel spreads
+    connections) and product state in Redis (a namespace of their own, removed after)."""
+    import uuid
+
+    from koopline.bench.loadtest import LoadtestConfig, ProductSource, _get, _Spawned
+    from koopline.bench.overload import OverloadConfig, _grpc_runner, _http_runner, saturation
+    from koopline.service.contracts import SchemaResponse
+
+    out = []
+    for n in processes:
+        ns = f"scaling-{uuid.uuid4().hex[:8]}"
+        env = {"KOOPLINE_STATE_BACKEND": "redis", "KOOPLINE_REDIS_URL": redis_url,
+               "KOOPLINE_STATE_NAMESPACE": ns, "KOOPLINE_REUSE_PORT": "true"}
+        lt = LoadtestConfig(url=url, grpc=grpc, token=token)
+        spawned = [_Spawned(lt, env) for _ in range(n)]
+        try:
+            _all_ready(url, spawned)
+            schema = SchemaResponse.model_validate_json(_get(f"{url}/schema", token).text)
+            source = ProductSource(schema, lt)
+            cfg = OverloadConfig(url=url, grpc=grpc, token=token, probe_s=probe_s,
+                                 start_rps=start_rps)
+            row: dict = {"processes": n, "state": "redis"}
+            for proto in protocols:
+                runner = _http_runner(cfg) if proto == "http" else _grpc_runner(cfg)
+                sat, probes = saturation(cfg, runner, source, f"{ns}-{proto}")
+                row[f"{proto}_saturation_rps"] = sat
+                row[f"{proto}_probes"] = probes
+            out.append(row)
+        finally:
+            for p in spawned:
+                p.stop()
+            _drop_namespace(redis_url, ns)
+    return out
+
+
+def _drop_namespace(redis_url: str, ns: str) -> None:
+    import redis
+
+    r = redis.Redis.from_url(redis_url)
+    try:
+        keys = list(r.scan_iter(match="{" + ns + "}*", count=1000))
+        if keys:
+            r.delete(*keys)
+    finally:
+        r.close()
+
+
 def run_scaling(*, stages=DEFAULT_STAGES, latents=DEFAULT_LATENTS, n: int = 1000,
-                products: int = 2000, cache_dir: Path | None = None) -> dict:
-    """The benchmark document (benchmarks.md "Result files": ``cases``, ``bytes_per_product``)."""
+                products: int = 2000, cache_dir: Path | None = None,
+                throughput: dict | None = None) -> dict:
+    """The benchmark document (benchmarks.md "Result files": ``cases``, ``bytes_per_product``;
+    with `throughput` (:func:`service_throughput`'s keyword arguments) also ``throughput``)."""
     from koopline.model_store.provenance import machine_info, timestamp
 
     cases = []
@@ -139,7 +212,8 @@ def run_scaling(*, stages=DEFAULT_STAGES, latents=DEFAULT_LATENTS, n: int = 1000
             cases.append(solve_times(s, lat, n, cache_dir=cache_dir))
     mem = bytes_per_product(products, cache_dir=cache_dir)
     target = next((c for c in cases if c["stages"] == 10 and c["latent"] == 160), None)
-    return {"cases": cases, **mem,
+    extra = {"throughput": service_throughput(**throughput)} if throughput else {}
+    return {"cases": cases, **mem, **extra,
             "targets": {"10x160_fast_p99_ms": TARGET_10x160_P99_MS},
             "meets_target": None if target is None else target["p99_ms"] <= TARGET_10x160_P99_MS,
             "machine": machine_info(), "timestamp": timestamp()}
@@ -158,6 +232,10 @@ def markdown(doc: dict) -> str:
     lines += ["", f"Memory per stored product ({doc['line']}, {doc['products']} products, "
               f"{doc['includes']}): {doc['bytes_per_product']} B complete, "
               f"{doc['bytes_per_product_in_line']} B still in the line.", "",
+              *[f"Service saturation with {t['processes']} serve process(es) on one port, "
+                f"state in Redis: HTTP {t.get('http_saturation_rps')} req/s, gRPC "
+                f"{t.get('grpc_saturation_rps')} req/s (≥ 99.9 % accepted, accepted p99 ≤ "
+                "10 ms)." for t in doc.get("throughput", [])], "",
               f"Target: 10 stages x latent 160, fast p99 ≤ {TARGET_10x160_P99_MS} ms "
               f"(met: {doc['meets_target']}).  Rerun on a quiet machine before quoting.", ""]
     return "\n".join(lines)

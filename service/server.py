@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import socket
 import sys
 import threading
 
@@ -55,10 +56,12 @@ def serve(settings: ServiceSettings) -> int:
                             lifespan="on", log_config=None, access_log=False,
                             server_header=False, timeout_graceful_shutdown=10)
     server = _DrainingServer(config, runtime)
+    sockets = [_shared_socket(settings.host, settings.http_port)] if settings.reuse_port else None
     log.info("listening", extra={"http": f"{settings.host}:{settings.http_port}",
-                                 "grpc": f"{settings.host}:{grpc_port}"})
+                                 "grpc": f"{settings.host}:{grpc_port}",
+                                 "reuse_port": settings.reuse_port})
     try:
-        server.run()
+        server.run(sockets=sockets)
     finally:
         runtime.begin_drain()
         grpc_server.stop(grace=5.0)
@@ -66,6 +69,22 @@ def serve(settings: ServiceSettings) -> int:
         log.info("stopped")
         stop_logging()
     return 0
+
+
+def _shared_socket(host: str, port: int) -> socket.socket:
+    """A listening-ready socket bound with SO_REUSEPORT (other serve processes may bind the
+    same port; the kernel spreads new connections among them)."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+    try:
+        sock.bind((host, port))
+    except OSError as e:
+        sock.close()
+        raise OSError(f"cannot bind the HTTP port {host}:{port} with SO_REUSEPORT: {e}") from None
+    sock.set_inheritable(True)
+    return sock
 
 
 class _DrainingServer(uvicorn.Server):

@@ -124,6 +124,10 @@ class ServiceSettings(BaseSettings):
     http_header_timeout_s: float = Field(
         default=5.0, gt=0, description="an HTTP connection that has not sent a complete "
         "request head this long after it opened or began a request is closed")
+    reuse_port: bool = Field(
+        default=False, description="bind the HTTP and gRPC ports with SO_REUSEPORT, so that "
+        "several serve processes on one host share them (the kernel spreads connections); "
+        "they must then share product state (KOOPLINE_STATE_BACKEND=redis)")
     http_body_timeout_s: float = Field(
         default=5.0, gt=0, description="an HTTP request whose body is not complete this long "
         "after its head is closed (counted as status 408)")

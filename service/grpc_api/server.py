@@ -226,7 +226,7 @@ class GrpcServer:
         # calls wait in the gRPC core's queue until this loop picks them up, unseen by the
         # admission gate: the core cancels calls beyond grpc_max_pending at once
         server = grpc.aio.server(options=[
-            ("grpc.max_receive_message_length", s.max_body_bytes), ("grpc.so_reuseport", 0),
+            ("grpc.max_receive_message_length", s.max_body_bytes), ("grpc.so_reuseport", 1 if s.reuse_port else 0),
             ("grpc.server.max_pending_requests", max(1, s.grpc_max_pending // 2)),
             ("grpc.server.max_pending_requests_hard_limit", s.grpc_max_pending)])
         pb2_grpc.add_QualityControlServicer_to_server(

@@ -453,3 +453,30 @@ def test_concurrent_refusals_leave_the_service_serving(spawn):
         r = post(svc, k, {"product_id": pid, "measurements": stage_inputs(k)})
         assert r.status_code == 200, r.text
     assert _metric(svc, "koopline_posts_in_flight") == 0
+
+
+# --------------------------------------------------------------------------------------
+# several serve processes behind one port
+# --------------------------------------------------------------------------------------
+
+def test_two_serve_processes_share_one_port_and_the_products(spawn, redis_server):
+    env = {"KOOPLINE_STATE_BACKEND": "redis", "KOOPLINE_REDIS_URL": redis_server.url,
+           "KOOPLINE_REUSE_PORT": "true", "KOOPLINE_ACCESS_LOG": "true"}
+    a = spawn(**env)
+    a.wait_ready()
+    b = spawn(**env, KOOPLINE_HTTP_PORT=str(a.http_port), KOOPLINE_GRPC_PORT=str(a.grpc_port))
+    _until(lambda: any(r.get("msg") == "ready" for r in b.log_records()), timeout=60)
+    for i in range(40):  # a fresh connection each: the kernel spreads them over both
+        pid = f"shared-{i}"
+        for k in (1, 2):
+            with httpx.Client() as c:
+                r = c.post(f"{a.url}/stages/{k}/measurements", headers=AUTH, timeout=10,
+                           json={"product_id": pid, "measurements": stage_inputs(k)})
+            assert r.status_code == 200, r.text
+
+    def posts(svc) -> int:
+        return sum(1 for r in svc.log_records()
+                   if r.get("msg") == "request" and r.get("route") == "/stages/{k}/measurements")
+
+    assert posts(a) > 0 and posts(b) > 0, (posts(a), posts(b))
+    assert posts(a) + posts(b) == 80
