@@ -43,6 +43,10 @@ def _freeze_heap() -> None:
     gc.freeze()
 
 
+#: consecutive failed background checks of a remote store that make the process not ready
+_DOWN_AFTER_CHECKS = 2
+
+
 class ServiceRuntime:
     """Settings, metrics, state store, model slot and engine of one process."""
 
@@ -129,14 +133,19 @@ class ServiceRuntime:
     def _watch_store(self) -> None:
         """Background check of a remote store every ``state_probe_s`` (bounded by its
         timeouts): reachability (readiness follows it), epoch (lost contents), product count."""
+        failed = 0
         while not self._stop_monitor.is_set():
-            up = self.store.check()
-            if up:
+            ok = self.store.check()
+            if ok:
                 try:
                     self._store_products = self.store.n_products()
                 except StateStoreError:
-                    up = False
+                    ok = False
             self._store_checked = time.monotonic()
+            failed = 0 if ok else failed + 1
+            # down after two failed checks in a row (one slow answer is not an outage; the
+            # posts' own calls and the breaker react at once), up again after one good one
+            up = failed < _DOWN_AFTER_CHECKS
             if up != self._store_up:
                 self._store_up = up
                 self.metrics.state_up.set(1 if up else 0)

@@ -88,6 +88,7 @@ class ServeProcess:
             # the test machine is shared: no post is refused for its load (a test of
             # admission control sets its own deadline)
             "KOOPLINE_DEFAULT_DEADLINE_MS": "10000", "KOOPLINE_GRPC_MAX_PENDING": "1000",
+            "KOOPLINE_REDIS_TIMEOUT_MS": "500",
             "PYTHONUNBUFFERED": "1",
             **env,
         }

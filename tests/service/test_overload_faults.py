@@ -76,7 +76,7 @@ def _read_answer(s: socket.socket) -> bytes:
 
 def test_a_post_that_cannot_start_before_its_deadline_is_refused_at_once(spawn):
     svc = spawn()
-    svc.wait_ready()
+    svc.wait_ready(300)  # a first start in a session compiles the solver (slow on a shared host)
     body = json.dumps({"product_id": "late-1", "measurements": stage_inputs(1)}).encode()
     head = (f"POST /stages/1/measurements HTTP/1.1\r\nHost: x\r\n"
             f"Authorization: Bearer {API_TOKEN}\r\nContent-Type: application/json\r\n"
@@ -126,7 +126,7 @@ def test_posts_beyond_the_in_flight_bound_are_refused_and_store_nothing(spawn):
     # (the gRPC core's own queue bound is lifted: it cancels calls before the gate sees them)
     svc = spawn(KOOPLINE_MAX_IN_FLIGHT="1", KOOPLINE_OFFLOAD="always",
                 KOOPLINE_GRPC_WORKERS="4", KOOPLINE_GRPC_MAX_PENDING="1000")
-    svc.wait_ready()
+    svc.wait_ready(300)  # a first start in a session compiles the solver (slow on a shared host)
     codes = _burst_grpc(svc, 24)
     refused = [i for i, c in enumerate(codes) if c == grpc.StatusCode.RESOURCE_EXHAUSTED]
     assert set(codes) <= {grpc.StatusCode.OK, grpc.StatusCode.RESOURCE_EXHAUSTED}, codes
@@ -225,8 +225,8 @@ def _timed(fn):
 
 def test_a_stalled_redis_costs_no_long_wait_and_turns_health_not_serving(spawn, redis_server):
     svc = spawn(KOOPLINE_STATE_BACKEND="redis", KOOPLINE_REDIS_URL=redis_server.url,
-                KOOPLINE_LATENCY_BUDGET_MS="50")
-    svc.wait_ready()
+                KOOPLINE_REDIS_TIMEOUT_MS="100")
+    svc.wait_ready(300)  # a first start in a session compiles the solver (slow on a shared host)
     assert post(svc, 1, {"product_id": "stall-1", "measurements": stage_inputs(1)}).status_code == 200
     assert _health(svc) == health_pb2.HealthCheckResponse.SERVING
     redis_server.proc.send_signal(signal.SIGSTOP)
@@ -258,8 +258,8 @@ def test_a_stalled_redis_costs_no_long_wait_and_turns_health_not_serving(spawn, 
 def test_a_redis_restart_is_detected_and_products_in_the_line_get_state_lost(
         spawn, redis_server):
     svc = spawn(KOOPLINE_STATE_BACKEND="redis", KOOPLINE_REDIS_URL=redis_server.url,
-                KOOPLINE_LATENCY_BUDGET_MS="50")
-    svc.wait_ready()
+                KOOPLINE_REDIS_TIMEOUT_MS="100")
+    svc.wait_ready(300)  # a first start in a session compiles the solver (slow on a shared host)
     assert post(svc, 1, {"product_id": "lost-1", "measurements": stage_inputs(1)},
                 {"Idempotency-Key": "lost-1-s1"}).status_code == 200
     assert httpx.get(f"{svc.url}/readyz", timeout=10).json()["state"]["state_lost"] == 0
@@ -285,8 +285,8 @@ def test_a_redis_restart_is_detected_and_products_in_the_line_get_state_lost(
 def test_a_redis_restart_is_detected_by_a_post_before_the_background_check(
         spawn, redis_server):
     svc = spawn(KOOPLINE_STATE_BACKEND="redis", KOOPLINE_REDIS_URL=redis_server.url,
-                KOOPLINE_LATENCY_BUDGET_MS="50", KOOPLINE_STATE_PROBE_S="600")
-    svc.wait_ready()
+                KOOPLINE_REDIS_TIMEOUT_MS="100", KOOPLINE_STATE_PROBE_S="600")
+    svc.wait_ready(300)  # a first start in a session compiles the solver (slow on a shared host)
     assert post(svc, 1, {"product_id": "lost-2", "measurements": stage_inputs(1)}
                 ).status_code == 200
     redis_server.stop()
@@ -372,7 +372,7 @@ def test_duplicate_keys_content_type_and_stage_paths_are_strict(service):
 
 def test_client_disconnects_and_slow_clients(spawn):
     svc = spawn(KOOPLINE_HTTP_HEADER_TIMEOUT_S="1", KOOPLINE_HTTP_BODY_TIMEOUT_S="1")
-    svc.wait_ready()
+    svc.wait_ready(300)  # a first start in a session compiles the solver (slow on a shared host)
     body = json.dumps({"product_id": "gone-1", "measurements": stage_inputs(1)}).encode()
     head = (f"POST /stages/1/measurements HTTP/1.1\r\nHost: x\r\n"
             f"Authorization: Bearer {API_TOKEN}\r\nContent-Type: application/json\r\n"
@@ -429,7 +429,7 @@ def test_the_openapi_document_says_what_the_server_does(service):
 def test_concurrent_refusals_leave_the_service_serving(spawn):
     """After a burst that was partly refused, every later post is served normally."""
     svc = spawn(KOOPLINE_MAX_IN_FLIGHT="2", KOOPLINE_OFFLOAD="always")
-    svc.wait_ready()
+    svc.wait_ready(300)  # a first start in a session compiles the solver (slow on a shared host)
     stop = threading.Event()
     codes: list[int] = []
 
@@ -463,9 +463,9 @@ def test_two_serve_processes_share_one_port_and_the_products(spawn, redis_server
     env = {"KOOPLINE_STATE_BACKEND": "redis", "KOOPLINE_REDIS_URL": redis_server.url,
            "KOOPLINE_REUSE_PORT": "true", "KOOPLINE_ACCESS_LOG": "true"}
     a = spawn(**env)
-    a.wait_ready()
+    a.wait_ready(300)
     b = spawn(**env, KOOPLINE_HTTP_PORT=str(a.http_port), KOOPLINE_GRPC_PORT=str(a.grpc_port))
-    _until(lambda: any(r.get("msg") == "ready" for r in b.log_records()), timeout=60)
+    _until(lambda: any(r.get("msg") == "ready" for r in b.log_records()), timeout=300)
     for i in range(40):  # a fresh connection each: the kernel spreads them over both
         pid = f"shared-{i}"
         for k in (1, 2):
