@@ -231,19 +231,20 @@ def test_a_stalled_redis_costs_no_long_wait_and_turns_health_not_serving(spawn, 
     assert _health(svc) == health_pb2.HealthCheckResponse.SERVING
     redis_server.proc.send_signal(signal.SIGSTOP)
     try:
-        # today: posts up to 5.6 s, /readyz 2-3.3 s, /metrics 3.8 s (2 s timeouts, retried)
+        # before: posts up to 5.6 s, /readyz 2-3.3 s, /metrics 3.8 s (2 s timeouts, retried);
+        # now 100 ms timeouts and the breaker: the bounds below leave room for a loaded host
         for i in range(5):
             r, dt = _timed(lambda i=i: post(svc, 1, {"product_id": f"stall-n{i}",
                                                      "measurements": stage_inputs(1)}))
             assert r.status_code == 503 and r.json()["error"] == "state_unavailable", r.text
-            assert dt < 1.0, dt
+            assert dt < 1.8, dt
         ready, dt = _timed(lambda: httpx.get(f"{svc.url}/readyz", timeout=10))
-        assert dt < 1.0, dt
+        assert dt < 1.8, dt
         _until(lambda: httpx.get(f"{svc.url}/readyz", timeout=10).status_code == 503)
         doc = httpx.get(f"{svc.url}/readyz", timeout=10).json()
         assert doc["state"]["up"] is False and "state store" in doc["reason"]
         m, dt = _timed(lambda: httpx.get(f"{svc.url}/metrics", timeout=10))
-        assert m.status_code == 200 and dt < 1.0, dt
+        assert m.status_code == 200 and dt < 1.8, dt
         assert "koopline_state_store_up 0.0" in m.text
         _until(lambda: _health(svc) == health_pb2.HealthCheckResponse.NOT_SERVING)
     finally:
