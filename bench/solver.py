@@ -63,7 +63,7 @@ def real_cases(ctl: FeedforwardController, dataset_dir: Path, n: int) -> list[Be
 
 
 def synthetic_cases(ctl: FeedforwardController, n: int, seed: int = 0) -> list[BenchCase]:
-    from .synthetic import random_cases
+    from koopline.bench.synthetic import random_cases
 
     out = []
     for c in random_cases(ctl.schema, n, seed=seed):

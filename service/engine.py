@@ -261,11 +261,24 @@ class ControlEngine:
         try:
             out = self._post(k, req, idempotency_key)
         except ServiceError as e:
+            e = self._state_lost(e, k, req)
             self.metrics.child(self.metrics.measurements, api, stage_label, e.code).inc()
-            raise
+            raise e from None
         self.metrics.child(self.metrics.measurements, api, stage_label,
                            "replayed" if out.replayed else "ok").inc()
         return out
+
+    def _state_lost(self, e: ServiceError, k: int, req: MeasurementRequest) -> ServiceError:
+        """A product with no state at a later stage, soon after the store lost its contents,
+        was most likely in the line then: say so (409 ``state_lost``), not ``missing_stage``."""
+        if e.code != "missing_stage" or e.body.expected_stage != 1 or k <= 1 \
+                or not self.store.lost_recently():
+            return e
+        return ServiceError(
+            409, "state_lost", f"product {req.product_id!r} has no recorded stage, and the "
+            "state store lost its contents recently (see /readyz): its earlier stages were "
+            "most likely recorded and are gone; it cannot be controlled from here on (post its "
+            "next product from stage 1)", field="product_id", stage=k, expected_stage=1)
 
     def _post(self, k: int, req: MeasurementRequest, idem_key: str | None) -> PostResult:
         model = self.slot.require()

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import datetime as _dt
 import hashlib
+import json
 import math
 from collections.abc import Callable, Collection, Mapping
 from dataclasses import dataclass
@@ -99,8 +100,20 @@ def check_idempotency_key(key: str | None) -> str | None:
     return key
 
 
-def _fingerprint(k: int, req: MeasurementRequest) -> str:
-    return hashlib.sha256(f"{k}|{req.model_dump_json()}".encode()).hexdigest()
+def request_fingerprint(k: int, req: MeasurementRequest) -> str:
+    """sha256 of the stage and the parsed request in a canonical form: names sorted in
+    every map, absent and empty maps alike, the timestamp in UTC; so the same post gives the
+    same fingerprint whatever order its names arrived in, and over HTTP or gRPC."""
+    d = req.model_dump(mode="python", exclude_none=True)
+    for name in ("quality", "downstream_nominal"):
+        if not d.get(name):
+            d.pop(name, None)
+    if "downstream_nominal" in d:
+        d["downstream_nominal"] = {str(j): v for j, v in d["downstream_nominal"].items()}
+    if "timestamp" in d:
+        d["timestamp"] = d["timestamp"].astimezone(_dt.UTC).isoformat()
+    text = json.dumps(d, sort_keys=True, separators=(",", ":"), allow_nan=False)
+    return hashlib.sha256(f"{k}|{text}".encode()).hexdigest()
 
 
 def _rejected(e: ValueRejected, where: str, what: str) -> ServiceError:
@@ -134,7 +147,7 @@ def admit(schema: StageSchema, k: int, req: MeasurementRequest, idempotency_key:
                            f"line_id {req.line_id!r} is not a line served here; lines: "
                            f"{sorted(lines or ())}", field="line_id")
     key = check_idempotency_key(idempotency_key)
-    fp = _fingerprint(k, req) if key is not None else ""
+    fp = request_fingerprint(k, req) if key is not None else ""
     try:
         x = schema.values(k, req.measurements)
     except ValueRejected as e:

@@ -3,6 +3,7 @@ processes on free loopback ports (imported by the tests as ``servicekit``)."""
 
 from __future__ import annotations
 
+import uuid
 from pathlib import Path
 
 import httpx
@@ -67,12 +68,18 @@ class ServeProcess(serve_process.ServeProcess):
     with the test tokens; `env`: more KOOPLINE_* (or other) variables."""
 
     def __init__(self, registry: Path, solver_cache: Path, log_dir: Path, **env: str) -> None:
-        http_port = free_port()
+        # ports a test names (several processes on one port) win over fresh ones
+        http_port = int(env.pop("KOOPLINE_HTTP_PORT", free_port()))
+        ports = {"grpc_port": int(env.pop("KOOPLINE_GRPC_PORT"))} if "KOOPLINE_GRPC_PORT" in env else {}
+        # the test machine is shared: no post is refused for its load (a test of admission
+        # control sets its own deadline through `env`)
+        env = {"KOOPLINE_DEFAULT_DEADLINE_MS": "10000", "KOOPLINE_GRPC_MAX_PENDING": "1000",
+               "KOOPLINE_REDIS_TIMEOUT_MS": "500", **env}
         super().__init__(
             {"model_store": registry, "solver_cache": solver_cache, "http_port": http_port,
              "api_tokens": [API_TOKEN, API_TOKEN_2], "admin_token": ADMIN_TOKEN,
-             "drain_s": 0.5},
-            env=env, log_path=log_dir / f"serve-{http_port}.log", cwd=ROOT)
+             "drain_s": 0.5, **ports},
+            env=env, log_path=log_dir / f"serve-{http_port}-{uuid.uuid4().hex[:6]}.log", cwd=ROOT)
 
     def wait_ready(self, timeout: float = 60.0) -> float:
         return super().wait_ready(timeout)
