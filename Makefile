@@ -5,7 +5,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 
-.PHONY: venv test lint demo demo-full bench data services proto loadgen clean
+.PHONY: venv test lint demo demo-full bench data services proto loadgen lock clean
 
 venv: $(STAMP)
 
@@ -66,6 +66,19 @@ bench: venv services data loadgen
 	$(PY) -m koopline loadtest --floor --rate 300 --duration 60 --grpc 127.0.0.1:50061 --out bench/results/grpc_floor.json
 	$(PY) -m koopline demo --results --out out/bench-closed-loop
 	-$(PY) ../shared/tools/check_results.py
+
+# The lock files of the images (deploy/Dockerfile installs them with --require-hashes):
+# serve = koopline[service], build = the wheel's build requirements, train = koopline[train]
+# with torch's CPU build.  Existing pins are kept; `make lock LOCK_UPGRADE=--upgrade` moves them.
+LOCK_ARGS := --generate-hashes --python-version 3.11 --python-platform x86_64-manylinux_2_28 \
+  --no-config --index-url https://pypi.org/simple --custom-compile-command "make lock"
+LOCK_TORCH ?= --extra-index-url https://download.pytorch.org/whl/cpu --index-strategy unsafe-best-match
+lock: venv
+	$(PY) -m pip install -q uv
+	$(VENV)/bin/uv pip compile pyproject.toml --extra service $(LOCK_ARGS) $(LOCK_UPGRADE) -o requirements/serve.lock
+	$(VENV)/bin/uv pip compile requirements/build.in $(LOCK_ARGS) $(LOCK_UPGRADE) -o requirements/build.lock
+	$(VENV)/bin/uv pip compile pyproject.toml --extra train --override requirements/train-overrides.txt \
+	  $(LOCK_ARGS) $(LOCK_TORCH) $(LOCK_UPGRADE) -o requirements/train.lock
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .ruff_cache

@@ -1,6 +1,8 @@
-# Two replicas of `koopline serve` sharing product state through Redis.  Bundles come from a
-# read-only volume (publish with `koopline model publish` into it); compiled solvers are
-# cached per pod in an emptyDir (the first load compiles, ~seconds).
+# Two (to six, see policy.yaml) replicas of `koopline serve` sharing product state through
+# Redis.  Bundles come from a read-only volume (publish with `koopline model publish` into
+# it); compiled solvers are cached per pod in an emptyDir (the first load compiles them).
+# The root file system is read-only: /tmp (HOME) and the solver cache are the only
+# writable places.
 apiVersion: apps/v1
 kind: Deployment
 metadata:
@@ -8,6 +10,10 @@ metadata:
   labels: {app.kubernetes.io/name: koopline}
 spec:
   replicas: 2
+  revisionHistoryLimit: 5
+  strategy:
+    type: RollingUpdate
+    rollingUpdate: {maxUnavailable: 0, maxSurge: 1}
   selector:
     matchLabels: {app.kubernetes.io/name: koopline}
   template:
@@ -19,10 +25,23 @@ spec:
         prometheus.io/path: /metrics
     spec:
       terminationGracePeriodSeconds: 30
-      securityContext: {runAsNonRoot: true, runAsUser: 10001}
+      automountServiceAccountToken: false
+      securityContext:
+        runAsNonRoot: true
+        runAsUser: 10001
+        runAsGroup: 10001
+        fsGroup: 10001
+        seccompProfile: {type: RuntimeDefault}
+      topologySpreadConstraints:
+        - maxSkew: 1
+          topologyKey: kubernetes.io/hostname
+          whenUnsatisfiable: ScheduleAnyway
+          labelSelector:
+            matchLabels: {app.kubernetes.io/name: koopline}
       containers:
         - name: koopline
-          image: koopline:latest
+          image: koopline:0.1.0
+          imagePullPolicy: IfNotPresent
           args: ["koopline", "serve"]
           envFrom:
             - configMapRef: {name: koopline-config}
@@ -31,20 +50,27 @@ spec:
             - {name: http, containerPort: 8000}
             - {name: grpc, containerPort: 50051}
           startupProbe:
+            # the first start compiles the bundle's solver (seconds); then warm-up
             httpGet: {path: /healthz, port: http}
             periodSeconds: 1
-            failureThreshold: 30
+            failureThreshold: 60
           livenessProbe:
             httpGet: {path: /healthz, port: http}
             periodSeconds: 10
+            timeoutSeconds: 2
           readinessProbe:
             # 200 once the bundle is loaded and the solver warm; 503 while draining on SIGTERM
             httpGet: {path: /readyz, port: http}
             periodSeconds: 2
+            timeoutSeconds: 2
           resources:
             requests: {cpu: "1", memory: 256Mi}
             limits: {memory: 512Mi}
-          securityContext: {allowPrivilegeEscalation: false, readOnlyRootFilesystem: true}
+          securityContext:
+            allowPrivilegeEscalation: false
+            readOnlyRootFilesystem: true
+            runAsNonRoot: true
+            capabilities: {drop: [ALL]}
           volumeMounts:
             - {name: models, mountPath: /models, readOnly: true}
             - {name: solver-cache, mountPath: /var/cache/koopline}
@@ -53,9 +79,9 @@ spec:
         - name: models
           persistentVolumeClaim: {claimName: koopline-models, readOnly: true}
         - name: solver-cache
-          emptyDir: {}
+          emptyDir: {sizeLimit: 256Mi}
         - name: tmp
-          emptyDir: {}
+          emptyDir: {sizeLimit: 64Mi}
 ---
 apiVersion: v1
 kind: Service
