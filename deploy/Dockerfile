@@ -38,7 +38,7 @@ COPY bench bench
 RUN /opt/build/bin/pip wheel -q --no-deps --no-build-isolation -w /wheels . \
  && /opt/build/bin/pip --python /opt/koopline/bin/python install -q --no-deps /wheels/koopline-*.whl \
  && (cd / && /opt/koopline/bin/python -c "from koopline.service.grpc_api.codegen import stubs; stubs()") \
- && hardlink /opt/koopline >/dev/null \
+ && hardlink --ignore-time /opt/koopline >/dev/null \
  && mkdir -p /models \
  && cp -r model_store/bundles/. /models/
 
