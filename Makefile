@@ -65,6 +65,7 @@ bench: venv services data loadgen
 	$(BENCH_TOKENS) KOOPLINE_ACCESS_LOG=false $(PY) -m koopline loadtest --spawn --rate 300 --duration 60 --grpc-client native --out bench/results/service.json
 	$(PY) -m koopline loadtest --floor --rate 300 --duration 60 --grpc 127.0.0.1:50061 --out bench/results/grpc_floor.json
 	$(PY) -m koopline demo --results --out out/bench-closed-loop
+	DEPLOY_RESULTS_DIR=bench/results $(PY) -m pytest -q -p no:cacheprovider tests/deploy/test_podman.py
 	-$(PY) ../shared/tools/check_results.py
 
 # The lock files of the images (deploy/Dockerfile installs them with --require-hashes):

@@ -78,7 +78,8 @@ RUN apt-get update -qq \
 COPY --from=build /opt/koopline /opt/koopline
 COPY --from=build /models /models
 # The root file system may be read-only: the only writable places are /tmp (HOME too) and
-# the solver cache (mount a volume or an exec-able tmpfs there).  The shipped bundles are
+# the solver cache (mount a volume there; a tmpfs must allow exec: the solvers are loaded
+# from it).  The shipped bundles are
 # in /models; mount your registry there instead (read-only is fine for serving).
 ENV PATH=/opt/koopline/bin:$PATH \
     HOME=/tmp \
@@ -90,6 +91,15 @@ ENV PATH=/opt/koopline/bin:$PATH \
     KOOPLINE_MODEL_STORE=/models \
     KOOPLINE_SOLVER_CACHE=/var/cache/koopline
 USER 10001:10001
+# The shipped bundles' solvers, compiled now into the cache: a new named volume mounted
+# there starts with them (Kubernetes: the initContainer copies them into its emptyDir), so
+# the first start is ready in seconds.  The cache key holds the compiler and its flags
+# (-march=x86-64-v3 where the build machine has AVX2): another CPU level, another bundle or
+# another controller config compiles on its first load, which needs a writable cache.
+RUN cd / && python -c "from koopline.model_store.registry import Registry; \
+from koopline.service.engine import ModelSlot; r = Registry('/models'); \
+[ModelSlot(r, latency_budget_s=1.0).activate(v) for v in r.versions()]" \
+ && test -n "$(ls /var/cache/koopline)"
 EXPOSE 8000 50051
 # ready (bundle loaded, solver warm) on whatever port KOOPLINE_HTTP_PORT configures
 HEALTHCHECK --interval=10s --timeout=3s --start-period=60s --retries=3 \

@@ -1,11 +1,17 @@
-# Two replicas of the control service sharing product state through Redis, with Prometheus
-# and Grafana.  Tokens come from your environment or an .env file next to this one (never
-# committed):  KOOPLINE_API_TOKENS=...  KOOPLINE_ADMIN_TOKEN=...  (≥ 16 characters each)
-#   docker compose -f deploy/compose.yaml up --build
-# Replica a: HTTP localhost:8000, gRPC localhost:50051; replica b: 8001 / 50052.
+# Two replicas of the control service sharing product state through Redis, Prometheus
+# scraping both, Grafana with the dashboard (optional: leave it out with
+# `podman-compose up koopline-a koopline-b prometheus`).  Tokens come from your environment
+# or an .env file next to this one (never committed), ≥ 16 characters each:
+#   KOOPLINE_API_TOKENS=...  KOOPLINE_ADMIN_TOKEN=...
+#   podman-compose -f deploy/compose.yaml up -d --build      (or: docker compose ...)
+# Replica a: HTTP localhost:8000, gRPC localhost:50051; replica b: 8001 / 50052;
+# Prometheus localhost:9090, Grafana localhost:3000.  Ports are published on 127.0.0.1 only.
+# The same stack without a compose tool: deploy/podman-stack.sh (what the tests run).
 x-koopline: &koopline
   build: {context: .., dockerfile: deploy/Dockerfile}
-  image: koopline:latest
+  image: localhost/koopline:0.1.0
+  read_only: true
+  tmpfs: [/tmp]
   environment:
     KOOPLINE_API_TOKENS: ${KOOPLINE_API_TOKENS:?set KOOPLINE_API_TOKENS}
     KOOPLINE_ADMIN_TOKEN: ${KOOPLINE_ADMIN_TOKEN:?set KOOPLINE_ADMIN_TOKEN}
@@ -13,7 +19,7 @@ x-koopline: &koopline
     KOOPLINE_REDIS_URL: redis://redis:6379/0
     KOOPLINE_LATENCY_BUDGET_MS: "10"
   volumes:
-    - ../model_store/bundles:/models
+    # the image's compiled solvers seed a new volume; mount your registry on /models (ro)
     - solver-cache:/var/cache/koopline
   depends_on: [redis]
   restart: unless-stopped
@@ -21,26 +27,29 @@ x-koopline: &koopline
 
 services:
   redis:
-    image: redis:7-alpine
-    command: ["redis-server", "--save", "", "--appendonly", "no"]
+    image: ${REDIS_IMAGE:-docker.io/library/redis:7.4}
+    command: ["redis-server", "--save", "", "--appendonly", "no", "--protected-mode", "no"]
+    restart: unless-stopped
   koopline-a:
     <<: *koopline
-    ports: ["8000:8000", "50051:50051"]
+    ports: ["127.0.0.1:8000:8000", "127.0.0.1:50051:50051"]
   koopline-b:
     <<: *koopline
-    ports: ["8001:8000", "50052:50051"]
+    ports: ["127.0.0.1:8001:8000", "127.0.0.1:50052:50051"]
   prometheus:
-    image: prom/prometheus:v2.53.0
+    image: ${PROMETHEUS_IMAGE:-docker.io/prom/prometheus:v2.53.0}
     volumes: ["./prometheus/prometheus.yml:/etc/prometheus/prometheus.yml:ro"]
-    ports: ["9090:9090"]
+    ports: ["127.0.0.1:9090:9090"]
+    depends_on: [koopline-a, koopline-b]
   grafana:
-    image: grafana/grafana:11.1.0
+    image: docker.io/grafana/grafana:11.1.0
     environment:
       GF_AUTH_ANONYMOUS_ENABLED: "true"
     volumes:
       - ./grafana/provisioning:/etc/grafana/provisioning:ro
       - ./grafana/koopline-dashboard.json:/var/lib/grafana/dashboards/koopline.json:ro
-    ports: ["3000:3000"]
+    ports: ["127.0.0.1:3000:3000"]
+    depends_on: [prometheus]
 
 volumes:
   solver-cache:

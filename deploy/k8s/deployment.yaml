@@ -1,6 +1,7 @@
 # Two (to six, see policy.yaml) replicas of `koopline serve` sharing product state through
 # Redis.  Bundles come from a read-only volume (publish with `koopline model publish` into
-# it); compiled solvers are cached per pod in an emptyDir (the first load compiles them).
+# it); compiled solvers are cached per pod in an emptyDir, seeded with the image's own
+# (the shipped bundles'); another bundle compiles on its first load.
 # The root file system is read-only: /tmp (HOME) and the solver cache are the only
 # writable places.
 apiVersion: apps/v1
@@ -38,6 +39,21 @@ spec:
           whenUnsatisfiable: ScheduleAnyway
           labelSelector:
             matchLabels: {app.kubernetes.io/name: koopline}
+      initContainers:
+        # the image's compiled solvers (shipped bundles) into the pod's solver cache
+        - name: seed-solver-cache
+          image: koopline:0.1.0
+          command: ["sh", "-c", "cp -a /var/cache/koopline/. /seed/"]
+          resources:
+            requests: {cpu: 100m, memory: 32Mi}
+            limits: {memory: 64Mi}
+          securityContext:
+            allowPrivilegeEscalation: false
+            readOnlyRootFilesystem: true
+            runAsNonRoot: true
+            capabilities: {drop: [ALL]}
+          volumeMounts:
+            - {name: solver-cache, mountPath: /seed}
       containers:
         - name: koopline
           image: koopline:0.1.0

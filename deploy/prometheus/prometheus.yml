@@ -5,4 +5,7 @@ scrape_configs:
   - job_name: koopline
     metrics_path: /metrics
     static_configs:
-      - targets: ["koopline-a:8000", "koopline-b:8000"]
+      - targets: ["koopline-a:8000"]
+        labels: {replica: a}
+      - targets: ["koopline-b:8000"]
+        labels: {replica: b}

@@ -26,7 +26,8 @@ def _render_without_kubectl() -> list[dict]:
     docs = [d for f in kz["resources"] for d in yaml.safe_load_all((K8S / f).read_text()) if d]
     overrides = {i["name"]: i for i in kz.get("images", [])}
     for d in docs:
-        for c in d.get("spec", {}).get("template", {}).get("spec", {}).get("containers", []):
+        pod = d.get("spec", {}).get("template", {}).get("spec", {})
+        for c in pod.get("initContainers", []) + pod.get("containers", []):
             name = c["image"].rsplit(":", 1)[0]
             if name in overrides:
                 o = overrides[name]
@@ -88,12 +89,14 @@ def test_the_service_deployment_is_hardened_probed_and_pinned(objects):
     labels = dep["spec"]["template"]["metadata"]["labels"]
     assert pod["securityContext"]["runAsNonRoot"] is True
     assert pod["securityContext"]["runAsUser"] != 0
-    (c,) = pod["containers"]
-    sc = c["securityContext"]
-    assert sc["readOnlyRootFilesystem"] is True and sc["allowPrivilegeEscalation"] is False
-    assert sc["capabilities"]["drop"] == ["ALL"]
     version = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["version"]
-    assert c["image"].endswith(f":{version}"), f"image not pinned to {version}: {c['image']}"
+    for c in pod["initContainers"] + pod["containers"]:
+        sc = c["securityContext"]
+        assert sc["readOnlyRootFilesystem"] is True and sc["allowPrivilegeEscalation"] is False
+        assert sc["capabilities"]["drop"] == ["ALL"]
+        assert c["image"].endswith(f":{version}"), f"image not pinned to {version}: {c['image']}"
+        assert c["resources"]["limits"]["memory"]
+    (c,) = pod["containers"]
     assert {p: c[p]["httpGet"]["path"] for p in ("startupProbe", "livenessProbe", "readinessProbe")} \
         == {"startupProbe": "/healthz", "livenessProbe": "/healthz", "readinessProbe": "/readyz"}
     assert c["resources"]["requests"]["cpu"] and c["resources"]["limits"]["memory"]

@@ -56,9 +56,9 @@ class Podman:
     base: str
 
     def __call__(self, *args: str, timeout: float = 180, check: bool = True,
-                 **kw) -> subprocess.CompletedProcess:
-        r = subprocess.run(["podman", *args], env=self.env, capture_output=True, text=True,
-                           timeout=timeout, **kw)
+                 env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
+        r = subprocess.run(["podman", *args], env={**self.env, **(env or {})},
+                           capture_output=True, text=True, timeout=timeout)
         if check and r.returncode != 0:
             raise AssertionError(f"podman {' '.join(args[:3])} … failed ({r.returncode}):\n"
                                  f"{r.stdout[-3000:]}\n{r.stderr[-3000:]}")
@@ -138,22 +138,26 @@ def _wait_ready(url: str, t0: float, timeout_s: float, podman: Podman, name: str
 
 
 def test_the_image_is_small_torch_free_and_runs_as_a_non_root_user(podman: Podman, image: str):
-    cfg = json.loads(podman("image", "inspect", "--format", "{{json .Config}}", image).stdout)
-    assert cfg["User"].split(":")[0] not in ("", "0", "root")
-    assert cfg["Healthcheck"]["Test"][-1].count("${KOOPLINE_HTTP_PORT:-8000}") == 1
+    user = podman("image", "inspect", "--format", "{{.Config.User}}", image).stdout.strip()
+    assert user.split(":")[0] not in ("", "0", "root"), user
+    health = json.loads(podman("image", "inspect", "--format", "{{json .Config.Healthcheck}}",
+                               image).stdout)
+    assert health["Test"][-1].count("${KOOPLINE_HTTP_PORT:-8000}/readyz") == 1, health
     probe = ("import importlib.util as u, json; print(json.dumps({m: u.find_spec(m) is not None "
              "for m in ('torch', 'scipy', 'pyarrow', 'tqdm', 'grpc_tools', 'pip', 'koopline')}))")
     found = json.loads(podman("run", "--rm", image, "python", "-c", probe).stdout)
     assert found == {"torch": False, "scipy": False, "pyarrow": False, "tqdm": False,
                      "grpc_tools": False, "pip": False, "koopline": True}
-    # what takes the space (du counts hard-linked copies once)
+    # what takes the space (each path on its own; du counts hard-linked copies once)
     sp = "/opt/koopline/lib/python3.11/site-packages"
-    du = podman("run", "--rm", image, "sh", "-c",
-                f"du -sm {sp}/casadi {sp}/numpy {sp}/numpy.libs {sp}/grpc {sp}/koopline /opt/koopline "
-                "/usr/lib/gcc /usr/libexec/gcc /usr/bin /usr/lib/x86_64-linux-gnu /usr/include "
-                "/usr/share 2>/dev/null").stdout
-    RESULTS["space_mb"] = {p.replace(sp + "/", "site-packages/"): int(n)
-                           for n, p in (line.split("\t") for line in du.splitlines())}
+    paths = {"python packages (/opt/koopline)": "/opt/koopline", "casadi": f"{sp}/casadi",
+             "numpy (+ its OpenBLAS)": f"{sp}/numpy {sp}/numpy.libs", "grpcio": f"{sp}/grpc",
+             "koopline": f"{sp}/koopline", "C compiler (/usr/lib/gcc)": "/usr/lib/gcc",
+             "/usr/lib/x86_64-linux-gnu": "/usr/lib/x86_64-linux-gnu", "/usr/bin": "/usr/bin",
+             "/usr/share": "/usr/share", "whole file system": "/"}
+    script = "; ".join(f"echo $(du -scmx {p} 2>/dev/null | tail -1 | cut -f1)" for p in paths.values())
+    sizes = podman("run", "--rm", image, "sh", "-c", script).stdout.split()
+    RESULTS["space_mb"] = dict(zip(paths, map(int, sizes), strict=True))
     assert RESULTS["image_mb"] <= IMAGE_LIMIT_MB, RESULTS["space_mb"]
 
 
@@ -165,6 +169,7 @@ def test_the_image_serves_a_product_through_every_stage_on_a_read_only_root(
     tokens = _tokens()
     url = f"http://127.0.0.1:{http}"
     auth = {"Authorization": f"Bearer {tokens['KOOPLINE_API_TOKENS']}"}
+    # a new volume for the solver cache (podman fills it with the image's compiled solvers);
     # a non-default HTTP port: the HEALTHCHECK must follow the configuration
     t0 = time.perf_counter()
     podman("run", "-d", "--name", name, "--read-only", "-v", f"{vol}:/var/cache/koopline",
@@ -172,9 +177,9 @@ def test_the_image_serves_a_product_through_every_stage_on_a_read_only_root(
            "-e", "KOOPLINE_HTTP_PORT=8080", "-e", "KOOPLINE_GRPC_PORT=50099",
            "-e", "KOOPLINE_LATENCY_BUDGET_MS=100",  # a loaded test machine: no deadline misses
            "-p", f"127.0.0.1:{http}:8080", "-p", f"127.0.0.1:{grpc_port}:50099", image,
-           env={**podman.env, **tokens})
+           env=tokens)
     try:
-        ready_cold = _wait_ready(url, t0, 180, podman, name)
+        ready = _wait_ready(url, t0, 180, podman, name)
         assert podman("healthcheck", "run", name, check=False).returncode == 0, podman.logs(name)
         # nothing can be written outside the volumes (the stubs were built into the image)
         w = podman("exec", name, "sh", "-c", "id -u; touch /opt/koopline/x 2>&1; "
@@ -208,21 +213,26 @@ def test_the_image_serves_a_product_through_every_stage_on_a_read_only_root(
         finally:
             close()
         assert g["commands"], g
-
-        # a restart with the solver cache kept in its volume
-        podman("stop", "-t", "10", name)
-        t1 = time.perf_counter()
-        podman("start", name)
-        ready_warm = _wait_ready(url, t1, 120, podman, name)
     except BaseException:
         print(podman.logs(name))
         raise
     finally:
         podman("rm", "-f", "-t", "2", name, check=False)
         podman("volume", "rm", "-f", vol, check=False)
-    RESULTS["ready_s"] = round(ready_cold, 2)
-    RESULTS["ready_cached_solver_s"] = round(ready_warm, 2)
-    assert ready_cold <= READY_LIMIT_S, f"ready after {ready_cold:.1f} s (cold solver cache)"
+
+    # the same start with an empty solver cache (an exec-able tmpfs): it compiles them
+    t1 = time.perf_counter()
+    podman("run", "-d", "--name", name, "--read-only",
+           "--tmpfs", "/var/cache/koopline:rw,exec,mode=1777,size=256m",
+           "-e", "KOOPLINE_API_TOKENS", "-e", "KOOPLINE_ADMIN_TOKEN",
+           "-p", f"127.0.0.1:{http}:8000", image, env=tokens)
+    try:
+        ready_compiling = _wait_ready(url, t1, 600, podman, name)
+    finally:
+        podman("rm", "-f", "-t", "2", name, check=False)
+    RESULTS["ready_s"] = round(ready, 2)
+    RESULTS["ready_compiling_s"] = round(ready_compiling, 2)
+    assert ready <= READY_LIMIT_S, f"ready after {ready:.1f} s (solvers shipped in the image)"
 
 
 @dataclass
@@ -419,8 +429,8 @@ Base image `{d['base_image']['name']}` ({d['base_image']['mb']} MB, Debian bookw
 | --- | --- | --- |
 | serving image, uncompressed | {d['image_mb']} MB | ≤ 800 MB, torch-free |
 | build (this run; cached layers are reused) | {d['build_s']} s | |
-| start to ready, empty solver cache (compiles) | {d['ready_s']} s | ≤ 15 s |
-| start to ready, cached solver | {d['ready_cached_solver_s']} s | |
+| start to ready (new volume: the image's compiled solvers) | {d['ready_s']} s | ≤ 15 s |
+| start to ready, empty solver cache (compiles them) | {d['ready_compiling_s']} s | |
 | stack: replicas / Prometheus targets up | {s['replicas']} / {s['prometheus_targets_up']} | 2 / 2 |
 | closed-loop trial: acknowledged posts (a / b) | {s['posts']} ({s['posts_by_replica']['a']} / {s['posts_by_replica']['b']}) | |
 | replica a killed after post | {s['killed_after_posts']} | |

@@ -15,6 +15,8 @@ from prometheus_client import CollectorRegistry
 DEPLOY = Path(__file__).resolve().parents[2] / "deploy"
 # read by other parts of koopline (the registry, the controller), not by ServiceSettings
 OTHER_ENV = {"KOOPLINE_SOLVER_CACHE"}
+#: dashboard panels ahead of their metric (deploy/README.md says which show no data yet)
+PENDING_METRICS = {"koopline_drift_state", "koopline_refused_total"}
 
 
 def _env_names() -> set[str]:
@@ -41,6 +43,9 @@ def test_every_dashboard_metric_is_exported():
     exprs = [t["expr"] for p in dash["panels"] for t in p["targets"]]
     used = {m for e in exprs for m in re.findall(r"\b((?:koopline|process)_[a-z_]+)\b", e)}
     # histogram/counter samples only appear once observed; accept their declared suffixes
-    missing = sorted(m for m in used if m not in exported
+    missing = sorted(m for m in used if m not in exported and m not in PENDING_METRICS
                      and not any(m == f"{x}{s}" for x in exported for s in ("_bucket", "_total")))
     assert used and not missing, f"dashboard queries metrics nobody exports: {missing}"
+    readme = (DEPLOY / "README.md").read_text()
+    for m in PENDING_METRICS & used:
+        assert m in readme, f"deploy/README.md does not say that {m}'s panel has no data yet"
