@@ -422,7 +422,7 @@ def _markdown(d: dict) -> str:
                                                               key=lambda kv: -kv[1]))
     return f"""# Deployment (podman)
 
-{d['timestamp']}, {d['machine'].get('cpu', '')}, {d['machine'].get('cores', '')} cores; {d['engine']}.
+{d['timestamp']}, {d['machine'].get('cpu_model', '')}, {d['machine'].get('cores', '')} cores; {d['engine']}.
 Base image `{d['base_image']['name']}` ({d['base_image']['mb']} MB, Debian bookworm by debootstrap).
 
 | figure | value | target |
