@@ -5,7 +5,8 @@
 #   KOOPLINE_API_TOKENS=...  KOOPLINE_ADMIN_TOKEN=...
 #   podman-compose -f deploy/compose.yaml up -d --build      (or: docker compose ...)
 # Replica a: HTTP localhost:8000, gRPC localhost:50051; replica b: 8001 / 50052;
-# Prometheus localhost:9090, Grafana localhost:3000.  Ports are published on 127.0.0.1 only.
+# Prometheus localhost:9090, Grafana localhost:3000, published on 127.0.0.1 only (other
+# host ports: STACK_HTTP_A/B, STACK_GRPC_A/B, STACK_PROMETHEUS, as for podman-stack.sh).
 # The same stack without a compose tool: deploy/podman-stack.sh (what the tests run).
 x-koopline: &koopline
   build: {context: .., dockerfile: deploy/Dockerfile}
@@ -32,14 +33,14 @@ services:
     restart: unless-stopped
   koopline-a:
     <<: *koopline
-    ports: ["127.0.0.1:8000:8000", "127.0.0.1:50051:50051"]
+    ports: ["127.0.0.1:${STACK_HTTP_A:-8000}:8000", "127.0.0.1:${STACK_GRPC_A:-50051}:50051"]
   koopline-b:
     <<: *koopline
-    ports: ["127.0.0.1:8001:8000", "127.0.0.1:50052:50051"]
+    ports: ["127.0.0.1:${STACK_HTTP_B:-8001}:8000", "127.0.0.1:${STACK_GRPC_B:-50052}:50051"]
   prometheus:
     image: ${PROMETHEUS_IMAGE:-docker.io/prom/prometheus:v2.53.0}
     volumes: ["./prometheus/prometheus.yml:/etc/prometheus/prometheus.yml:ro"]
-    ports: ["127.0.0.1:9090:9090"]
+    ports: ["127.0.0.1:${STACK_PROMETHEUS:-9090}:9090"]
     depends_on: [koopline-a, koopline-b]
   grafana:
     image: docker.io/grafana/grafana:11.1.0

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Make podman usable for the deploy tests and print the local base image's name:
-#  - installs Debian's podman, runc and debootstrap when missing (CI on a fresh machine);
+#  - installs Debian's podman, runc and debootstrap when missing (CI on a fresh machine),
+#    and podman-compose (optional: the compose test skips without it);
 #  - writes a containers.conf (runc as the runtime: crun fails on these machines' hybrid
 #    cgroups; ulimits under the machine's hard limits) and prints `CONTAINERS_CONF=...`;
 #  - builds the base image once per machine: a Debian bookworm minbase with python3 made by
@@ -27,6 +28,10 @@ fi
 if missing; then
   echo "deploy: podman NOT available (install $PKGS; see $CACHE/apt.log)" >&2
   exit 3
+fi
+if ! command -v podman-compose >/dev/null; then  # optional: only the compose test needs it
+  if [ "$(id -u)" = 0 ]; then SUDO=""; else SUDO="sudo -n"; fi
+  $SUDO apt-get install -y -qq podman-compose >>"$CACHE/apt.log" 2>&1 || true
 fi
 export PATH="$PATH:/usr/sbin:/sbin"
 

@@ -392,6 +392,42 @@ def test_two_replicas_on_redis_lose_nothing_when_one_is_killed_mid_trial(
     _write_results()
 
 
+def test_the_compose_file_runs_the_stack_with_podman_compose(
+        podman: Podman, image: str, standins: None):
+    exe = shutil.which("podman-compose")
+    if exe is None:
+        pytest.skip("podman-compose not installed (Debian's package could not be had)")
+    project = f"kltest{uuid.uuid4().hex[:8]}"
+    ports = {k: _free_port() for k in ("HTTP_A", "HTTP_B", "GRPC_A", "GRPC_B", "PROMETHEUS")}
+    tokens = _tokens()
+    env = {**podman.env, **tokens, "REDIS_IMAGE": REDIS_IMAGE, "PROMETHEUS_IMAGE": PROMETHEUS_IMAGE,
+           **{f"STACK_{k}": str(v) for k, v in ports.items()}}
+    compose = [exe, "-p", project, "-f", str(ROOT / "deploy" / "compose.yaml")]
+    url_a, url_b = (f"http://127.0.0.1:{ports[k]}" for k in ("HTTP_A", "HTTP_B"))
+    auth = {"Authorization": f"Bearer {tokens['KOOPLINE_API_TOKENS']}"}
+    try:
+        up = subprocess.run([*compose, "up", "-d", "redis", "koopline-a", "koopline-b",
+                             "prometheus"], env=env, capture_output=True, text=True, timeout=300)
+        assert up.returncode == 0, up.stdout[-3000:] + up.stderr[-3000:]
+        t0 = time.perf_counter()
+        for u, c in ((url_a, f"{project}_koopline-a_1"), (url_b, f"{project}_koopline-b_1")):
+            _wait_ready(u, t0, 240, podman, c)
+        _wait_for(lambda: list(_targets(f"http://127.0.0.1:{ports['PROMETHEUS']}").values())
+                  .count("up") == 2, 60, "Prometheus to scrape both compose replicas")
+        # one product, stage 1 on replica a and stage 2 on replica b: the state is shared
+        nominal = httpx.get(f"{url_a}/schema", headers=auth, timeout=5).json()["nominal_inputs"]
+        for k, u in ((1, url_a), (2, url_b)):
+            r = httpx.post(f"{u}/stages/{k}/measurements", headers=auth, timeout=10,
+                           json={"product_id": f"{project}-p", "measurements": nominal[str(k)]})
+            assert r.status_code == 200, r.text
+        rec = httpx.get(f"{url_a}/products/{project}-p", headers=auth, timeout=5).json()
+        assert rec["last_stage"] == 2, rec
+    finally:
+        subprocess.run([*compose, "down"], env=env, capture_output=True, timeout=180)
+        podman("volume", "rm", "-f", f"{project}_solver-cache", check=False)
+        podman("network", "rm", "-f", f"{project}_default", check=False)
+
+
 #: simulated seconds of test trial 1 (Γ1 step at 40 s) and the post after which replica a dies
 TRIAL_S = 90.0
 KILL_AFTER = 40
