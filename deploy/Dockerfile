@@ -34,7 +34,7 @@ COPY simulator simulator
 COPY bench bench
 # the wheel's build runs the codegen (grpcio-tools from build.lock): stubs ship in the wheel.
 # The serving venv has no pip, and identical files are hard-linked: wheels cannot hold
-# symlinks, so casadi ships libfoo.so, .so.3 and .so.3.7 as copies (~90 MB).
+# symlinks, so casadi ships libfoo.so, .so.3 and .so.3.7 as copies (~120 MB).
 RUN /opt/build/bin/pip wheel -q --no-deps --no-build-isolation -w /wheels . \
  && /opt/build/bin/pip --python /opt/koopline/bin/python install -q --no-deps /wheels/koopline-*.whl \
  && (cd / && /opt/koopline/bin/python -c "from koopline.service.grpc_api.codegen import stubs; stubs()") \
@@ -46,7 +46,9 @@ RUN /opt/build/bin/pip wheel -q --no-deps --no-build-isolation -w /wheels . \
 # torch's CPU build comes from its own index (the default PyPI torch wheel pulls CUDA)
 FROM ${BASE} AS train
 ARG TORCH_INDEX=https://download.pytorch.org/whl/cpu
+# PIP_FIND_LINKS: a folder of wheels to take torch from instead (mounted with -v)
 ARG PIP_CERT
+ARG PIP_FIND_LINKS
 ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
 COPY requirements/train.lock /tmp/train.lock
 RUN python3 -m venv /opt/koopline \
@@ -79,8 +81,8 @@ COPY --from=build /opt/koopline /opt/koopline
 COPY --from=build /models /models
 # The root file system may be read-only: the only writable places are /tmp (HOME too) and
 # the solver cache (mount a volume there; a tmpfs must allow exec: the solvers are loaded
-# from it).  The shipped bundles are
-# in /models; mount your registry there instead (read-only is fine for serving).
+# from it).  The shipped bundles are in /models; mount your registry there instead
+# (read-only is fine for serving).
 ENV PATH=/opt/koopline/bin:$PATH \
     HOME=/tmp \
     PYTHONUNBUFFERED=1 \
