@@ -133,8 +133,17 @@ def _wait_ready(url: str, t0: float, timeout_s: float, podman: Podman, name: str
         state = podman("inspect", "--format", "{{.State.Status}}", name, check=False).stdout.strip()
         assert state in ("running", "created", "configured"), \
             f"{name} is {state}:\n{podman.logs(name)}"
-        time.sleep(0.1)
+        logs = podman.logs(name)
+        assert "no model served" not in logs, f"{name} will never be ready:\n{logs}"
+        time.sleep(0.2)
     raise AssertionError(f"{name} not ready after {timeout_s} s:\n{podman.logs(name)}")
+
+
+def _controller_built(podman: Podman, name: str) -> str:
+    """The service's log line saying how the controller was built (reused or compiled)."""
+    r = podman("logs", name)
+    logs = r.stdout + r.stderr
+    return next((ln for ln in logs.splitlines() if "controller built" in ln), "")
 
 
 def test_the_image_is_small_torch_free_and_runs_as_a_non_root_user(podman: Podman, image: str):
@@ -213,6 +222,7 @@ def test_the_image_serves_a_product_through_every_stage_on_a_read_only_root(
         finally:
             close()
         assert g["commands"], g
+        built = _controller_built(podman, name)
     except BaseException:
         print(podman.logs(name))
         raise
@@ -220,16 +230,20 @@ def test_the_image_serves_a_product_through_every_stage_on_a_read_only_root(
         podman("rm", "-f", "-t", "2", name, check=False)
         podman("volume", "rm", "-f", vol, check=False)
 
-    # the same start with an empty solver cache (an exec-able tmpfs): it compiles them
+    assert "reused={'fast': True}" in built, f"the image's compiled solver was not used: {built}"
+
+    # the same start with an empty solver cache (in the /tmp tmpfs of --read-only): it
+    # compiles them
     t1 = time.perf_counter()
-    podman("run", "-d", "--name", name, "--read-only",
-           "--tmpfs", "/var/cache/koopline:rw,exec,mode=1777,size=256m",
+    podman("run", "-d", "--name", name, "--read-only", "-e", "KOOPLINE_SOLVER_CACHE=/tmp/solvers",
            "-e", "KOOPLINE_API_TOKENS", "-e", "KOOPLINE_ADMIN_TOKEN",
            "-p", f"127.0.0.1:{http}:8000", image, env=tokens)
     try:
         ready_compiling = _wait_ready(url, t1, 600, podman, name)
+        built = _controller_built(podman, name)
     finally:
         podman("rm", "-f", "-t", "2", name, check=False)
+    assert "reused={'fast': False}" in built, f"an empty cache did not compile: {built}"
     RESULTS["ready_s"] = round(ready, 2)
     RESULTS["ready_compiling_s"] = round(ready_compiling, 2)
     assert ready <= READY_LIMIT_S, f"ready after {ready:.1f} s (solvers shipped in the image)"
