@@ -5,7 +5,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 
-.PHONY: venv test lint demo demo-full bench bench-overload bench-scaling data services proto loadgen clean
+.PHONY: venv test lint demo demo-full bench bench-overload bench-scaling data services proto loadgen lock clean
 
 venv: $(STAMP)
 
@@ -71,6 +71,7 @@ bench: venv services data loadgen
 	$(PY) -m koopline loadtest --floor --rate 300 --duration 60 --grpc 127.0.0.1:50061 --out bench/results/grpc_floor.json
 	@$(MAKE) --no-print-directory bench-overload bench-scaling
 	$(PY) -m koopline demo --results --out out/bench-closed-loop
+	DEPLOY_RESULTS_DIR=bench/results $(PY) -m pytest -q -p no:cacheprovider tests/deploy/test_podman.py
 	-$(PY) ../shared/tools/check_results.py
 
 # The overload benchmark (saturation per protocol, 30 s at twice it, then normal load) and
@@ -80,6 +81,19 @@ bench-overload: venv
 
 bench-scaling: venv
 	$(PY) -m koopline controller scaling --out bench/results/scaling.json
+
+# The lock files of the images (deploy/Dockerfile installs them with --require-hashes):
+# serve = koopline[service], build = the wheel's build requirements, train = koopline[train]
+# with torch's CPU build.  Existing pins are kept; `make lock LOCK_UPGRADE=--upgrade` moves them.
+LOCK_ARGS := --generate-hashes --python-version 3.11 --python-platform x86_64-manylinux_2_28 \
+  --no-config --index-url https://pypi.org/simple --custom-compile-command "make lock"
+LOCK_TORCH ?= --extra-index-url https://download.pytorch.org/whl/cpu --index-strategy unsafe-best-match
+lock: venv
+	$(PY) -m pip install -q uv
+	$(VENV)/bin/uv pip compile pyproject.toml --extra service $(LOCK_ARGS) $(LOCK_UPGRADE) -o requirements/serve.lock
+	$(VENV)/bin/uv pip compile requirements/build.in $(LOCK_ARGS) $(LOCK_UPGRADE) -o requirements/build.lock
+	$(VENV)/bin/uv pip compile pyproject.toml --extra train --override requirements/train-overrides.txt \
+	  $(LOCK_ARGS) $(LOCK_TORCH) $(LOCK_UPGRADE) -o requirements/train.lock
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .ruff_cache
