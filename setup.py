@@ -1,7 +1,7 @@
 """Packaging glue that pyproject.toml cannot express.
 
 - The repository's top-level folders (``service/``, ``simulator/``, ``model_store/``,
-  ``bench/``) are installed under one ``koopline`` namespace, so the distribution claims no
+  ``bench/``, ``gateway/``) are installed under one ``koopline`` namespace, so the distribution claims no
   generic top-level name.
 - The gRPC stubs are generated from ``service/grpc_api/koopline.proto`` at build time (a
   build requirement pins grpcio-tools) and shipped; nothing is generated at run time.
@@ -15,7 +15,7 @@ from pathlib import Path
 from setuptools import find_packages, setup
 
 HERE = Path(__file__).resolve().parent
-AREAS = ("service", "simulator", "model_store", "bench")
+AREAS = ("service", "simulator", "model_store", "bench", "gateway")
 
 
 def _packages() -> tuple[list[str], dict[str, str]]:

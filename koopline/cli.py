@@ -19,6 +19,7 @@ class CliError(Exception):
 def build_parser() -> argparse.ArgumentParser:
     import koopline.demo as koopline_demo
     from koopline.bench import cli as bench_cli
+    from koopline.gateway import cli as gateway_cli
     from koopline.model_store import cli as model_cli
     from koopline.service import cli as service_cli
     from koopline.simulator import cli as sim_cli
@@ -32,6 +33,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim_group = sim_cli.register(sub)
     model_cli.register(sub)
     service_cli.register(sub)
+    gateway_cli.register(sub)
     bench_cli.register(sub, sim_group)
     koopline_demo.register(sub)
     return p

@@ -4,7 +4,8 @@
 - ``sim scenarios``: the three calibrated Γ1-disturbance test trials (uncontrolled);
 - ``sim schema``: the R2R stage schema as JSON;
 - ``sim plot``: a Fig.-6 style PNG of one trial of a dataset;
-- ``sim bench``: time the campaign and write ``bench/results/simulator.{json,md}``.
+- ``sim bench``: time the campaign and write ``bench/results/simulator.{json,md}``;
+- ``sim plc``: one test trial behind an OPC UA server, a virtual PLC (``simulator.plc``).
 """
 
 from __future__ import annotations
@@ -104,7 +105,86 @@ def register(sub: argparse._SubParsersAction) -> argparse._SubParsersAction:
     c.add_argument("--results", action="store_true",
                    help="also write bench/results/closed_loop.{json,md}")
     c.set_defaults(func=_closed_loop)
+
+    q = ss.add_parser(
+        "plc", help="run a test trial behind an OPC UA server (a virtual PLC)",
+        description="The R2R plant in real or scaled time behind an OPC UA server: a node per "
+        "schema input and quality, product-passed events, writable set points (see "
+        "simulator/plc.py).  Basic256Sha256 Sign&Encrypt with a generated certificate and "
+        "user/password; --anonymous also offers an unencrypted anonymous endpoint.")
+    q.add_argument("--endpoint", default="opc.tcp://127.0.0.1:4840/koopline/plc")
+    q.add_argument("--speed", type=float, default=1.0,
+                   help="plant seconds per wall second (default 1: real time)")
+    q.add_argument("--trial", type=_positive_int, default=1, help="test trial 1..3")
+    q.add_argument("--scenarios", default=None,
+                   help="JSON file with a list of scenarios (default: the calibrated test trials)")
+    q.add_argument("--test-data", default="data/r2r/test",
+                   help="test dataset whose manifest holds the calibrated trials")
+    q.add_argument("--duration", type=float, default=None, help="stop the line after this "
+                   "much plant time [s]")
+    q.add_argument("--user", default=None, help="OPC UA user name")
+    q.add_argument("--password-file", default=None, help="file holding the user's password")
+    q.add_argument("--anonymous", action="store_true",
+                   help="also allow unencrypted, anonymous sessions")
+    q.add_argument("--certs", default="out/plc-certs", help="server key/certificate folder")
+    q.add_argument("--start-when-subscribed", action="store_true",
+                   help="keep the line at t=0 until a client subscribes to every stage's events")
+    q.add_argument("--record", default=None, help="write the run's report (score, write "
+                   "audit) here as JSON when the line stops")
+    q.add_argument("--exit-at-end", action="store_true",
+                   help="exit when the line stops (default: keep serving until SIGTERM)")
+    q.set_defaults(func=_plc)
     return ss
+
+
+def _plc(args) -> int:
+    import asyncio
+    import json
+    import signal
+    from dataclasses import asdict
+    from pathlib import Path
+
+    from koopline.simulator.closed_loop import TEST_SEED, calibrated_test_trials
+    from koopline.simulator.params import R2RParams
+    from koopline.simulator.plc import PlcConfig, VirtualPlc
+    from koopline.simulator.scenarios import Scenario
+
+    users = {}
+    if args.user:
+        if not args.password_file or not Path(args.password_file).is_file():
+            raise ValueError("--user needs --password-file naming an existing file")
+        users[args.user] = Path(args.password_file).read_text().strip()
+    cfg = PlcConfig(endpoint=args.endpoint, speed=args.speed, cert_dir=Path(args.certs),
+                    users=users, allow_anonymous=args.anonymous, duration_s=args.duration)
+    p = R2RParams()
+    if args.scenarios:
+        doc = json.loads(Path(args.scenarios).read_text())
+        scenarios = [Scenario.from_dict(d) for d in (doc["scenarios"] if isinstance(doc, dict)
+                                                     else doc)]
+    else:
+        scenarios = calibrated_test_trials(p, args.test_data)
+    if args.trial > len(scenarios):
+        raise ValueError(f"--trial {args.trial}: there are {len(scenarios)} scenarios")
+    logging.getLogger("asyncua").setLevel(logging.WARNING)
+
+    async def main() -> None:
+        plc = VirtualPlc(cfg, scenarios[args.trial - 1], seed=TEST_SEED, trial=args.trial - 1,
+                         params=p, start_when_subscribed=args.start_when_subscribed)
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            loop.add_signal_handler(sig, plc.stop)
+        task = asyncio.create_task(plc.run())
+        if args.exit_at_end:
+            done = asyncio.create_task(plc.finished.wait())
+            await asyncio.wait([task, done], return_when=asyncio.FIRST_COMPLETED)
+            done.cancel()
+            plc.stop()
+        await task
+        if args.record:
+            Path(args.record).write_text(json.dumps(asdict(plc.report), indent=1) + "\n")
+
+    asyncio.run(main())
+    return 0
 
 
 def trial_list(s: str) -> list[int]:

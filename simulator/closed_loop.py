@@ -52,6 +52,7 @@ __all__ = [
     "run_comparison",
     "run_trial",
     "calibrated_test_trials",
+    "complete_products",
 ]
 
 
@@ -333,7 +334,8 @@ class TrialOutcome:
         return s
 
 
-def _complete_products(samples: Iterable[StageSample]) -> list[dict[str, float]]:
+def complete_products(samples: Iterable[StageSample]) -> list[dict[str, float]]:
+    """Per product sampled at every stage: its id, stage-3 time and l2−l1, l3−l1 [um]."""
     by: dict[str, dict[int, StageSample]] = {}
     for s in samples:
         by.setdefault(s.product_id, {})[s.stage] = s
@@ -390,7 +392,7 @@ def run_trial(
             plant.set_input(name, value)
             for _, _, pid in due_now:
                 del plans[pid]
-    return TrialOutcome(trial, supervisor.name, _complete_products(everything),
+    return TrialOutcome(trial, supervisor.name, complete_products(everything),
                         plant.recording(), time.perf_counter() - t_wall)
 
 

@@ -31,7 +31,7 @@ from koopline.simulator.r2r_schema import COMMAND_CHANNEL, r2r_schema
 from koopline.simulator.scenarios import SENSOR_STREAM, Scenario, scenario_rng
 from koopline.simulator.steady_state import nominal_operating_point
 
-__all__ = ["PlantRecording", "R2RPlant", "StageSample"]
+__all__ = ["PlantRecording", "R2RPlant", "StageSample", "parse_product_id"]
 
 
 @dataclass(frozen=True)
@@ -69,7 +69,8 @@ class PlantRecording:
         return path
 
 
-def _parse_product_id(product: str) -> tuple[int, int]:
+def parse_product_id(product: str) -> tuple[int, int]:
+    """(trial, product index) of a product id of this simulator."""
     try:
         t, n = product.split("-")
         if not (t[0] == "t" and n[0] == "p"):
@@ -191,7 +192,7 @@ class R2RPlant:
         strain of the spans stay as they are)."""
         if stage not in (1, 2, 3):
             raise ValueError(f"stage {stage} does not exist: the line has stages 1..3")
-        trial, n = _parse_product_id(product)
+        trial, n = parse_product_id(product)
         if trial != self.trial or n < 0:
             raise ValueError(f"product {product!r} does not belong to trial {self.trial}")
         times, vals = self._sim.recording()
