@@ -15,6 +15,43 @@ def register(sub: argparse._SubParsersAction, sim: argparse._SubParsersAction) -
     _register_loadtest(sub)
     _register_controller(sub)
     _register_sim_bench(sim)
+    _register_opcua(sim)
+
+
+# --- koopline sim closed-loop-opcua -------------------------------------------------------
+
+def _register_opcua(ss: argparse._SubParsersAction) -> None:
+    from koopline.simulator.cli import trial_list
+
+    b = ss.add_parser(
+        "closed-loop-opcua", help="the test trials over OPC UA: sim plc <-> gateway <-> serve",
+        description="Run each test trial with the plant behind `koopline sim plc`, "
+        "`koopline gateway` between it and a `koopline serve` of the shipped SDK bundle (and "
+        "once without the gateway: controller none); score from the plant side and compare "
+        "with bench/results/closed_loop.json.")
+    b.add_argument("--trials", default="1,2,3", type=trial_list)
+    b.add_argument("--speed", type=float, default=2.0,
+                   help="plant seconds per wall second of the controlled runs")
+    b.add_argument("--duration", type=duration, default=None, help="shorten each trial [s]")
+    b.add_argument("--grpc", action="store_true", help="the gateway posts over gRPC")
+    b.add_argument("--test-data", default="data/r2r/test")
+    b.add_argument("--out", default="out/closed_loop_opcua", help="logs, records, results")
+    b.add_argument("--results", action="store_true",
+                   help="also write bench/results/closed_loop_opcua.{json,md}")
+    b.set_defaults(func=_opcua)
+
+
+def _opcua(args) -> int:
+    from pathlib import Path
+
+    from koopline.bench.opcua_loop import run_benchmark
+
+    payload = run_benchmark(trials=args.trials, speed=args.speed, out=Path(args.out),
+                            results=Path("bench/results") if args.results else None,
+                            duration_s=args.duration, test_data=args.test_data, grpc=args.grpc)
+    print(payload["markdown"])
+    ok = payload["failed_posts"] == 0 and payload["late_or_wrong_writes"] == 0
+    return 0 if ok else 1
 
 
 # --- koopline sim bench -----------------------------------------------------------------

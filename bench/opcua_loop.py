@@ -242,6 +242,7 @@ def _http_reference(path: Path) -> dict[tuple[int, str], float]:
 
 
 def run_benchmark(*, trials: list[int], speed: float, out: Path, results: Path | None,
+                  none_speed: float = 10.0,
                   duration_s: float | None = None, test_data: str = "data/r2r/test",
                   grpc: bool = False) -> dict:
     """Every trial under ``none`` and ``sdk``; the payload of closed_loop_opcua.json."""
@@ -264,7 +265,9 @@ def run_benchmark(*, trials: list[int], speed: float, out: Path, results: Path |
         sec = Secrets.create(out / "secrets", token=svc.token)
         for trial in trials:
             for controller in ("none", "sdk"):
-                row, m = run_one(trial, controller, out=out, scenarios=scen_file, speed=speed,
+                # the uncontrolled plant takes no inputs: its speed cannot change its outcome
+                row, m = run_one(trial, controller, out=out, scenarios=scen_file,
+                                 speed=none_speed if controller == "none" else speed,
                                  secrets_=sec, service_url=svc.url, duration_s=duration_s,
                                  grpc=svc.grpc if grpc else None)
                 if m:
@@ -292,7 +295,7 @@ def run_benchmark(*, trials: list[int], speed: float, out: Path, results: Path |
         "late_drops": int(sum(g["late_drops"] for g in gateway.values())),
         "within_1um_of_http": all(abs(r.get("delta_vs_http_um", float("inf"))) <= 1.0
                                   for r in sdk),
-        "config": {"speed": speed, "duration_s": duration_s, "transport": "grpc" if grpc
+        "config": {"speed": speed, "none_speed": none_speed, "duration_s": duration_s, "transport": "grpc" if grpc
                    else "http", "model_version": version, "trials": trials,
                    "wall_s": round(time.monotonic() - t_start, 1)},
         "machine": machine_info(), "timestamp": timestamp(),

@@ -18,8 +18,8 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-AREAS = ("service", "model_store", "simulator", "bench", "koopline")
-RUNTIME = ("service", "model_store", "simulator")
+AREAS = ("service", "model_store", "simulator", "bench", "koopline", "gateway")
+RUNTIME = ("service", "model_store", "simulator", "gateway")
 EDGES = ("koopline.cli", "koopline.demo", "koopline.serve_process", "koopline.bench")
 
 # torch-free modules of model_store that the simulator/service may read
@@ -70,6 +70,20 @@ def test_simulator_imports_neither_model_nor_controller():
                 mod, ["koopline.service.contracts", "koopline.service.grpc_api.codegen"]):
             bad.append((path, mod))
     assert not bad, f"simulator imports model/controller code: {bad}"
+
+
+def test_gateway_reads_only_the_wire_contracts_and_the_line_format():
+    """The gateway is a client: the service's wire contracts and stubs, the schema format and
+    its own modules; never the controller, the model or the plant (and nothing R2R)."""
+    allowed = ["koopline.gateway", "koopline.model_store.schema", "koopline.service.contracts",
+               "koopline.service.grpc_api.codegen"]
+    bad = [(p, m) for p, m in _imports("gateway") if m.split(".")[0] in ("koopline", "torch",
+           "sklearn", "casadi") and m != "koopline" and not _within(m, allowed)
+           and m not in ("koopline.service", "koopline.model_store")]
+    assert not bad, f"gateway imports beyond the wire contracts: {bad}"
+    text = " ".join(p.read_text() for p in _files("gateway")).lower()
+    for word in ("r2r", "pitch", "tension", "gamma"):
+        assert word not in text, f"the gateway's code mentions {word!r}: it must stay line-agnostic"
 
 
 def test_service_never_imports_torch_statically():
