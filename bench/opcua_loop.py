@@ -21,7 +21,7 @@ import socket
 import subprocess
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import httpx
@@ -255,8 +255,11 @@ def run_benchmark(*, trials: list[int], speed: float, out: Path, results: Path |
     out.mkdir(parents=True, exist_ok=True)
     scen_file = out / "scenarios.json"
     p = R2RParams()
-    scen = [s.to_dict() for s in calibrated_test_trials(p, test_data)]
+    # the calibration of an earlier run in `out` (a manifest like a test dataset's) is reused
+    have = (out / "manifest.json").is_file()
+    scen = [s.to_dict() for s in calibrated_test_trials(p, str(out) if have else test_data)]
     scen_file.write_text(json.dumps(scen, indent=1))
+    (out / "manifest.json").write_text(json.dumps({"parameters": asdict(p), "scenarios": scen}))
     store = ROOT / "model_store" / "bundles"
     version = _bundles(store)["sdk"]
     rows, gateway = [], {}
@@ -264,7 +267,7 @@ def run_benchmark(*, trials: list[int], speed: float, out: Path, results: Path |
     with running_service("sdk", version, store, out / "logs") as svc:
         sec = Secrets.create(out / "secrets", token=svc.token)
         for trial in trials:
-            for controller in ("none", "sdk"):
+            for controller in ("sdk", "none"):
                 # the uncontrolled plant takes no inputs: its speed cannot change its outcome
                 row, m = run_one(trial, controller, out=out, scenarios=scen_file,
                                  speed=none_speed if controller == "none" else speed,

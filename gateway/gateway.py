@@ -52,6 +52,9 @@ __all__ = ["Gateway", "PlcUnavailable"]
 
 _TICK_EPS_S = 0.05  # a write is due on the clock tick that is within this of its time
 _MIN_MARGIN = 0.2  # a write later than this fraction of lead_s before its product: dropped
+_OPCUA_TIMEOUT_S = 10.0  # one OPC UA request (a busy host answers slowly; not an outage)
+_EXTRAPOLATE_MAX_S = 0.3  # the clock is extrapolated at most this far past its last update
+_SCHEDULE_EVERY_S = 0.02  # the write scheduler also wakes this often between clock updates
 
 
 class PlcUnavailable(Exception):
@@ -75,16 +78,22 @@ class _Stage:
 
 
 class _Handler:
-    """asyncua subscription callbacks: straight onto the gateway's queues."""
+    """asyncua subscription callbacks of one session: straight onto the gateway's queues;
+    a stale session's late notifications (its client still unwinding) are ignored."""
 
-    def __init__(self, gw: Gateway):
-        self.gw = gw
+    def __init__(self, gw: Gateway, session: int):
+        self.gw, self.session = gw, session
+
+    def _current(self) -> bool:
+        return self.session == self.gw._session_no
 
     def event_notification(self, event) -> None:
-        self.gw._events.put_nowait(event)
+        if self._current():
+            self.gw._events.put_nowait(event)
 
     def datachange_notification(self, node, val, data) -> None:
-        self.gw._on_datachange(node, val)
+        if self._current():
+            self.gw._on_datachange(node, val, data.monitored_item.Value.SourceTimestamp)
 
     def status_change_notification(self, status) -> None:
         log.warning("OPC UA subscription status change: %s", status)
@@ -112,10 +121,13 @@ class Gateway:
         self._tick = asyncio.Event()
         self._clock_node_id = None
         self._clock_s = -math.inf
+        self._clock_at = time.time()  # wall time at which the line was at _clock_s
+        self._time_scale = 1.0
         self._passed: dict[tuple[str, int], float] = {}
         self._posts: dict[tuple[str, int], asyncio.Task] = {}
         self._sem = asyncio.Semaphore(settings.max_in_flight)
         self._write_lock = asyncio.Lock()
+        self._readbacks: set[asyncio.Task] = set()
         self._session_no = 0
         self._scale_est = 1.0
 
@@ -173,7 +185,7 @@ class Gateway:
         from asyncua import Client, ua
         from asyncua.crypto.security_policies import SecurityPolicyBasic256Sha256
 
-        c = Client(self.s.opcua_url, timeout=max(2.0, self.s.timeout_s))
+        c = Client(self.s.opcua_url, timeout=_OPCUA_TIMEOUT_S)
         c.application_uri = "urn:koopline:gateway"
         c.name = "koopline gateway"
         c.session_timeout = 30_000
@@ -191,12 +203,12 @@ class Gateway:
         try:
             self._client = client
             await self._bind(client)
-            sub = await client.create_subscription(10, _Handler(self))
+            self._session_no += 1
+            sub = await client.create_subscription(20, _Handler(self, self._session_no))
             for st in self._stages.values():
                 await sub.subscribe_events(st.source, await self._event_type(st.k))
             await sub.subscribe_data_change([client.get_node(self._clock_node_id),
                                              *[client.get_node(n) for n in self._live_nodes]])
-            self._session_no += 1
             if self._session_no > 1:
                 self.m.reconnects.inc()
             self.plc_connected = True
@@ -271,7 +283,13 @@ class Gateway:
             self.epoch = epoch
             self._passed.clear()
             self._posts.clear()
-        self._clock_s = float(await nodes["plc.clock"].read_value())
+        dv = await nodes["plc.clock"].read_data_value()
+        self._clock_s, self._clock_at = float(dv.Value.Value), _wall_of(dv.SourceTimestamp)
+        if "plc.time_scale" in nodes:
+            scale = float(await nodes["plc.time_scale"].read_value())
+            if not (math.isfinite(scale) and scale > 0):
+                raise TagMapError(f"plc.time_scale: {scale} is not a positive number")
+            self._time_scale = scale
         stages, self._by_source, self._live_nodes = {}, {}, {}
         for k, st in self.tags.stages.items():
             p = f"stages.{k}"
@@ -331,15 +349,17 @@ class Gateway:
         while True:
             await asyncio.sleep(1.0)
             try:
-                await asyncio.wait_for(node.read_value(), max(2.0, self.s.timeout_s))
+                await asyncio.wait_for(node.read_value(), _OPCUA_TIMEOUT_S)
             except Exception as e:  # noqa: BLE001
                 raise PlcUnavailable(f"heartbeat read failed: {type(e).__name__}: {e}") from e
 
     # --- subscriptions ---------------------------------------------------------------------
-    def _on_datachange(self, node, val) -> None:
+    def _on_datachange(self, node, val, stamp=None) -> None:
         if node.nodeid == self._clock_node_id:
-            self._clock_s = float(val)
-            self._tick.set()
+            if float(val) >= self._clock_s:  # the line's clock never runs back within a run
+                self._clock_s = float(val)
+                self._clock_at = _wall_of(stamp)
+                self._tick.set()
             return
         where = self._live_nodes.get(node.nodeid)
         if where is not None and isinstance(val, float) and math.isfinite(val):
@@ -407,7 +427,7 @@ class Gateway:
                 if deadline is None:
                     deadline = await self._window(pid, k, t_pass)
                 if epoch != self.epoch or self.stopping.is_set() or \
-                        self._clock_s + delay * self._scale() >= deadline:
+                        self.now() + delay * self._scale() >= deadline:
                     self.m.failed_posts.inc()
                     log.warning("%s stage %d: post failed, window closed: %s", pid, k, e)
                     return False
@@ -427,6 +447,13 @@ class Gateway:
             for stage, sps in commands.items():
                 await self._plan(pid, stage, sps)
         return True
+
+    def now(self) -> float:
+        """The line's time now [clock s]: its last update, extrapolated at the time scale
+        from the update's source time stamp (at most ``_EXTRAPOLATE_MAX_S``), so that a
+        late notification does not make a write late."""
+        ahead = (time.time() - self._clock_at) * self._time_scale
+        return self._clock_s + min(max(ahead, 0.0), _EXTRAPOLATE_MAX_S)
 
     def _scale(self) -> float:
         """Line seconds per wall second (for retry budgets): from the clock's progress."""
@@ -464,7 +491,7 @@ class Gateway:
             log.warning("%s stage %d: no arrival forecast (%s): command dropped", pid, k, e)
             self.m.late_drops.inc()
             return
-        if arrival <= self._clock_s:
+        if arrival - self.now() < _MIN_MARGIN * self.s.lead_s:
             self._late(pid, k, "it is due now")
             return
         st.pending[pid] = (arrival - self.s.lead_s, arrival, sps)
@@ -477,13 +504,15 @@ class Gateway:
     async def _schedule(self) -> None:
         last_wall, last_clock = time.monotonic(), self._clock_s
         while True:
-            await self._tick.wait()
+            with contextlib.suppress(asyncio.TimeoutError):
+                await asyncio.wait_for(self._tick.wait(), _SCHEDULE_EVERY_S)
             self._tick.clear()
-            now = self._clock_s
+            now = self.now()
             wall = time.monotonic()
             if wall - last_wall >= 1.0:
                 self._scale_est = (now - last_clock) / (wall - last_wall)
                 last_wall, last_clock = wall, now
+            batch = []
             for st in self._stages.values():
                 if not st.setpoints:
                     continue
@@ -499,42 +528,72 @@ class Gateway:
                     if (pid, st.k) in self._passed or arrival - now < _MIN_MARGIN * self.s.lead_s:
                         self._late(pid, st.k, "it passed (or is about to) before its write")
                         continue
-                    await self._write(st, pid, sps)
+                    batch.append((st, pid, sps))
                 elif not st.at_recipe and now - st.last_command_s > self.s.hold_s:
                     log.warning("stage %d: no fresh command for %.1f s: back to the recipe",
                                 st.k, now - st.last_command_s)
-                    await self._write(st, "", st.recipe)
+                    batch.append((st, "", st.recipe))
+            if batch:
+                await self._write(batch)
 
-    async def _write(self, st: _Stage, pid: str, sps: dict[str, float]) -> None:
+    async def _write(self, batch: list[tuple[_Stage, str, dict[str, float]]]) -> None:
+        """One write request for every stage due now (product tag and set points), then a
+        read-back of the same nodes in the background."""
         from asyncua import ua
 
-        nodes = [st.tag, *(st.setpoints[n] for n in sps)]
-        values = [ua.DataValue(ua.Variant(pid, ua.VariantType.String)),
-                  *(ua.DataValue(ua.Variant(float(v), ua.VariantType.Double))
-                    for v in sps.values())]
+        nodes, values, want = [], [], []
+        for st, pid, sps in batch:
+            nodes += [st.tag, *(st.setpoints[n] for n in sps)]
+            values += [ua.DataValue(ua.Variant(pid, ua.VariantType.String)),
+                       *(ua.DataValue(ua.Variant(float(v), ua.VariantType.Double))
+                         for v in sps.values())]
+            want += [pid, *map(float, sps.values())]
         async with self._write_lock:
             await self._client.write_values(nodes, values)
-            back = await self._client.read_values(nodes)
-        kind = "recipe" if pid == "" else "command"
-        self.m.writes.labels(kind=kind).inc()
-        if back != [pid, *map(float, sps.values())]:
+        now = self.now()
+        for st, pid, _ in batch:
+            self.m.writes.labels(kind="recipe" if pid == "" else "command").inc()
+            if pid:
+                st.last_command_s = now
+            st.at_recipe = pid == ""
+        client = self._client
+        task = asyncio.create_task(self._read_back(client, nodes, want, batch))
+        self._readbacks.add(task)
+        task.add_done_callback(self._readbacks.discard)
+
+    async def _read_back(self, client, nodes, want, batch) -> None:
+        try:
+            back = await client.read_values(nodes)
+        except Exception as e:  # noqa: BLE001 - the session watch handles an outage
+            log.warning("read-back failed: %s", e)
+            return
+        if back != want:
+            # (a newer write landing before the read would show here too: writes of one
+            # stage are a product apart, typically a second, reads take milliseconds)
             self.m.readback_mismatch.inc()
-            log.error("stage %d: read back %s after writing %s for %r", st.k, back,
-                      dict(sps), pid)
-        if pid:
-            st.last_command_s = self._clock_s
-        st.at_recipe = pid == ""
+            log.error("read back %s after writing %s (stages %s)", back, want,
+                      [st.k for st, _, _ in batch])
 
     async def _all_to_recipe(self, why: str) -> None:
         for st in self._stages.values():
-            if st.setpoints:
-                st.pending.clear()
-                try:
-                    await self._write(st, "", st.recipe)
-                except Exception as e:  # noqa: BLE001
-                    log.error("stage %d: could not return to the recipe (%s): %s", st.k, why, e)
-                    continue
+            st.pending.clear()
+        batch = [(st, "", st.recipe) for st in self._stages.values() if st.setpoints]
+        try:
+            await self._write(batch)
+            await asyncio.gather(*self._readbacks)
+        except Exception as e:  # noqa: BLE001
+            log.error("could not return the set points to the recipe (%s): %s", why, e)
+            return
         log.info("set points returned to the recipe (%s)", why)
+
+
+def _wall_of(stamp) -> float:
+    """A DataValue source time stamp as wall-clock seconds (now when there is none)."""
+    if stamp is None:
+        return time.time()
+    if stamp.tzinfo is None:
+        stamp = stamp.replace(tzinfo=dt.UTC)
+    return stamp.timestamp()
 
 
 def _client_certificate(cert_dir: Path) -> tuple[Path, Path]:

@@ -60,6 +60,9 @@ class PlcTags(_Strict):
     """the PLC's line clock [s] (Double): the time base of pass times and forecasts"""
     start_time: str | None = None
     """DateTime of the PLC's start: the epoch of its product ids (default: the gateway's)"""
+    time_scale: str | None = None
+    """Double: clock seconds per wall second (default 1); with the clock's source
+    timestamps it lets the gateway extrapolate the clock between updates"""
 
 
 class TagMap(_Strict):
@@ -79,6 +82,8 @@ class TagMap(_Strict):
         out = {"plc.clock": self.plc.clock}
         if self.plc.start_time:
             out["plc.start_time"] = self.plc.start_time
+        if self.plc.time_scale:
+            out["plc.time_scale"] = self.plc.time_scale
         for k, st in self.stages.items():
             p = f"stages.{k}"
             out[f"{p}.source"] = st.source

@@ -368,7 +368,10 @@ class VirtualPlc:
                 await self._publish(self.plant.pop_product_samples())
                 if round(t / step) % _LIVE_EVERY == 0:
                     await self._publish_live()
-                await self._nodes["PlantTime"].write_value(ua.Variant(t, ua.VariantType.Double))
+                now = dt.datetime.now(dt.UTC)  # when the line was at t: clients extrapolate
+                await self._nodes["PlantTime"].write_value(ua.DataValue(
+                    ua.Variant(t, ua.VariantType.Double), SourceTimestamp=now,
+                    ServerTimestamp=now))
                 # never faster than `speed`: a plant that fell behind (a busy host) goes on at
                 # its pace from where it is instead of sprinting to catch up (a sprint would
                 # squeeze the clients' lead times)

@@ -7,9 +7,9 @@ import json
 import time
 
 import pytest
-from conftest import QUICK, ROOT, opcua_read
+from gatewaykit import QUICK, ROOT, opcua_read
 from koopline.bench.opcua_loop import GatewayProcess, PlcProcess
-from koopline.simulator.closed_loop import TEST_SEED, NoSupervisor, run_trial
+from koopline.simulator.closed_loop import TEST_SEED, NoSupervisor, ServiceSupervisor, run_trial
 from koopline.simulator.params import R2RParams
 from koopline.simulator.scenarios import Scenario
 
@@ -27,18 +27,28 @@ def _wait(cond, timeout: float, what: str, every: float = 0.3):
 
 
 def test_short_trial_through_plc_gateway_and_service(tmp_path, service, secrets_, scenario_file):
-    """One trial segment (60 s of plant time at 3x): the SDK loop through OPC UA removes most
-    of the Γ1 step's deviation, no post fails, no write is late or for the wrong product."""
+    """One trial segment (60 s of plant time, real time): the SDK loop through OPC UA does
+    what the in-process HTTP loop does on the same plant (within 3 µm over this short
+    segment), removes most of the Γ1 step's deviation, no post fails, no write is late or
+    for the wrong product."""
+    from servicekit import API_TOKEN
+
     duration = 60.0
-    none = run_trial(R2RParams(), Scenario.from_dict(QUICK), NoSupervisor(), seed=TEST_SEED,
-                     trial=0, duration_s=duration).summary()
-    plc = PlcProcess(tmp_path, trial=1, secrets_=secrets_, speed=3.0, scenarios=scenario_file,
+    scenario, p = Scenario.from_dict(QUICK), R2RParams()
+    none = run_trial(p, scenario, NoSupervisor(), seed=TEST_SEED, trial=0,
+                     duration_s=duration).summary()
+    sup = ServiceSupervisor.connect("sdk", url=service.url, token=API_TOKEN)
+    try:
+        http = run_trial(p, scenario, sup, seed=TEST_SEED, trial=0, duration_s=duration).summary()
+    finally:
+        sup.close()
+    plc = PlcProcess(tmp_path, trial=1, secrets_=secrets_, speed=1.0, scenarios=scenario_file,
                      duration_s=duration, record=tmp_path / "plc.json")
     gw = None
     try:
         plc.wait_listening()
         gw = GatewayProcess(tmp_path, opcua=plc.url, service_url=service.url, secrets_=secrets_)
-        assert plc.wait(timeout=200) == 0, plc.logs()[-2000:]
+        assert plc.wait(timeout=300) == 0, plc.logs()[-2000:]
         m = gw.metrics()
     finally:
         if gw is not None:
@@ -47,8 +57,9 @@ def test_short_trial_through_plc_gateway_and_service(tmp_path, service, secrets_
     rep = plc.report()
     s = rep["summary"]
     assert none["max_dev_um"] > 25.0, none
-    assert s["products"] == none["products"] and s["products"] > 25
-    assert s["max_dev_um"] < 0.35 * none["max_dev_um"], (s, none)
+    assert s["products"] == none["products"] == http["products"] and s["products"] > 25
+    assert s["max_dev_um"] < 0.5 * none["max_dev_um"], (s, none)
+    assert abs(s["max_dev_um"] - http["max_dev_um"]) <= 3.0, (s, http)
     assert m["koopline_gateway_failed_posts_total"] == 0, gw.logs()[-3000:]
     assert m["koopline_gateway_posts_total{outcome=ok,stage=1}"] >= s["products"]
     assert rep["late_writes"] == 0 and rep["wrong_writes"] == 0, rep
@@ -67,7 +78,7 @@ def test_service_killed_mid_trial_gateway_holds_then_recipe_then_recovers(
     hold = 6.0
     service = ServeProcess(ROOT / "model_store" / "bundles", ROOT / ".cache" / "solvers",
                            tmp_path / "serve1", KOOPLINE_ACCESS_LOG="false")
-    plc = PlcProcess(tmp_path, trial=1, secrets_=secrets_, speed=2.0, scenarios=scenario_file,
+    plc = PlcProcess(tmp_path, trial=1, secrets_=secrets_, speed=1.0, scenarios=scenario_file,
                      duration_s=400.0, exit_at_end=False, record=tmp_path / "plc.json")
     gw = svc2 = None
     sp = ["Stage3.Setpoints.ProductId", "Stage3.Setpoints.t3_sp", "Stage3.Recipe.t3_sp"]
@@ -184,7 +195,7 @@ def test_plc_restart_gateway_reconnects_and_resubscribes(tmp_path, service, secr
     from koopline.bench.opcua_loop import free_port
 
     port = free_port()
-    plc = PlcProcess(tmp_path, trial=1, secrets_=secrets_, speed=2.0, scenarios=scenario_file,
+    plc = PlcProcess(tmp_path, trial=1, secrets_=secrets_, speed=1.0, scenarios=scenario_file,
                      port=port, exit_at_end=False, record=tmp_path / "a.json", name="plc-a")
     gw = plc2 = None
     ok = "koopline_gateway_posts_total{outcome=ok,stage=1}"
@@ -195,7 +206,7 @@ def test_plc_restart_gateway_reconnects_and_resubscribes(tmp_path, service, secr
         epoch1 = gw.health()[1]["epoch"]
         assert plc.stop() == 0
         _wait(lambda: gw.health()[0] == 503, 30, "the gateway to notice the PLC is gone")
-        plc2 = PlcProcess(tmp_path, trial=1, secrets_=secrets_, speed=2.0,
+        plc2 = PlcProcess(tmp_path, trial=1, secrets_=secrets_, speed=1.0,
                           scenarios=scenario_file, port=port, exit_at_end=False,
                           record=tmp_path / "b.json", name="plc-b")
         plc2.wait_listening()
