@@ -38,6 +38,9 @@ def _register_opcua(ss: argparse._SubParsersAction) -> None:
     b.add_argument("--out", default="out/closed_loop_opcua", help="logs, records, results")
     b.add_argument("--results", action="store_true",
                    help="also write bench/results/closed_loop_opcua.{json,md}")
+    b.add_argument("--reuse-none", action="store_true",
+                   help="reuse complete `none` PLC records of an earlier run in --out (the "
+                   "uncontrolled plant does not depend on the gateway)")
     b.set_defaults(func=_opcua)
 
 
@@ -48,7 +51,8 @@ def _opcua(args) -> int:
 
     payload = run_benchmark(trials=args.trials, speed=args.speed, out=Path(args.out),
                             results=Path("bench/results") if args.results else None,
-                            duration_s=args.duration, test_data=args.test_data, grpc=args.grpc)
+                            duration_s=args.duration, test_data=args.test_data, grpc=args.grpc,
+                            reuse_none=args.reuse_none)
     print(payload["markdown"])
     ok = payload["failed_posts"] == 0 and payload["late_or_wrong_writes"] == 0
     return 0 if ok else 1

@@ -197,7 +197,10 @@ class GatewayProcess(_Child):
 
 def _trial_row(trial: int, controller: str, report: dict) -> dict:
     s = report["summary"]
+    leads = sorted(report.get("leads_s") or [0.0])
     return {"trial": trial, "controller": controller, **s,
+            "write_lead_s": {"min": leads[0], "p01": leads[len(leads) // 100],
+                             "p50": leads[len(leads) // 2]},
             "writes": report["writes"], "late_writes": report["late_writes"],
             "wrong_writes": report["wrong_writes"], "refused_writes": report["refused_writes"],
             "plc_max_lag_s": round(report["max_lag_s"], 3)}
@@ -205,10 +208,16 @@ def _trial_row(trial: int, controller: str, report: dict) -> dict:
 
 def run_one(trial: int, controller: str, *, out: Path, scenarios: Path, speed: float,
             secrets_: Secrets, service_url: str | None, duration_s: float | None = None,
-            grpc: str | None = None) -> tuple[dict, dict]:
+            grpc: str | None = None, reuse: bool = False) -> tuple[dict, dict]:
     """One trial under `controller` (``none``: the PLC alone; ``sdk``: with the gateway and
     the service).  Returns (trial row, gateway metrics)."""
     record = out / f"plc-trial{trial}-{controller}.json"
+    if reuse and record.is_file():
+        rep = json.loads(record.read_text())
+        if rep.get("plant_time_s", 0) >= (duration_s or 300.0) - 1e-6:
+            log.info("trial %d %s: the PLC record of an earlier run (%s) reused", trial,
+                     controller, rep["started"])
+            return _trial_row(trial, controller, rep), {}
     plc = PlcProcess(out / "logs", trial=trial, secrets_=secrets_, speed=speed,
                      scenarios=scenarios, duration_s=duration_s, record=record,
                      start_when_subscribed=controller != "none", certs=out / "plc-certs",
@@ -244,7 +253,7 @@ def _http_reference(path: Path) -> dict[tuple[int, str], float]:
 def run_benchmark(*, trials: list[int], speed: float, out: Path, results: Path | None,
                   none_speed: float = 10.0,
                   duration_s: float | None = None, test_data: str = "data/r2r/test",
-                  grpc: bool = False) -> dict:
+                  grpc: bool = False, reuse_none: bool = False) -> dict:
     """Every trial under ``none`` and ``sdk``; the payload of closed_loop_opcua.json."""
     from koopline.model_store.provenance import machine_info, timestamp
     from koopline.simulator.closed_loop import calibrated_test_trials
@@ -272,7 +281,8 @@ def run_benchmark(*, trials: list[int], speed: float, out: Path, results: Path |
                 row, m = run_one(trial, controller, out=out, scenarios=scen_file,
                                  speed=none_speed if controller == "none" else speed,
                                  secrets_=sec, service_url=svc.url, duration_s=duration_s,
-                                 grpc=svc.grpc if grpc else None)
+                                 grpc=svc.grpc if grpc else None,
+                                 reuse=reuse_none and controller == "none")
                 if m:
                     row["gateway"] = {k: m.get(f"koopline_gateway_{k}_total", 0.0) for k in (
                         "posts", "failed_posts", "late_drops", "skipped", "reconnects",
@@ -300,6 +310,7 @@ def run_benchmark(*, trials: list[int], speed: float, out: Path, results: Path |
                                   for r in sdk),
         "config": {"speed": speed, "none_speed": none_speed, "duration_s": duration_s, "transport": "grpc" if grpc
                    else "http", "model_version": version, "trials": trials,
+                   "none_records_reused": reuse_none,
                    "wall_s": round(time.monotonic() - t_start, 1)},
         "machine": machine_info(), "timestamp": timestamp(),
     }

@@ -50,7 +50,9 @@ log = logging.getLogger("koopline.gateway")
 
 __all__ = ["Gateway", "PlcUnavailable"]
 
-_TICK_EPS_S = 0.05  # a write is due on the clock tick that is within this of its time
+_WRITE_AHEAD_S = 0.15  # a write is sent this long before its due time [line s], so that it
+# lands (request, the PLC's next cycle) by then rather than after: `lead_s` is the settling
+# time the product gets, not a deadline the write may overrun
 _MIN_MARGIN = 0.2  # a write later than this fraction of lead_s before its product: dropped
 _OPCUA_TIMEOUT_S = 10.0  # one OPC UA request (a busy host answers slowly; not an outage)
 _EXTRAPOLATE_MAX_S = 0.3  # the clock is extrapolated at most this far past its last update
@@ -129,6 +131,7 @@ class Gateway:
         self._write_lock = asyncio.Lock()
         self._readbacks: set[asyncio.Task] = set()
         self._session_no = 0
+        self._subscribed_once = False
         self._scale_est = 1.0
 
     # --- start ----------------------------------------------------------------------------
@@ -198,19 +201,20 @@ class Gateway:
         return c
 
     async def _session(self) -> None:
+        self._session_no += 1  # from now on the older sessions' late notifications are ignored
         client = await self._make_client()
         await client.connect()
         try:
             self._client = client
             await self._bind(client)
-            self._session_no += 1
             sub = await client.create_subscription(20, _Handler(self, self._session_no))
             for st in self._stages.values():
                 await sub.subscribe_events(st.source, await self._event_type(st.k))
             await sub.subscribe_data_change([client.get_node(self._clock_node_id),
                                              *[client.get_node(n) for n in self._live_nodes]])
-            if self._session_no > 1:
+            if self._subscribed_once:
                 self.m.reconnects.inc()
+            self._subscribed_once = True
             self.plc_connected = True
             self.m.plc_connected.set(1)
             log.info("connected to %s (epoch %s), subscribed to %d stages",
@@ -245,6 +249,8 @@ class Gateway:
                     raise TagMapError(f"{tag}: namespace {uri!r} is not on the PLC") from None
                 ref = f"ns={idx};{rest}"
             return ua.NodeId.from_string(ref)
+        except TagMapError:
+            raise
         except (ValueError, ua.UaStringParsingError) as e:
             raise TagMapError(f"{tag}: {ref!r} is not an OPC UA node id ({e})") from None
 
@@ -283,6 +289,8 @@ class Gateway:
             self.epoch = epoch
             self._passed.clear()
             self._posts.clear()
+            while not self._events.empty():  # events of the old run's products
+                self._events.get_nowait()
         dv = await nodes["plc.clock"].read_data_value()
         self._clock_s, self._clock_at = float(dv.Value.Value), _wall_of(dv.SourceTimestamp)
         if "plc.time_scale" in nodes:
@@ -517,7 +525,7 @@ class Gateway:
                 if not st.setpoints:
                     continue
                 due = [(d, pid) for pid, (d, _, _) in st.pending.items()
-                       if d <= now + _TICK_EPS_S]
+                       if d <= now + _WRITE_AHEAD_S]
                 if due:
                     _, pid = max(due)
                     _, arrival, sps = st.pending[pid]

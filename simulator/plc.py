@@ -100,6 +100,9 @@ class PlcReport:
     """tagged with a product that is not the next one due at that stage"""
     refused_writes: int = 0
     """out of bounds or not a number: not applied"""
+    leads_s: list[float] = field(default_factory=list)
+    """per product-tagged write in time: how long before its product's sample it took effect
+    [plant s] (the settling time the product got)"""
     max_lag_s: float = 0.0
     """the most the plant fell behind its scaled wall clock in one step [plant s] (it then
     goes on at its pace from there: the line runs slower, never faster, than `speed`)"""
@@ -305,6 +308,9 @@ class VirtualPlc:
         except ValueError:
             trial, n = -1, -1
         last = self._last_sampled.get(k)
+        if trial == self.plant.trial and (last is None or n > last):
+            lead = self.plant.arrival_time_s(tag, k) - self.plant.time_s
+            self.report.leads_s.append(round(lead, 3))
         if trial == self.plant.trial and last is not None and n <= last:
             self.report.late_writes += 1
             log.warning("PLC: late write for %s at stage %d (product %d already sampled)",

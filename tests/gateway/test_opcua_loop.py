@@ -43,16 +43,24 @@ def test_short_trial_through_plc_gateway_and_service(tmp_path, service, secrets_
     finally:
         sup.close()
     plc = PlcProcess(tmp_path, trial=1, secrets_=secrets_, speed=1.0, scenarios=scenario_file,
-                     duration_s=duration, record=tmp_path / "plc.json")
+                     duration_s=duration, record=tmp_path / "plc.json", exit_at_end=False)
     gw = None
+    sp = ["Stage2.Setpoints.ProductId", "Stage3.Setpoints.ProductId", "Stage2.Setpoints.t2_sp",
+          "Stage2.Recipe.t2_sp", "Stage3.Setpoints.Gamma3", "Stage3.Recipe.Gamma3"]
     try:
         plc.wait_listening()
         gw = GatewayProcess(tmp_path, opcua=plc.url, service_url=service.url, secrets_=secrets_)
-        assert plc.wait(timeout=300) == 0, plc.logs()[-2000:]
+        _wait(lambda: gw.health()[1].get("line_time_s", 0) >= duration - 1e-6, 300,
+              "the end of the trial", every=1.0)
+        time.sleep(1.0)
         m = gw.metrics()
+        assert gw.stop() == 0, gw.logs()[-2000:]
+        # graceful shutdown: every set point back to the recipe
+        tag2, tag3, t2, r2, g3, r3 = opcua_read(plc.url, secrets_, sp, tmp_path / "c")
+        assert tag2 == tag3 == "" and t2 == r2 and g3 == r3
     finally:
         if gw is not None:
-            assert gw.stop() == 0, gw.logs()[-2000:]
+            gw.stop()
         plc.stop()
     rep = plc.report()
     s = rep["summary"]
@@ -63,10 +71,8 @@ def test_short_trial_through_plc_gateway_and_service(tmp_path, service, secrets_
     assert m["koopline_gateway_failed_posts_total"] == 0, gw.logs()[-3000:]
     assert m["koopline_gateway_posts_total{outcome=ok,stage=1}"] >= s["products"]
     assert rep["late_writes"] == 0 and rep["wrong_writes"] == 0, rep
-    assert rep["writes"] > s["products"]  # commands for stages 2 and 3, plus the recipe return
+    assert rep["writes"] > s["products"]  # commands for stages 2 and 3
     assert m["koopline_gateway_readback_mismatch_total"] == 0
-    # graceful shutdown returned both stages to the recipe (after the line had stopped)
-    assert rep["recipe_writes"] >= 2
     logs = [json.loads(line) for line in gw.logs().splitlines() if line.startswith("{")]
     assert any("returned to the recipe (shutdown)" in r["msg"] for r in logs)
 
