@@ -177,6 +177,13 @@ class GatewayProcess(_Child):
             time.sleep(0.2)
         raise TimeoutError(f"gateway not healthy after {timeout} s:\n{self.logs()}")
 
+    def metric(self, name: str) -> float:
+        """One counter of :meth:`metrics` (0 while the endpoint is not up yet)."""
+        try:
+            return self.metrics().get(name, 0.0)
+        except httpx.HTTPError:
+            return 0.0
+
     def metrics(self) -> dict[str, float]:
         """The gateway's own counters, label sets summed: name -> value."""
         from prometheus_client.parser import text_string_to_metric_families

@@ -188,7 +188,10 @@ class Gateway:
         from asyncua import Client, ua
         from asyncua.crypto.security_policies import SecurityPolicyBasic256Sha256
 
-        c = Client(self.s.opcua_url, timeout=_OPCUA_TIMEOUT_S)
+        # asyncua's own watchdog probes the server with a time-out of min(its interval,
+        # session time-out / 2): at its 1 s default a busy host reads as an outage
+        c = Client(self.s.opcua_url, timeout=_OPCUA_TIMEOUT_S,
+                   watchdog_intervall=_OPCUA_TIMEOUT_S)
         c.application_uri = "urn:koopline:gateway"
         c.name = "koopline gateway"
         c.session_timeout = 30_000

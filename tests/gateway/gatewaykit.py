@@ -20,7 +20,7 @@ QUICK = {"name": "quick-step", "duration_s": 400.0, "description": "Gamma1 step 
 
 def opcua_read(url: str, secrets_: Secrets, ids: list[str], certs: Path, *,
                user: str | None = USER, password: str | None = None, secure: bool = True):
-    """Values of node ids (``s=...`` in the PLC's namespace) read by a fresh client."""
+    """Values of string node ids (in the PLC's namespace) read by a fresh client."""
     from asyncua import Client, ua
     from asyncua.crypto.security_policies import SecurityPolicyBasic256Sha256
     from koopline.gateway.gateway import _client_certificate
@@ -38,7 +38,7 @@ def opcua_read(url: str, secrets_: Secrets, ids: list[str], certs: Path, *,
                            else secrets_.password_file.read_text())
         async with c:
             idx = await c.get_namespace_index("urn:koopline:sim-plc")
-            return await c.read_values([c.get_node(ua.NodeId.from_string(f"ns={idx};{i}"))
+            return await c.read_values([c.get_node(ua.NodeId.from_string(f"ns={idx};s={i}"))
                                         for i in ids])
 
     return asyncio.run(go())

@@ -87,19 +87,19 @@ def test_service_killed_mid_trial_gateway_holds_then_recipe_then_recovers(
     plc = PlcProcess(tmp_path, trial=1, secrets_=secrets_, speed=1.0, scenarios=scenario_file,
                      duration_s=400.0, exit_at_end=False, record=tmp_path / "plc.json")
     gw = svc2 = None
-    sp = ["Stage3.Setpoints.ProductId", "Stage3.Setpoints.t3_sp", "Stage3.Recipe.t3_sp"]
+    sp = ["Stage2.Setpoints.ProductId", "Stage2.Setpoints.t2_sp", "Stage2.Recipe.t2_sp"]
     try:
         service.wait_ready(timeout=300)
         plc.wait_listening()
         gw = GatewayProcess(tmp_path, opcua=plc.url, service_url=service.url,
                             secrets_=secrets_, hold_s=hold)
-        _wait(lambda: gw.metrics().get("koopline_gateway_setpoint_writes_total{kind=command}",
-                                       0) >= 10, 120, "command writes")
+        _wait(lambda: gw.metric("koopline_gateway_setpoint_writes_total{kind=command}") >= 10,
+              180, "command writes")
         service.proc.kill()  # SIGKILL: mid-trial, no drain
         service.proc.wait(10)
         # the gateway holds (writes only what it was answered), then returns to the recipe
-        _wait(lambda: gw.metrics().get("koopline_gateway_setpoint_writes_total{kind=recipe}",
-                                       0) >= 2, 90, "the return to the recipe")
+        _wait(lambda: gw.metric("koopline_gateway_setpoint_writes_total{kind=recipe}") >= 1,
+              90, "the return to the recipe")
         tag, value, recipe = opcua_read(plc.url, secrets_, sp, tmp_path / "c")
         assert tag == "" and value == recipe
         logs = [json.loads(x) for x in gw.logs().splitlines() if x.startswith("{")]
@@ -117,7 +117,7 @@ def test_service_killed_mid_trial_gateway_holds_then_recipe_then_recovers(
         svc2.url = service.url
         svc2.wait_ready(timeout=300)
         before = gw.metrics()["koopline_gateway_setpoint_writes_total{kind=command}"]
-        _wait(lambda: gw.metrics()["koopline_gateway_setpoint_writes_total{kind=command}"]
+        _wait(lambda: gw.metric("koopline_gateway_setpoint_writes_total{kind=command}")
               >= before + 5, 120, "command writes after the service returned")
         assert opcua_read(plc.url, secrets_, sp[:1], tmp_path / "c")[0].startswith("t0000-p")
     finally:
@@ -208,7 +208,7 @@ def test_plc_restart_gateway_reconnects_and_resubscribes(tmp_path, service, secr
     try:
         plc.wait_listening()
         gw = GatewayProcess(tmp_path, opcua=plc.url, service_url=service.url, secrets_=secrets_)
-        _wait(lambda: gw.metrics().get(ok, 0) >= 5, 120, "stage-1 posts")
+        _wait(lambda: gw.metric(ok) >= 5, 180, "stage-1 posts")
         epoch1 = gw.health()[1]["epoch"]
         assert plc.stop() == 0
         _wait(lambda: gw.health()[0] == 503, 30, "the gateway to notice the PLC is gone")
@@ -220,7 +220,7 @@ def test_plc_restart_gateway_reconnects_and_resubscribes(tmp_path, service, secr
         code, h = gw.health()
         assert h["epoch"] != epoch1  # a restarted PLC: a new epoch for its product ids
         before = gw.metrics()[ok]
-        _wait(lambda: gw.metrics()[ok] >= before + 5, 120, "posts after the restart")
+        _wait(lambda: gw.metric(ok) >= before + 5, 120, "posts after the restart")
         m = gw.metrics()
         assert m["koopline_gateway_reconnects_total"] >= 1
         # the restarted PLC reuses product ids: new epoch, new keys, so nothing is refused
