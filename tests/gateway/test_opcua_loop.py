@@ -220,7 +220,10 @@ def test_plc_restart_gateway_reconnects_and_resubscribes(tmp_path, service, secr
         code, h = gw.health()
         assert h["epoch"] != epoch1  # a restarted PLC: a new epoch for its product ids
         before = gw.metrics()[ok]
+        writes = "koopline_gateway_setpoint_writes_total{kind=command}"
+        written = gw.metric(writes)
         _wait(lambda: gw.metric(ok) >= before + 5, 120, "posts after the restart")
+        _wait(lambda: gw.metric(writes) > written, 120, "set points written after the restart")
         m = gw.metrics()
         assert m["koopline_gateway_reconnects_total"] >= 1
         # the restarted PLC reuses product ids: new epoch, new keys, so nothing is refused
