@@ -99,8 +99,8 @@ USER 10001:10001
 # (-march=x86-64-v3 where the build machine has AVX2): another CPU level, another bundle or
 # another controller config compiles on its first load, which needs a writable cache.
 RUN cd / && python -c "from koopline.model_store.registry import Registry; \
-from koopline.service.engine import ModelSlot; r = Registry('/models'); \
-[ModelSlot(r, latency_budget_s=1.0).activate(v) for v in r.versions()]" \
+from pathlib import Path; from koopline.service.engine import ModelSlot; r = Registry('/models'); \
+[ModelSlot(r, latency_budget_s=1.0, solver_cache=Path('/var/cache/koopline')).activate(v) for v in r.versions()]" \
  && test -n "$(ls /var/cache/koopline)"
 EXPOSE 8000 50051
 # ready (bundle loaded, solver warm) on whatever port KOOPLINE_HTTP_PORT configures
