@@ -32,6 +32,7 @@ COPY service service
 COPY model_store model_store
 COPY simulator simulator
 COPY bench bench
+COPY gateway gateway
 # the wheel's build runs the codegen (grpcio-tools from build.lock): stubs ship in the wheel.
 # The serving venv has no pip, and identical files are hard-linked: wheels cannot hold
 # symlinks, so casadi ships libfoo.so, .so.3 and .so.3.7 as copies (~120 MB).

@@ -18,7 +18,7 @@ x-koopline: &koopline
     KOOPLINE_ADMIN_TOKEN: ${KOOPLINE_ADMIN_TOKEN:?set KOOPLINE_ADMIN_TOKEN}
     KOOPLINE_STATE_BACKEND: redis
     KOOPLINE_REDIS_URL: redis://redis:6379/0
-    KOOPLINE_LATENCY_BUDGET_MS: "10"
+    KOOPLINE_LATENCY_BUDGET_MS: "${STACK_LATENCY_BUDGET_MS:-10}"
   volumes:
     # the image's compiled solvers seed a new volume; mount your registry on /models (ro)
     - solver-cache:/var/cache/koopline

@@ -17,6 +17,7 @@
 #   STACK_BIND [127.0.0.1]                      host address the ports are published on
 #   STACK_HTTP_A/B [8000/8001] STACK_GRPC_A/B [50051/50052] STACK_PROMETHEUS [9090]
 #                                               host ports (the container ports are fixed)
+#   STACK_LATENCY_BUDGET_MS [10]                 the replicas' latency budget (the default deadline of a post)
 #   STACK_PODMAN [podman]                       the podman command (e.g. "podman --runtime runc")
 set -euo pipefail
 HERE=$(cd "$(dirname "$0")" && pwd)
@@ -54,7 +55,7 @@ replica() {  # name http grpc
     -e KOOPLINE_API_TOKENS -e KOOPLINE_ADMIN_TOKEN \
     -e KOOPLINE_HTTP_PORT="$2" -e KOOPLINE_GRPC_PORT="$3" \
     -e KOOPLINE_STATE_BACKEND=redis -e KOOPLINE_REDIS_URL=redis://127.0.0.1:6379/0 \
-    -e KOOPLINE_ACCESS_LOG=false \
+    -e KOOPLINE_ACCESS_LOG=false -e KOOPLINE_LATENCY_BUDGET_MS="${STACK_LATENCY_BUDGET_MS:-10}" \
     "$IMAGE" >/dev/null
 }
 replica a 8000 50051

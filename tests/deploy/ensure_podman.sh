@@ -5,15 +5,15 @@
 #  - writes a containers.conf (runc as the runtime: crun fails on these machines' hybrid
 #    cgroups; ulimits under the machine's hard limits) and prints `CONTAINERS_CONF=...`;
 #  - builds the base image once per machine: a Debian bookworm minbase with python3 made by
-#    debootstrap (~60-180 s), cached outside the clone in $KOOPLINE_DEPLOY_CACHE (default
+#    debootstrap (~60-180 s), cached outside the clone in $KLTEST_DEPLOY_CACHE (default
 #    ${XDG_CACHE_HOME:-~/.cache}/koopline/podman-base) and imported as localhost/koopline-base.
 # Last line on success: `BASE=localhost/koopline-base:bookworm`.
 # Exit 3: podman cannot be had here (the tests skip with the reason); 1: a step failed.
 set -u
-CACHE=${KOOPLINE_DEPLOY_CACHE:-${XDG_CACHE_HOME:-$HOME/.cache}/koopline/podman-base}
+CACHE=${KLTEST_DEPLOY_CACHE:-${XDG_CACHE_HOME:-$HOME/.cache}/koopline/podman-base}
 BASE=localhost/koopline-base:bookworm
 SUITE=bookworm
-MIRROR=${KOOPLINE_DEBIAN_MIRROR:-http://deb.debian.org/debian}
+MIRROR=${KLTEST_DEBIAN_MIRROR:-http://deb.debian.org/debian}
 PKGS="podman runc debootstrap"
 mkdir -p "$CACHE" || exit 1
 

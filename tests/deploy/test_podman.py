@@ -332,7 +332,9 @@ def test_two_replicas_on_redis_lose_nothing_when_one_is_killed_mid_trial(
     pod = f"koopline-test-{uuid.uuid4().hex[:8]}"
     ports = {k: _free_port() for k in ("HTTP_A", "HTTP_B", "GRPC_A", "GRPC_B", "PROMETHEUS")}
     tokens = _tokens()
+    # a loaded test machine: no post refused for missing the 10 ms deadline
     env = {**podman.env, **tokens, "STACK_POD": pod, "STACK_IMAGE": image,
+           "STACK_LATENCY_BUDGET_MS": "100",
            "STACK_REDIS_IMAGE": REDIS_IMAGE, "STACK_PROMETHEUS_IMAGE": PROMETHEUS_IMAGE,
            **{f"STACK_{k}": str(v) for k, v in ports.items()}}
     stack = ROOT / "deploy" / "podman-stack.sh"
@@ -415,6 +417,7 @@ def test_the_compose_file_runs_the_stack_with_podman_compose(
     ports = {k: _free_port() for k in ("HTTP_A", "HTTP_B", "GRPC_A", "GRPC_B", "PROMETHEUS")}
     tokens = _tokens()
     env = {**podman.env, **tokens, "REDIS_IMAGE": REDIS_IMAGE, "PROMETHEUS_IMAGE": PROMETHEUS_IMAGE,
+           "STACK_LATENCY_BUDGET_MS": "100",
            **{f"STACK_{k}": str(v) for k, v in ports.items()}}
     compose = [exe, "-p", project, "-f", str(ROOT / "deploy" / "compose.yaml")]
     url_a, url_b = (f"http://127.0.0.1:{ports[k]}" for k in ("HTTP_A", "HTTP_B"))

@@ -35,7 +35,7 @@ def test_schemathesis_finds_no_failure_against_the_served_openapi(spawn, tmp_pat
     svc = spawn()
     svc.wait_ready()
     report = tmp_path / "schemathesis.json"
-    budget = os.environ.get("KOOPLINE_FUZZ_MAX_TIME_S", "60")
+    budget = os.environ.get("KLTEST_FUZZ_MAX_TIME_S", "60")
     cmd = [*_schemathesis(), "run", f"{svc.url}/openapi.json", "--checks", CHECKS,
            "--header", f"Authorization:{AUTH['Authorization']}",
            # a short deadline is refused with a (documented) 503 by design, which
