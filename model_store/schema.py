@@ -9,6 +9,11 @@ service) reads this one format, stored as JSON.
 
 Variable names are unique across the whole line, so a dataset row (one product followed
 through all stages) has one column per variable.
+
+Format versions: 2 adds three optional fields per input (``nominal``, the recipe value;
+``lag_s``, the time constant with which the plant follows a set point; ``max_step``, the
+largest change between consecutive products' commands).  Version-1 schemas (the shipped
+bundles) stay readable and serialise exactly as before: a field left unset is not written.
 """
 
 from __future__ import annotations
@@ -18,12 +23,26 @@ import math
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    SerializerFunctionWrapHandler,
+    ValidationError,
+    model_serializer,
+    model_validator,
+)
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+"""the format this koopline writes"""
+READABLE_FORMAT_VERSIONS = (1, 2)
+"""the formats it reads"""
+V2_INPUT_FIELDS = ("nominal", "lag_s", "max_step")
+"""input fields that need format version 2"""
 
 __all__ = [
     "FORMAT_VERSION",
+    "READABLE_FORMAT_VERSIONS",
     "Input",
     "Quality",
     "QualityTarget",
@@ -82,8 +101,26 @@ class Input(Variable):
         default=None, gt=0, description="admissible |ΔX| of one command, in `unit`"
     )
     rate_limit: float | None = Field(
-        default=None, gt=0, description="optional max |ΔX| change between successive commands"
-    )
+        default=None, gt=0,
+        description="optional max |ΔX| change between one product's successive re-solves")
+    nominal: float | None = Field(
+        default=None, description="(format 2) the recipe value of this input at the line's "
+        "operating point, in `unit`; inside `bounds` (controllable) and the physical range")
+    lag_s: float | None = Field(
+        default=None, ge=0, description="(format 2, controllable inputs) time constant [s] "
+        "with which the plant's measured response follows this set point (first order)")
+    max_step: float | None = Field(
+        default=None, gt=0, description="(format 2, controllable inputs) largest change of "
+        "the commanded set point between consecutive products on a line, in `unit`")
+
+    @model_serializer(mode="wrap")
+    def _omit_unset_v2(self, handler: SerializerFunctionWrapHandler) -> dict:
+        # a version-1 schema dumps byte for byte as before (bundle content hashes)
+        d = handler(self)
+        for f in V2_INPUT_FIELDS:
+            if d.get(f) is None:
+                d.pop(f, None)
+        return d
 
     @model_validator(mode="after")
     def _controllable_has_bounds(self) -> Input:
@@ -97,6 +134,15 @@ class Input(Variable):
                     f"{self.name}: bounds {self.bounds} must satisfy low < high and lie "
                     f"inside the physical range {self.physical_range}"
                 )
+        if self.nominal is not None:
+            lo, hi = self.bounds or self.physical_range
+            if not (math.isfinite(self.nominal) and lo <= self.nominal <= hi):
+                raise ValueError(f"{self.name}: nominal {self.nominal} must lie inside "
+                                 f"{'bounds' if self.bounds else 'the physical range'} [{lo}, {hi}]")
+        if not self.controllable:
+            bad = [f for f in ("lag_s", "max_step") if getattr(self, f) is not None]
+            if bad:
+                raise ValueError(f"{self.name}: {bad} apply to controllable inputs only")
         return self
 
 
@@ -158,11 +204,18 @@ class StageSchema(_Frozen):
 
     @model_validator(mode="after")
     def _consistent(self) -> StageSchema:
-        if self.format_version != FORMAT_VERSION:
+        if self.format_version not in READABLE_FORMAT_VERSIONS:
             raise ValueError(
                 f"schema format_version {self.format_version} is not supported "
-                f"(this koopline reads {FORMAT_VERSION})"
+                f"(this koopline reads {list(READABLE_FORMAT_VERSIONS)})"
             )
+        if self.format_version < 2:
+            for st in self.stages:
+                for v in st.inputs:
+                    used = [f for f in V2_INPUT_FIELDS if getattr(v, f) is not None]
+                    if used:
+                        raise ValueError(f"input {v.name!r} uses {used}, which need "
+                                         "format_version 2")
         seen: dict[str, int] = {}
         for k, st in enumerate(self.stages, start=1):
             for v in [*st.inputs, *st.qualities]:

@@ -17,7 +17,7 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
-from koopline.simulator.line import STAGE_INPUTS, STAGE_QUALITIES
+from koopline.simulator.line import STAGE_INPUTS, STAGE_QUALITIES, STAGE_SETPOINTS
 from koopline.simulator.params import R2RParams
 from koopline.simulator.plant import (
     LineSimulation,
@@ -186,6 +186,8 @@ def product_rows(res: TrialResult) -> dict[str, np.ndarray]:
             cols[name] = b.inputs[:n, j]
         for j, name in enumerate(STAGE_QUALITIES[b.stage - 1]):
             cols[name] = b.qualities[:n, j]
+        for j, name in enumerate(STAGE_SETPOINTS[b.stage - 1]):
+            cols[name] = b.setpoints[:n, j]
     return cols
 
 

@@ -12,6 +12,8 @@ from __future__ import annotations
 import argparse
 import logging
 
+from koopline.simulator.variants import PLANT_VARIANTS
+
 log = logging.getLogger(__name__)
 
 
@@ -100,9 +102,11 @@ def register(sub: argparse._SubParsersAction) -> argparse._SubParsersAction:
                    help="apply a product's set point this long before its sample [s]")
     c.add_argument("--test-data", default="data/r2r/test",
                    help="test dataset whose manifest holds the calibrated trials")
+    c.add_argument("--plant-variant", default="nominal", choices=sorted(PLANT_VARIANTS),
+                   help="run on a plant the model never saw (default: the nominal plant)")
     c.add_argument("--out", default="out/closed_loop", help="folder for the table and plots")
     c.add_argument("--results", action="store_true",
-                   help="also write bench/results/closed_loop.{json,md}")
+                   help="also write bench/results/closed_loop.{json,md} (nominal plant only)")
     c.set_defaults(func=_closed_loop)
     return ss
 
@@ -141,6 +145,9 @@ def _closed_loop(args) -> int:
     from koopline.simulator.closed_loop_report import compare_and_report
     from koopline.simulator.params import R2RParams
 
+    if args.results and args.plant_variant != "nominal":
+        raise ValueError("--results records the nominal plant only; robustness on the plant "
+                         "variants is 'koopline bench robustness'")
     has_service = bool(args.service or args.grpc)
     wanted = (args.controllers.split(",") if args.controllers
               else ["none", "oracle"] + (["service"] if has_service else []))
@@ -160,8 +167,10 @@ def _closed_loop(args) -> int:
     try:
         payload, errors = compare_and_report(
             p, calibrated_test_trials(p, args.test_data), sups, trials=args.trials, config=cfg,
-            duration_s=args.duration, meta={"transport": "grpc" if args.grpc else "http"},
-            out_dir=Path(args.out), results_dir=Path("bench/results") if args.results else None)
+            duration_s=args.duration, meta={"transport": "grpc" if args.grpc else "http",
+                                            "plant_variant": args.plant_variant},
+            out_dir=Path(args.out), results_dir=Path("bench/results") if args.results else None,
+            variant=PLANT_VARIANTS[args.plant_variant])
     finally:
         for s in sups:
             s.close()

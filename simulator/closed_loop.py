@@ -38,6 +38,7 @@ from koopline.simulator.steady_state import (
     web_temperature_for_pitch,
     web_temperature_next,
 )
+from koopline.simulator.variants import PlantVariant
 
 log = logging.getLogger(__name__)
 
@@ -187,12 +188,19 @@ class ServiceSupervisor(Supervisor):
     :func:`grpc_poster`)."""
 
     def __init__(self, name: str, post: Callable[[int, dict], dict], line_id: str = "default",
-                 close: Callable[[], None] | None = None):
+                 close: Callable[[], None] | None = None,
+                 input_names: list[list[str]] | None = None, send_quality: bool = True):
         super().__init__()
         self.name = name
         self._post = post
         self._close = close
         self.line_id = line_id
+        self.input_names = input_names
+        """per stage, the inputs the served schema declares (None: the sample's measured
+        inputs, the default R2R schema)"""
+        self.send_quality = send_quality
+        """post the measured qualities with each stage (the service's feedback and tracked
+        targets use them)"""
         self._run = ""
         self._latest: dict[int, dict[str, float]] = {}
         self._posted: dict[str, int] = {}
@@ -204,7 +212,8 @@ class ServiceSupervisor(Supervisor):
         if not (url or grpc):
             raise ValueError("a service supervisor needs an HTTP URL or a gRPC address")
         post, close = grpc_poster(grpc, token) if grpc else http_poster(url, token)
-        return cls(name, post, line_id=line_id, close=close)
+        names = served_input_names(url, token) if url else None
+        return cls(name, post, line_id=line_id, close=close, input_names=names)
 
     def close(self) -> None:
         if self._close:
@@ -228,9 +237,15 @@ class ServiceSupervisor(Supervisor):
             if self._posted.get(s.product_id, 0) != s.stage - 1:
                 self.stats.skipped += 1
                 continue
+            x = s.values(self.input_names[s.stage - 1]) if self.input_names else s.inputs
             body = {"product_id": f"cl{self._run}-{s.product_id}", "line_id": self.line_id,
-                    "measurements": s.inputs, "quality": s.qualities}
+                    "measurements": x}
+            if self.send_quality:
+                body["quality"] = s.qualities
             later = {k: v for k, v in self._latest.items() if k > s.stage}
+            if self.input_names:
+                later = {k: {n: v[n] for n in self.input_names[k - 1] if n in v}
+                         for k, v in later.items()}
             if later:
                 body["downstream_nominal"] = later
             t0 = time.perf_counter()
@@ -251,6 +266,17 @@ class ServiceSupervisor(Supervisor):
                 for name, c in cmds.items():
                     out.append(PlannedSetpoint(s.product_id, int(stage), name, float(c["setpoint"])))
         return out
+
+
+def served_input_names(base_url: str, token: str | None) -> list[list[str]]:
+    """Per stage, the input names of the schema the service at `base_url` serves."""
+    import httpx
+
+    headers = {"Authorization": f"Bearer {token}"} if token else {}
+    r = httpx.get(base_url.rstrip("/") + "/schema", headers=headers, timeout=10.0)
+    if r.status_code != 200:
+        raise RuntimeError(f"GET /schema: HTTP {r.status_code}: {r.text[:300]}")
+    return [[v["name"] for v in st["inputs"]] for st in r.json()["schema"]["stages"]]
 
 
 def http_poster(base_url: str, token: str | None, timeout_s: float = 5.0):
@@ -310,7 +336,9 @@ class TrialOutcome:
     trial: int
     controller: str
     products: list[dict[str, float]]
-    """per complete product: product_id, time_s_3 and l2−l1, l3−l1 [um] (measured)"""
+    """per complete product: product_id, time_s_3, l2−l1, l3−l1 [um] from the plant's true
+    pitches (``dev2_um``, ``dev3_um``: the score, which a sensor's noise or offset cannot
+    hide or fake) and as measured (``measured_dev2_um``, ``measured_dev3_um``)"""
     recording: PlantRecording
     wall_s: float
 
@@ -341,9 +369,12 @@ def _complete_products(samples: Iterable[StageSample]) -> list[dict[str, float]]
     for pid, st in by.items():
         if set(st) != {1, 2, 3}:
             continue
-        l1 = st[1].qualities["l1"]
+        l1, m1 = st[1].true_qualities["l1"], st[1].qualities["l1"]
         rows.append({"product_id": pid, "time_s_3": st[3].time_s,
-                     "dev2_um": st[2].qualities["l2"] - l1, "dev3_um": st[3].qualities["l3"] - l1})
+                     "dev2_um": st[2].true_qualities["l2"] - l1,
+                     "dev3_um": st[3].true_qualities["l3"] - l1,
+                     "measured_dev2_um": st[2].qualities["l2"] - m1,
+                     "measured_dev3_um": st[3].qualities["l3"] - m1})
     rows.sort(key=lambda r: r["time_s_3"])
     return rows
 
@@ -357,10 +388,12 @@ def run_trial(
     trial: int,
     config: ClosedLoopConfig = ClosedLoopConfig(),
     duration_s: float | None = None,
+    variant: PlantVariant | None = None,
 ) -> TrialOutcome:
-    """Run one trial of `scenario` with `supervisor` in the loop and score it."""
+    """Run one trial of `scenario` with `supervisor` in the loop (on plant `variant`,
+    default the nominal plant) and score it from the plant's true pitches."""
     t_wall = time.perf_counter()
-    plant = R2RPlant(params, scenario, seed=seed, trial=trial)
+    plant = R2RPlant(params, scenario, seed=seed, trial=trial, variant=variant)
     supervisor.start_trial(trial)
     duration = scenario.duration_s if duration_s is None else min(duration_s, scenario.duration_s)
     # pending[(stage, name)] = {product: (due_s, value)}
@@ -428,8 +461,9 @@ def run_comparison(
     config: ClosedLoopConfig = ClosedLoopConfig(),
     duration_s: float | None = None,
     progress: bool = True,
+    variant: PlantVariant | None = None,
 ) -> list[TrialOutcome]:
-    """Every selected trial (0-based indices) under every supervisor."""
+    """Every selected trial (0-based indices) under every supervisor, on plant `variant`."""
     from tqdm import tqdm
 
     trials = list(range(len(scenarios))) if trials is None else trials
@@ -437,7 +471,7 @@ def run_comparison(
     out = []
     for i, sup in tqdm(jobs, desc="closed loop", unit="trial", disable=not progress):
         o = run_trial(params, scenarios[i], sup, seed=TEST_SEED, trial=i, config=config,
-                      duration_s=duration_s)
+                      duration_s=duration_s, variant=variant)
         s = o.summary()
         log.info("trial %d %-7s max %.1f um, rms %.1f um (%.1f s)", i + 1, sup.name,
                  s["max_dev_um"], s["rms_dev_um"], o.wall_s)

@@ -15,6 +15,7 @@ from koopline.simulator.closed_loop import (
 )
 from koopline.simulator.params import R2RParams
 from koopline.simulator.scenarios import Scenario
+from koopline.simulator.variants import PlantVariant
 
 __all__ = ["compare_and_report", "plot_deviations", "plot_actuators", "write_report"]
 
@@ -170,12 +171,13 @@ def write_report(outcomes: list[TrialOutcome], supervisors: dict[str, Supervisor
 
 def compare_and_report(params: R2RParams, scenarios: list[Scenario], supervisors: list[Supervisor],
                        *, trials: list[int], config: ClosedLoopConfig, duration_s: float | None,
-                       meta: dict, out_dir: Path, results_dir: Path | None = None
-                       ) -> tuple[dict, int]:
-    """Run test trials ``trials`` (numbered from 1) under every supervisor and write the
-    report (:func:`write_report`); returns the payload and the number of failed requests."""
+                       meta: dict, out_dir: Path, results_dir: Path | None = None,
+                       variant: PlantVariant | None = None) -> tuple[dict, int]:
+    """Run test trials ``trials`` (numbered from 1) under every supervisor on plant
+    `variant` and write the report (:func:`write_report`); returns the payload and the
+    number of failed requests."""
     outcomes = run_comparison(params, scenarios, supervisors, trials=[t - 1 for t in trials],
-                              config=config, duration_s=duration_s)
+                              config=config, duration_s=duration_s, variant=variant)
     payload = write_report(
         outcomes, {s.name: s for s in supervisors},
         {"cycle_s": config.cycle_s, "lead_s": config.lead_s, "duration_s": duration_s, **meta},

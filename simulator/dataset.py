@@ -2,7 +2,10 @@
 
 One row per product (web segment) followed through all stages: ``product_id`` (str,
 unique), ``trial`` (int), ``time_s_1..time_s_3`` (time of the product's stage-k sample,
-[s]), then one column per schema variable (schema units).  The manifest records the
+[s]), then one column per schema variable (schema units), then the recorded set points of
+:data:`simulator.line.STAGE_SETPOINTS` that the schema does not list (``Gamma2_sp``,
+``Gamma3_sp`` [degC]: what the chambers were told, beside what they measured).  The
+manifest records the
 generator, seed, trials, duration, parameters and scenario descriptions.
 """
 
@@ -17,6 +20,7 @@ from pathlib import Path
 import numpy as np
 from koopline.model_store.schema import StageSchema
 from koopline.simulator.campaign import TrialResult, max_pitch_deviation_um, product_rows
+from koopline.simulator.line import STAGE_SETPOINTS
 from koopline.simulator.params import R2RParams
 from koopline.simulator.r2r_schema import r2r_schema
 
@@ -57,6 +61,7 @@ def write_dataset(
     schema = r2r_schema()
     per_trial = [product_rows(r) for r in results]
     cols = _columns(schema)
+    cols += [n for names in STAGE_SETPOINTS for n in names if n not in cols]
     data = {c: np.concatenate([rows[c] for rows in per_trial]) for c in cols}
     arrays = {
         c: pa.array(data[c].tolist(), pa.string()) if c == schema.id_column

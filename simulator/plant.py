@@ -20,7 +20,10 @@ Equations (``shared/design/r2r-plant.md``), span k between rollers k−1 and k:
 - ``(J_i/R_i) dv_i/dt = R_i(t_{i+1} − t_i) + u_i − b_i v_i/R_i`` with ``t_0 = t_4 = 0``;
 - ``τ_c dΓ_k/dt = Γ_k^in − Γ_k``, ``Γ_k^in = Γ_k^sp + d_k + n_k·(Γ_k^sp − Γ0)`` (set point,
   disturbance, process noise);
-- ``dθ_k/dt = (v_{k−1}/L_k)(θ_{k−1} − θ_k) + (Γ_k − θ_k)/τ_w``, ``θ_0 = Γ0``.
+- ``dθ_k/dt = (v_{k−1}/L_k)(θ_{k−1} − θ_k) + (Γ_k − θ_k)/τ_w``, ``θ_0 = Γ0 + d_a`` (the web
+  enters at room temperature; ``d_a`` is the room's drift from the nominal ambient, channel
+  ``ambient_dist``; the thermal strain stays referred to the nominal Γ0, the temperature at
+  which the repeat was printed).
 
 Low-level control (:func:`cascade_step`), sampled every ``gains.sample_s`` with a zero-order
 hold: roller 1 is the speed master (speed PI to the line-speed reference v_r); rollers
@@ -66,9 +69,11 @@ CHANNELS: tuple[str, ...] = (
     "t1_sp", "t2_sp", "t3_sp",
     "Gamma1_sp", "Gamma2_sp", "Gamma3_sp",
     "Gamma1_dist", "Gamma2_dist", "Gamma3_dist",
+    "ambient_dist",
 )
 """set-point channels: v_r [m/s], tension set points [N], chamber set points [degC],
-chamber disturbances d_k added to the chamber input [K]"""
+chamber disturbances d_k added to the chamber input [K], room-temperature drift d_a from
+the nominal ambient (the web's inlet temperature) [K]"""
 
 _CH = {c: i for i, c in enumerate(CHANNELS)}
 
@@ -126,10 +131,12 @@ def _tensions(c: _Consts, x: np.ndarray) -> np.ndarray:
     return c.ae * np.maximum(x[4:7] - c.alpha * (x[10:13] - c.ambient), 0.0)
 
 
-def plant_rhs(c: _Consts, x: np.ndarray, torque: np.ndarray, chamber_in: np.ndarray) -> np.ndarray:
-    """dx/dt for states `x` (17, n) under applied torques (4, n) [N·m] and chamber inputs
-    (3, n) [degC].  The one right-hand side of the plant: batch runs, the stepping API and
-    the reference solver all call it."""
+def plant_rhs(c: _Consts, x: np.ndarray, torque: np.ndarray, chamber_in: np.ndarray,
+              inlet: np.ndarray | float | None = None) -> np.ndarray:
+    """dx/dt for states `x` (17, n) under applied torques (4, n) [N·m], chamber inputs
+    (3, n) [degC] and the web's inlet temperature θ_0 [degC] (default: the nominal
+    ambient).  The one right-hand side of the plant: batch runs, the stepping API and the
+    reference solver all call it."""
     v = x[0:4]
     eps = x[4:7]
     th = x[10:13]
@@ -146,7 +153,7 @@ def plant_rhs(c: _Consts, x: np.ndarray, torque: np.ndarray, chamber_in: np.ndar
     dv = c.R_over_J * (c.R * web + torque - c.b_over_R * v)
     dgam = (chamber_in - x[7:10]) * c.inv_tau_c
     th_up = np.empty_like(th)
-    th_up[0] = c.ambient
+    th_up[0] = c.ambient if inlet is None else inlet
     th_up[1:] = th[:2]
     dth = v[:3] / c.L * (th_up - th) + (x[7:10] - th) * c.inv_tau_w
     return np.concatenate((dv, deps, dgam, dth, flow))
@@ -320,20 +327,21 @@ class ProcessNoise:
         return np.clip(out, -self.bound, self.bound)
 
 
-def rk4_hold_step(c: _Consts, x, torque, chamber_in, dt: float, substeps: int) -> np.ndarray:
+def rk4_hold_step(c: _Consts, x, torque, chamber_in, dt: float, substeps: int,
+                  inlet=None) -> np.ndarray:
     """Integrate `dt` [s] with inputs held, in `substeps` classical RK4 steps."""
     h = dt / substeps
     for _ in range(substeps):
-        k1 = plant_rhs(c, x, torque, chamber_in)
-        k2 = plant_rhs(c, x + 0.5 * h * k1, torque, chamber_in)
-        k3 = plant_rhs(c, x + 0.5 * h * k2, torque, chamber_in)
-        k4 = plant_rhs(c, x + h * k3, torque, chamber_in)
+        k1 = plant_rhs(c, x, torque, chamber_in, inlet)
+        k2 = plant_rhs(c, x + 0.5 * h * k1, torque, chamber_in, inlet)
+        k3 = plant_rhs(c, x + 0.5 * h * k2, torque, chamber_in, inlet)
+        k4 = plant_rhs(c, x + h * k3, torque, chamber_in, inlet)
         x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
     return x
 
 
 def solve_ivp_hold_step(c: _Consts, x, torque, chamber_in, dt: float, substeps: int,
-                        rtol: float = 1e-11, atol: float = 1e-13) -> np.ndarray:
+                        inlet=None, rtol: float = 1e-11, atol: float = 1e-13) -> np.ndarray:
     """Reference for :func:`rk4_hold_step`: the same interval with scipy's DOP853 at
     tight tolerance (`substeps` ignored)."""
     from scipy.integrate import solve_ivp
@@ -341,7 +349,7 @@ def solve_ivp_hold_step(c: _Consts, x, torque, chamber_in, dt: float, substeps: 
     shape = x.shape
 
     def f(_t, y):
-        return plant_rhs(c, y.reshape(shape), torque, chamber_in).ravel()
+        return plant_rhs(c, y.reshape(shape), torque, chamber_in, inlet).ravel()
 
     sol = solve_ivp(f, (0.0, dt), x.ravel(), method="DOP853", rtol=rtol, atol=atol)
     if not sol.success:
@@ -372,7 +380,7 @@ def _initial_state(p: R2RParams, op: OperatingPoint):
 
 def operating_point_channels(op: OperatingPoint) -> np.ndarray:
     """The set-point channel vector (len(CHANNELS),) of an operating point, no disturbance."""
-    return np.array([op.line_speed, *op.tension_sp, *op.chamber_sp, 0.0, 0.0, 0.0])
+    return np.array([op.line_speed, *op.tension_sp, *op.chamber_sp, 0.0, 0.0, 0.0, 0.0])
 
 
 class LineSimulation:
@@ -470,7 +478,9 @@ class LineSimulation:
             )
             gamma_sp = sp[4:7]
             chamber_in = gamma_sp + sp[7:10] + nz[4:7] * (gamma_sp - c.ambient)
-            self.x = self.hold_step(c, self.x, u, chamber_in, g.sample_s, p.substeps)
+            # the room's drift enters only when a trial has one (bit-identical otherwise)
+            inlet = c.ambient + sp[10] if sp[10].any() else None
+            self.x = self.hold_step(c, self.x, u, chamber_in, g.sample_s, p.substeps, inlet)
             self.tick += 1
             if self.tick % every == 0:
                 self._record(self.schedule.value_at(self.time_s), u)

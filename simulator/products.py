@@ -18,7 +18,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from koopline.simulator.line import STAGE_INPUTS, STAGE_QUALITIES
+from koopline.simulator.line import STAGE_INPUTS, STAGE_QUALITIES, STAGE_SETPOINTS
 from koopline.simulator.params import R2RParams
 from koopline.simulator.plant import RECORD_NAMES
 
@@ -63,25 +63,39 @@ class StageBlock:
     """(m, len(STAGE_INPUTS[stage-1])) measured inputs, schema units"""
     qualities: np.ndarray
     """(m, 2) measured tension [N] and pitch [um]"""
+    setpoints: np.ndarray
+    """(m, len(STAGE_SETPOINTS[stage-1])) recorded set points (known, no sensor noise)"""
+    true_qualities: np.ndarray
+    """(m, 2) the plant's true tension [N] and pitch [um]: no sensor noise or offset"""
 
 
 class ProductTracker:
     """Finds, incrementally, the stage samples of one trial's products in its recording."""
 
-    def __init__(self, p: R2RParams, x0: np.ndarray, sensor_rng: np.random.Generator):
+    def __init__(self, p: R2RParams, x0: np.ndarray, sensor_rng: np.random.Generator,
+                 sensor_offset: dict[str, float] | None = None):
         m = x0[13:17]
         c1 = 0.5 * (m[0] + m[1])
         self.l0 = p.pitch0
         self.p_first = self.l0 * math.ceil(c1 / self.l0 - 1e-9)
         self.next_n = [0, 0, 0]
         self.rng = sensor_rng
+        offset = dict(sensor_offset or {})
         self._cols = []
         self._sd = []
+        self._offset = []
         for k in range(3):
             names = STAGE_INPUTS[k] + STAGE_QUALITIES[k]
             self._cols.append(np.array([_IDX[nm] for nm in names]))
             sd = np.array([_sensor_sd(p, nm) for nm in names])
             self._sd.append(sd)
+            self._offset.append(np.array([offset.pop(nm, 0.0) for nm in names]))
+        if offset:
+            raise ValueError(f"sensor offsets for unknown measurements {sorted(offset)}")
+        # set points are appended after the measured columns: the sensor noise drawn for the
+        # measured ones is the same with or without them
+        self._sp_cols = [np.array([_IDX[nm] for nm in STAGE_SETPOINTS[k]], dtype=int)
+                         for k in range(3)]
         # dv_k is v_k − v_r: it carries v_k's sensor noise, not a second draw
         self._dv_of_v = [
             [(names.index(f"dv{i}"), names.index(f"v{i}")) for i in range(4)
@@ -114,16 +128,19 @@ class ProductTracker:
             te = np.array([events[i][0] for i in sel])
             ns = np.array([events[i][2] for i in sel], dtype=np.int64)
             ncol = len(self._cols[k])
+            n_in = len(STAGE_INPUTS[k])
             if sel:
-                vals = _interp_rows(times, rec[:, self._cols[k]], te)
+                true = _interp_rows(times, rec[:, self._cols[k]], te)
                 z = noise[sel, :ncol] * self._sd[k]
                 for dv, v in self._dv_of_v[k]:
                     z[:, dv] = z[:, v]
-                vals = vals + z
+                vals = true + z + self._offset[k] if self._offset[k].any() else true + z
+                sps = _interp_rows(times, rec[:, self._sp_cols[k]], te)
             else:
-                vals = np.zeros((0, ncol))
-            n_in = len(STAGE_INPUTS[k])
-            blocks.append(StageBlock(k + 1, ns, te, vals[:, :n_in], vals[:, n_in:]))
+                true = vals = np.zeros((0, ncol))
+                sps = np.zeros((0, len(self._sp_cols[k])))
+            blocks.append(StageBlock(k + 1, ns, te, vals[:, :n_in], vals[:, n_in:], sps,
+                                     true[:, n_in:]))
         return blocks
 
 

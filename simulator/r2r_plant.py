@@ -18,18 +18,19 @@ set point with lag τ_c.  A supervisor that computes ΔX sets ``nominal + ΔX``.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 from koopline.simulator.campaign import build_simulation
-from koopline.simulator.line import STAGE_INPUTS, STAGE_QUALITIES
+from koopline.simulator.line import STAGE_INPUTS, STAGE_QUALITIES, STAGE_SETPOINTS
 from koopline.simulator.params import OperatingPoint, R2RParams
 from koopline.simulator.plant import CHANNELS, RECORD_NAMES
 from koopline.simulator.products import ProductTracker, product_id
 from koopline.simulator.r2r_schema import COMMAND_CHANNEL, r2r_schema
 from koopline.simulator.scenarios import SENSOR_STREAM, Scenario, scenario_rng
 from koopline.simulator.steady_state import nominal_operating_point
+from koopline.simulator.variants import PLANT_VARIANTS, PlantVariant
 
 __all__ = ["PlantRecording", "R2RPlant", "StageSample"]
 
@@ -48,6 +49,16 @@ class StageSample:
     """X_k: the stage's measured inputs"""
     qualities: dict[str, float]
     """Y_k: the stage's measured qualities (t_k [N], l_k [um])"""
+    setpoints: dict[str, float] = field(default_factory=dict)
+    """the stage's recorded set points beside its measured inputs (Gamma2_sp [degC], ...)"""
+    true_qualities: dict[str, float] = field(default_factory=dict)
+    """the plant's true qualities at the sample (no sensor noise or offset): for scoring"""
+
+    def values(self, names: list[str]) -> dict[str, float]:
+        """The measured inputs and recorded set points called `names` (a schema's stage
+        inputs); KeyError names one this sample does not have."""
+        both = {**self.inputs, **self.setpoints}
+        return {n: both[n] for n in names}
 
 
 @dataclass(frozen=True)
@@ -86,7 +97,8 @@ class R2RPlant:
     Parameters: `params` (defaults), `scenario` (initial operating point and scheduled
     changes; default: the nominal operating point, no changes), `seed` and `trial`
     (select the trial's random streams: the same as batch trial `trial` under campaign
-    `seed`).
+    `seed`), `variant` (a plant the model never saw: :mod:`simulator.variants`; its
+    parameters, sensor offsets and room drift apply on top of `params` and `scenario`).
     """
 
     def __init__(
@@ -95,17 +107,21 @@ class R2RPlant:
         scenario: Scenario | None = None,
         seed: int = 0,
         trial: int = 0,
+        variant: PlantVariant | None = None,
     ):
-        self.params = params or R2RParams()
-        self.scenario = scenario or Scenario(
-            "interactive", math.inf, nominal_operating_point(self.params)
-        )
+        self.variant = variant or PLANT_VARIANTS["nominal"]
+        base = params or R2RParams()
+        self.params = self.variant.params(base)
+        scenario = scenario or Scenario("interactive", math.inf, nominal_operating_point(base))
+        self.scenario = self.variant.scenario(scenario)
         self.trial = trial
         self._sim = build_simulation(self.params, [self.scenario], seed, [trial])
         self._tracker = ProductTracker(
-            self.params, self._sim.x0[:, 0], scenario_rng(seed, trial, SENSOR_STREAM)
+            self.params, self._sim.x0[:, 0], scenario_rng(seed, trial, SENSOR_STREAM),
+            sensor_offset=self.variant.sensor_offset,
         )
-        self._schema = r2r_schema()
+        self._controllable = {v.name: v for sch in (r2r_schema(), r2r_schema(True))
+                              for st in sch.stages for v in st.controllable}
 
     @property
     def time_s(self) -> float:
@@ -154,7 +170,7 @@ class R2RPlant:
         if name not in COMMAND_CHANNEL:
             raise ValueError(f"{name!r} is not a controllable input; expected one of "
                              f"{sorted(COMMAND_CHANNEL)}")
-        var = next(v for st in self._schema.stages for v in st.inputs if v.name == name)
+        var = self._controllable[name]
         lo, hi = var.bounds
         if not (math.isfinite(value) and lo <= value <= hi):
             raise ValueError(f"{name}: {value} {var.unit} is outside the admissible bounds "
@@ -181,6 +197,10 @@ class R2RPlant:
                     inputs={n: float(b.inputs[i, j]) for j, n in enumerate(STAGE_INPUTS[k])},
                     qualities={n: float(b.qualities[i, j])
                                for j, n in enumerate(STAGE_QUALITIES[k])},
+                    setpoints={n: float(b.setpoints[i, j])
+                               for j, n in enumerate(STAGE_SETPOINTS[k])},
+                    true_qualities={n: float(b.true_qualities[i, j])
+                                    for j, n in enumerate(STAGE_QUALITIES[k])},
                 ))
         out.sort(key=lambda s: (s.time_s, s.stage))
         return out

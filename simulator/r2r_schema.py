@@ -12,12 +12,19 @@ qualities Y_k are the span tension t_k [N] and the pitch l_k [um].  Controllable
   measured Γ_k reaches it in steady state.
 
 :data:`COMMAND_CHANNEL` maps each controllable input to the plant channel it moves.
+
+``r2r_schema(chamber_setpoints=True)`` (format 2) records the chamber set points
+``Gamma2_sp``, ``Gamma3_sp`` beside the measured ``Gamma2``, ``Gamma3`` and makes the set
+points the controllable inputs (``lag_s`` = τ_c: the measured temperature follows with that
+lag), with every controllable input's ``nominal`` (the registered operating point) and a
+``max_step`` between consecutive products.
 """
 
 from __future__ import annotations
 
 from koopline.model_store.schema import Input, Quality, QualityTarget, Stage, StageSchema
-from koopline.simulator.line import STAGE_INPUTS, STAGE_QUALITIES
+from koopline.simulator.line import STAGE_INPUTS, STAGE_QUALITIES, STAGE_SETPOINTS
+from koopline.simulator.params import R2RParams
 
 __all__ = ["COMMAND_CHANNEL", "r2r_schema"]
 
@@ -26,6 +33,8 @@ COMMAND_CHANNEL: dict[str, str] = {
     "t3_sp": "t3_sp",
     "Gamma2": "Gamma2_sp",
     "Gamma3": "Gamma3_sp",
+    "Gamma2_sp": "Gamma2_sp",
+    "Gamma3_sp": "Gamma3_sp",
 }
 """controllable input name -> the set-point channel of :class:`simulator.R2RPlant` it sets"""
 
@@ -87,17 +96,60 @@ def _quality(name: str) -> Quality:
     )
 
 
-def r2r_schema() -> StageSchema:
-    """The stage schema of the three-stage R2R printing line."""
-    stages = [
-        Stage(
-            name=name,
-            inputs=[_input(n) for n in STAGE_INPUTS[k]],
-            qualities=[_quality(n) for n in STAGE_QUALITIES[k]],
-        )
-        for k, name in enumerate(("I", "II", "III"))
-    ]
+_MAX_STEP = {"N": 20.0, "degC": 10.0}
+"""largest change between consecutive products' commands (chamber set points: τ_c makes a
+bigger step pointless within one product's pass)"""
+
+
+def _setpoint_input(name: str, p: R2RParams) -> Input:
+    k = int(name[5])
+    return Input(name=name, unit="degC", physical_range=(0.0, 150.0),
+                 description=f"chamber {k} temperature set point (the chamber follows with "
+                 f"lag tau_c = {p.tau_chamber:g} s)", controllable=True,
+                 bounds=_CHAMBER_BOUNDS, max_delta=25.0, lag_s=p.tau_chamber)
+
+
+def _with_recipe(v: Input, nominal: dict[str, float]) -> Input:
+    if not v.controllable:
+        return v
+    return v.model_copy(update={"nominal": round(nominal[v.name], 6),
+                                "max_step": _MAX_STEP[v.unit]})
+
+
+def r2r_schema(chamber_setpoints: bool = False, params: R2RParams | None = None) -> StageSchema:
+    """The stage schema of the three-stage R2R printing line.  `chamber_setpoints`: the
+    format-2 variant with the chamber set points as controllable inputs (see the module doc;
+    nominals from `params`' registered operating point)."""
+    if not chamber_setpoints:
+        stages = [
+            Stage(
+                name=name,
+                inputs=[_input(n) for n in STAGE_INPUTS[k]],
+                qualities=[_quality(n) for n in STAGE_QUALITIES[k]],
+            )
+            for k, name in enumerate(("I", "II", "III"))
+        ]
+        return _schema(stages, 1)
+    from koopline.simulator.steady_state import nominal_stage_values
+
+    p = params or R2RParams()
+    xs, _ = nominal_stage_values(p)
+    stages = []
+    for k, name in enumerate(("I", "II", "III")):
+        measured = [_input(n).model_copy(update={"controllable": False, "bounds": None,
+                                                 "max_delta": None})
+                    if n.startswith("Gamma") else _input(n) for n in STAGE_INPUTS[k]]
+        sps = [_setpoint_input(n, p) for n in STAGE_SETPOINTS[k]]
+        recipe = {**xs[k], **{n: xs[k][n[:-3]] for n in STAGE_SETPOINTS[k]}}
+        stages.append(Stage(name=name,
+                            inputs=[_with_recipe(v, recipe) for v in [*measured, *sps]],
+                            qualities=[_quality(n) for n in STAGE_QUALITIES[k]]))
+    return _schema(stages, 2)
+
+
+def _schema(stages: list[Stage], version: int) -> StageSchema:
     return StageSchema(
+        format_version=version,
         line="r2r-3stage",
         description=(
             "Simulated roll-to-roll printing line (koopline simulator): four rollers, three "

@@ -99,7 +99,10 @@ def test_stepping_api_applies_a_command_like_the_batch(quiet, responses):
 
 def test_command_mapping_matches_the_schema():
     ctrl = {v.name for st in r2r_schema().stages for v in st.controllable}
-    assert ctrl == set(COMMAND_CHANNEL) == {"t2_sp", "t3_sp", "Gamma2", "Gamma3"}
+    assert ctrl == {"t2_sp", "t3_sp", "Gamma2", "Gamma3"}
+    sp = {v.name for st in r2r_schema(chamber_setpoints=True).stages for v in st.controllable}
+    assert sp == {"t2_sp", "t3_sp", "Gamma2_sp", "Gamma3_sp"}
+    assert ctrl | sp == set(COMMAND_CHANNEL)
 
 
 def test_bad_commands_are_refused_and_change_nothing(quiet):

@@ -34,7 +34,7 @@ def test_dataset_round_trips_with_its_schema(tiny):
     assert StageSchema.load(out / SCHEMA_FILE) == r2r_schema()
     want = ["product_id", "trial", "time_s_1", "time_s_2", "time_s_3"] + [
         n for st in ds.schema.stages for n in [*st.input_names, *st.quality_names]
-    ]
+    ] + ["Gamma2_sp", "Gamma3_sp"]  # the chamber set points, beside the schema's columns
     assert ds.table.column_names == want
     rows = [product_rows(r) for r in res]
     assert ds.table.num_rows == sum(len(r["trial"]) for r in rows)
