@@ -28,7 +28,9 @@ class DatasetError(ValueError):
 class LineDataset:
     """Products of one line.  Arrays are float64 in the schema's units.
 
-    ``X[k]``: (n, p_k) inputs of 0-based stage k in schema order; ``Y[k]``: (n, q_k) qualities.
+    ``X[k]``: (n, p_k) inputs of 0-based stage k in schema order; ``Y[k]``: (n, q_k) qualities;
+    ``times[k]``: (n,) when each product was at stage k [s] (columns ``time_s_1..N``), if the
+    data has them (lagged-actuator identification needs them).
     """
 
     schema: StageSchema
@@ -38,6 +40,7 @@ class LineDataset:
     groups: np.ndarray | None
     fingerprint: str
     source: str = ""
+    times: list[np.ndarray] | None = None
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -48,6 +51,7 @@ class LineDataset:
         return LineDataset(
             self.schema, [x[idx] for x in self.X], [y[idx] for y in self.Y], self.ids[idx],
             None if self.groups is None else self.groups[idx], self.fingerprint, self.source,
+            None if self.times is None else [t[idx] for t in self.times],
         )
 
     def column(self, name: str) -> np.ndarray:
@@ -103,7 +107,13 @@ class LineDataset:
             groups = np.asarray(columns[schema.group_column])
         X = [np.column_stack([arrays[v] for v in st.input_names]) for st in schema.stages]
         Y = [np.column_stack([arrays[v] for v in st.quality_names]) for st in schema.stages]
-        return cls(schema, X, Y, ids, groups, fingerprint, source)
+        names = [f"time_s_{k}" for k in range(1, schema.n_stages + 1)]
+        times = None
+        if all(c in columns for c in names):
+            times = [np.asarray(columns[c], float) for c in names]
+            if not all(np.isfinite(t).all() for t in times):
+                raise DatasetError(f"{source}: the time_s_k columns have NaN/inf values")
+        return cls(schema, X, Y, ids, groups, fingerprint, source, times)
 
 
 def sha256_file(path: Path) -> str:
