@@ -17,6 +17,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 _SERVE_FLAGS = (
     "host", "http_port", "grpc_port", "model_store", "model_version", "state_backend",
     "redis_url", "latency_budget_ms", "auth", "log_level", "controller_config", "drain_s",
+    "line_config", "line_dir",
 )
 
 
@@ -36,6 +37,10 @@ def _register_serve(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--redis-url", help="e.g. redis://127.0.0.1:6379/0")
     p.add_argument("--latency-budget-ms", type=float, help="solve deadline, ms (default 10)")
     p.add_argument("--controller-config", help="ControllerConfig file (.toml/.json)")
+    p.add_argument("--line-config", help="line config file (JSON): per line operating point, "
+                   "max_step, fallback, feedback and drift settings")
+    p.add_argument("--line-dir", help="folder of the registered operating points and audit "
+                   "logs (default: <model-store>/lines)")
     p.add_argument("--auth", choices=["on", "off"], help="'off' runs open (logged loudly)")
     p.add_argument("--drain-s", type=float, help="not-ready seconds before stopping on SIGTERM")
     p.add_argument("--log-level", choices=["DEBUG", "INFO", "WARNING", "ERROR"])

@@ -19,6 +19,14 @@ from pydantic import AwareDatetime, BaseModel, ConfigDict, Field
 __all__ = [
     "ID_PATTERN",
     "ActivationResponse",
+    "DriftReport",
+    "EnvelopeEntry",
+    "FeedbackReport",
+    "LineResponse",
+    "OperatingPointRequest",
+    "OperatingPointResponse",
+    "QualityPostRequest",
+    "QualityPostResponse",
     "Command",
     "ErrorBody",
     "FiniteFloat",
@@ -112,7 +120,13 @@ class MeasurementResponse(_Wire):
     )
     solver: SolverReport
     deadline_met: bool = Field(description="the solve finished within the latency budget")
-    fallback: bool = Field(description="ΔX = 0 was returned because the solve failed or timed out")
+    fallback: bool = Field(
+        description="the solve failed or timed out: the commands hold the planning base "
+        "clipped into the envelope (ΔX = 0 where it was inside), or return to the line's "
+        "operating point where the line is configured so (fallback = recipe)")
+    warnings: list[str] = Field(
+        default_factory=list, description="what was flagged: values outside the envelope "
+        "that were clipped for planning, a drift hold, a step limit that yielded")
 
 
 class ErrorBody(_Wire):
@@ -189,3 +203,95 @@ class ReadinessResponse(_Wire):
     ready: bool
     model_version: str | None = None
     reason: str | None = None
+
+
+# --- the line: operating point, envelope, feedback, drift (plant-floor.md §1-3) --------------
+
+class OperatingPointRequest(_Wire):
+    """Body of ``PUT /lines/{line_id}/operating-point`` (admin token): the line's recipe."""
+
+    values: dict[str, FiniteFloat] = Field(
+        min_length=1, description="input name -> value, schema units; any inputs of any stage "
+        "(the others keep their next source: line config file, schema nominal, training mean)")
+    expected_version: int | None = Field(
+        default=None, ge=0, description="refuse (409) unless the registered version is this "
+        "one (0: none registered yet): no lost update between two admins")
+    changed_by: str = Field(default="admin", pattern=r"^[ -~]{1,64}$",
+                            description="who makes the change (audit log)")
+    comment: str = Field(default="", max_length=500, description="why (audit log)")
+
+
+class OperatingPointResponse(_Wire):
+    """The line's operating point as the service uses it now."""
+
+    line_id: str
+    version: int = Field(description="registered version (0: none registered)")
+    values: dict[int, dict[str, float]] = Field(description="stage -> input -> value")
+    sources: dict[int, dict[str, str]] = Field(
+        description="stage -> input -> where the value comes from: registered, line_config, "
+        "schema_nominal or training_mean")
+    changed_by: str | None = None
+    changed_at: datetime | None = None
+    warnings: list[str] = Field(default_factory=list)
+
+
+class EnvelopeEntry(_Wire):
+    """The safety envelope of one controllable input on a line now."""
+
+    stage: int
+    input: str
+    bounds: tuple[float, float] = Field(description="absolute limits of a set point")
+    max_delta: float | None = Field(description="largest |set point − operating point|")
+    max_step: float | None = Field(
+        description="largest change between consecutive products' set points on the line")
+    low: float = Field(description="the lowest set point admissible now")
+    high: float = Field(description="the highest set point admissible now")
+    last_setpoint: float | None = Field(description="the last set point commanded on the line")
+
+
+class FeedbackReport(_Wire):
+    """Bias correction and drift of one quality of one stage on a line."""
+
+    stage: int
+    quality: str
+    samples: int = Field(description="measured qualities seen since the model was switched in")
+    correction: float = Field(description="added to the model's predictions (EWMA, bounded)")
+    raw_residual: float | None = Field(description="EWMA of measured − predicted (uncorrected)")
+    corrected_residual: float | None = Field(
+        description="EWMA of measured − (predicted + correction)")
+    z: float | None = Field(description="raw residual EWMA / its std under the bundle's "
+                            "validation residuals (None: the bundle has none for this quality)")
+    state: Literal["ok", "drifting", "out_of_model"]
+
+
+class DriftReport(_Wire):
+    state: Literal["ok", "drifting", "out_of_model"] = Field(description="the worst quality's")
+    policy: Literal["warn", "hold"]
+
+
+class LineResponse(_Wire):
+    """``GET /lines/{line_id}``."""
+
+    line_id: str
+    model_version: str
+    operating_point: OperatingPointResponse
+    envelope: list[EnvelopeEntry]
+    fallback: Literal["hold", "recipe"]
+    feedback_enabled: bool
+    feedback: list[FeedbackReport]
+    drift: DriftReport
+    clipped_values: int = Field(description="out-of-envelope values clipped for planning")
+
+
+class QualityPostRequest(_Wire):
+    """Body of ``POST /products/{id}/stages/{k}/quality``: qualities measured downstream."""
+
+    line_id: str = Field(default="default", pattern=ID_PATTERN)
+    quality: dict[str, FiniteFloat] = Field(min_length=1, description="name -> measured value")
+
+
+class QualityPostResponse(_Wire):
+    product_id: str
+    line_id: str
+    stage: int
+    residual: dict[str, float] = Field(description="measured − predicted per quality")

@@ -22,6 +22,7 @@ import logging
 import math
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -34,11 +35,14 @@ from koopline.service.contracts import (
     MeasurementRequest,
     MeasurementResponse,
     PredictedDeviation,
+    QualityPostRequest,
+    QualityPostResponse,
     SolverReport,
     StageRecord,
 )
 from koopline.service.controller import ControllerConfig, FeedforwardController, FeedforwardResult
 from koopline.service.errors import ServiceError
+from koopline.service.line_control import LineControl
 from koopline.service.metrics import ServiceMetrics
 from koopline.service.state import (
     Commit,
@@ -130,8 +134,12 @@ class ModelSlot:
 
     def __init__(self, registry: Registry, *, latency_budget_s: float,
                  controller_config_path: Path | None = None,
-                 metrics: ServiceMetrics | None = None) -> None:
+                 metrics: ServiceMetrics | None = None,
+                 accept_schema: Callable[[StageSchema], None] | None = None) -> None:
         self.registry = registry
+        self.accept_schema = accept_schema
+        """raises ValueError if the deployment's configuration does not fit a schema (the
+        line config file names an input it lacks)"""
         self.latency_budget_s = latency_budget_s
         self.controller_config_path = controller_config_path
         self.metrics = metrics
@@ -187,6 +195,12 @@ class ModelSlot:
                     bundle = self.registry.verify(version)
                 except BundleError as e:
                     raise ServiceError(409, "bundle_refused", str(e), field="version") from None
+                if self.accept_schema is not None:
+                    try:
+                        self.accept_schema(bundle.schema)
+                    except ValueError as e:
+                        raise ServiceError(409, "bundle_refused", f"bundle {version}: {e}",
+                                           field="version") from None
                 if old is not None and _layout(old.schema) != _layout(bundle.schema):
                     raise ServiceError(
                         409, "incompatible_schema",
@@ -318,11 +332,12 @@ def _fingerprint(k: int, req: MeasurementRequest) -> str:
 class ControlEngine:
     """Stage posts and product look-ups over a model slot and a state store (thread-safe)."""
 
-    def __init__(self, slot: ModelSlot, store: StateStore, metrics: ServiceMetrics, *,
-                 lines: list[str] | None = None) -> None:
+    def __init__(self, slot: ModelSlot, store: StateStore, metrics: ServiceMetrics,
+                 line_control: LineControl, *, lines: list[str] | None = None) -> None:
         self.slot = slot
         self.store = store
         self.metrics = metrics
+        self.line_control = line_control
         self._lines = set(lines) if lines else None
 
     def line_accepted(self, line_id: str) -> bool:
@@ -352,10 +367,7 @@ class ControlEngine:
             raise ServiceError(404, "unknown_stage",
                                f"stage {k} does not exist: line {schema.line!r} has stages 1..{n}",
                                field="k", stage=k)
-        if not self.line_accepted(req.line_id):
-            raise ServiceError(404, "unknown_line",
-                               f"line_id {req.line_id!r} is not a line served here; lines: "
-                               f"{sorted(self._lines or ())}", field="line_id")
+        self.require_line(req.line_id)
         idem_key = check_idempotency_key(idem_key)
         fp = _fingerprint(k, req) if idem_key is not None else ""
         _check_values(schema, k, req.measurements, where="measurements", kind="input", exact=True)
@@ -383,10 +395,13 @@ class ControlEngine:
                         return PostResult(MeasurementResponse.model_validate_json(rec.response),
                                           rec.response, True)
                 state, rev = self.store.load(req.line_id, req.product_id)
-                commit, result = self._compute(model, k, req, state, rev, idem_key, fp)
+                commit, result, clips = self._compute(model, k, req, state, rev, idem_key, fp)
                 if self.store.commit(commit):
                     self._record_metrics(k, result.response)
                     self._record_measured(model.schema, k, req.quality or {}, commit.state)
+                    self.line_control.committed(req.line_id, clips, result.response.commands)
+                    self.line_control.observe(req.line_id, model, k, req.quality or {},
+                                              commit.state.stages[-1].predicted_quality)
                     return result
             raise ServiceError(409, "concurrent_update",
                                f"product {req.product_id!r} was updated concurrently; retry",
@@ -396,7 +411,7 @@ class ControlEngine:
 
     def _compute(self, model: ServedModel, k: int, req: MeasurementRequest,
                  state: ProductState | None, rev: int, idem_key: str | None, fp: str
-                 ) -> tuple[Commit, PostResult]:
+                 ) -> tuple[Commit, PostResult, list[tuple[int, str, str]]]:
         schema = model.schema
         n = schema.n_stages
         pid = req.product_id
@@ -454,18 +469,25 @@ class ControlEngine:
             tracked.update(rec.quality)
         tracked.update(predicted)
         tracked.update(measured)
+        lc = self.line_control
+        warnings, clips = lc.check_measurements(model, k, req.measurements)
         if k < n:
-            nominal = self._nominal(model, req, k)
+            plan = lc.plan(req.line_id, model, k, req.downstream_nominal or {},
+                           self.store.line_settings(req.line_id))
+            warnings += plan.warnings
+            clips += plan.clips
             previous = None
             if state is not None and state.stages:  # this product's plan from its last stage
                 previous = {j: {n: c.delta for n, c in cmds.items()}
                             for j, cmds in state.stages[-1].commands.items() if j > k} or None
-            res = model.solve(k, h, nominal=nominal, tracked=tracked, previous=previous,
-                              deadline_s=self.slot.latency_budget_s)
+            res = model.solve(k, h, nominal=plan.base, tracked=tracked, previous=previous,
+                              deadline_s=self.slot.latency_budget_s, box=plan.box,
+                              corrections=plan.corrections)
             for j, deltas in res.delta.items():
                 sp = res.setpoint[j]
                 commands[j] = {name: Command(delta=d, setpoint=sp[name])
                                for name, d in deltas.items()}
+            commands = lc.finish(req.line_id, plan, commands, res.fallback)
             for j, without in res.predicted_without.items():
                 with_ = res.predicted_with[j]
                 deviation[j] = {q: PredictedDeviation(without=v, with_=with_[q])
@@ -480,7 +502,7 @@ class ControlEngine:
         resp = MeasurementResponse(
             product_id=pid, line_id=req.line_id, stage=k, model_version=model.version,
             timestamp=ts, commands=commands, predicted_deviation=deviation, solver=solver,
-            deadline_met=deadline_met, fallback=fallback)
+            deadline_met=deadline_met, fallback=fallback, warnings=warnings)
         result = PostResult(resp, None, False)
         record = StageRecord(
             stage=k, timestamp=ts, model_version=model.version,
@@ -493,21 +515,7 @@ class ControlEngine:
                         stage_inputs=dict(req.measurements), idempotency_key=idem_key,
                         idempotency=IdempotencyRecord(fp, result.body) if idem_key is not None
                         else None, complete=k == n)
-        return commit, result
-
-    def _nominal(self, model: ServedModel, req: MeasurementRequest, k: int
-                 ) -> dict[int, dict[str, float]]:
-        """Settings of stages k+1..N: request, else the line's latest, else the bundle's."""
-        n = model.schema.n_stages
-        latest = self.store.line_settings(req.line_id)
-        planned = req.downstream_nominal or {}
-        out = {}
-        for j in range(k + 1, n + 1):
-            d = dict(model.nominal[j])
-            d.update({name: v for name, v in latest.get(j, {}).items() if name in d})
-            d.update(planned.get(j, {}))
-            out[j] = d
-        return out
+        return commit, result, clips
 
     def _record_measured(self, schema: StageSchema, k: int, measured: dict[str, float],
                          state: ProductState) -> None:
@@ -539,6 +547,66 @@ class ControlEngine:
             for q, dev in qs.items():
                 m.child(m.predicted_deviation, str(j), q, "without").set(dev.without)
                 m.child(m.predicted_deviation, str(j), q, "with").set(dev.with_)
+
+    # --- POST /products/{id}/stages/{k}/quality ---------------------------------------------
+    def post_quality(self, product_id: str, k: int, req: QualityPostRequest) -> QualityPostResponse:
+        """Qualities of stage k measured after the stage post (a sensor downstream): stored
+        with the product's stage record and fed back; raises ServiceError (nothing stored)."""
+        model = self.slot.require()
+        schema = model.schema
+        if not 1 <= k <= schema.n_stages:
+            raise ServiceError(404, "unknown_stage", f"stage {k} does not exist: line "
+                               f"{schema.line!r} has stages 1..{schema.n_stages}", field="k",
+                               stage=k)
+        self.require_line(req.line_id)
+        _check_values(schema, k, req.quality, where="quality", kind="quality", exact=False)
+        try:
+            for _ in range(_MAX_COMMIT_TRIES):
+                state, rev = self.store.load(req.line_id, product_id)
+                if state is None:
+                    raise ServiceError(404, "unknown_product",
+                                       f"no state for product {product_id!r} on line "
+                                       f"{req.line_id!r} (never posted, or expired)",
+                                       field="product_id")
+                if state.last_stage < k:
+                    raise ServiceError(409, "missing_stage",
+                                       f"product {product_id!r}: stage {k} is not recorded yet "
+                                       f"(last recorded stage {state.last_stage}): post its "
+                                       "measurements first", field="k", stage=k,
+                                       expected_stage=state.last_stage + 1)
+                rec = state.stages[k - 1]
+                again = sorted(set(req.quality) & set(rec.quality))
+                if again:
+                    raise ServiceError(409, "quality_already_recorded",
+                                       f"product {product_id!r} stage {k}: {again} already "
+                                       "measured", field=f"quality.{again[0]}", stage=k)
+                new_rec = rec.model_copy(update={"quality": {**rec.quality, **req.quality}})
+                stages = [*state.stages[:k - 1], new_rec, *state.stages[k:]]
+                new_state = state.model_copy(update={"stages": stages})
+                commit = Commit(state=new_state, expected_rev=rev, stage=k, stage_inputs=None,
+                                complete=state.last_stage >= schema.n_stages)
+                if self.store.commit(commit):
+                    break
+            else:
+                raise ServiceError(409, "concurrent_update",
+                                   f"product {product_id!r} was updated concurrently; retry",
+                                   field="product_id", stage=k)
+        except StateStoreError as e:
+            raise ServiceError(503, "state_unavailable", str(e)) from None
+        residual = {q: v - rec.predicted_quality[q] for q, v in req.quality.items()
+                    if q in rec.predicted_quality}
+        if rec.model_version == model.version:  # another model's residuals say nothing
+            self.line_control.observe(req.line_id, model, k, dict(req.quality),
+                                      rec.predicted_quality)
+        self._record_measured(schema, k, dict(req.quality), new_state)
+        return QualityPostResponse(product_id=product_id, line_id=req.line_id, stage=k,
+                                   residual=residual)
+
+    def require_line(self, line_id: str) -> None:
+        if not self.line_accepted(line_id):
+            raise ServiceError(404, "unknown_line",
+                               f"line_id {line_id!r} is not a line served here; lines: "
+                               f"{sorted(self._lines or ())}", field="line_id")
 
     # --- GET /products/{id} -------------------------------------------------------------
     def product(self, line_id: str, product_id: str) -> ProductState:

@@ -21,10 +21,15 @@ from koopline.service.contracts import (
     ID_PATTERN,
     ActivationResponse,
     ErrorBody,
+    LineResponse,
     MeasurementRequest,
     MeasurementResponse,
     ModelsResponse,
+    OperatingPointRequest,
+    OperatingPointResponse,
     ProductRecord,
+    QualityPostRequest,
+    QualityPostResponse,
     ReadinessResponse,
     SchemaResponse,
 )
@@ -220,6 +225,61 @@ def get_product(
                          stages=state.stages)
 
 
+async def _strict_body(request: Request, model):
+    """The body parsed by pydantic's JSON parser in one pass (NaN/Infinity refused naming
+    the field), as the stage post does."""
+    try:
+        return model.model_validate_json(await request.body())
+    except ValidationError as e:
+        raise ServiceError(422, **pydantic_error(e.errors(), where="body")) from None
+
+
+@products.post(
+    "/products/{product_id}/stages/{k}/quality", operation_id="post_product_quality",
+    response_model=QualityPostResponse, responses=_ERRORS,
+    openapi_extra={"requestBody": {"required": True, "content": {
+        "application/json": {"schema": QualityPostRequest.model_json_schema()}}}},
+    summary="Qualities of a recorded stage measured later (a downstream sensor): fed back")
+async def post_product_quality(
+    rt: Runtime, request: Request, k: StageNo,
+    product_id: Annotated[str, Path(pattern=ID_PATTERN)],
+) -> QualityPostResponse:
+    body = await _strict_body(request, QualityPostRequest)
+    return await run_in_threadpool(rt.engine.post_quality, product_id, k, body)
+
+
+lines = APIRouter(tags=["lines"])
+LineId = Annotated[str, Path(pattern=ID_PATTERN, description="the line instance")]
+
+
+@lines.get("/lines/{line_id}", operation_id="get_line", response_model=LineResponse,
+           responses=_ERRORS, dependencies=[ApiToken],
+           summary="The line's operating point, envelope, feedback and drift state")
+def get_line(rt: Runtime, line_id: LineId) -> LineResponse:
+    rt.engine.require_line(line_id)
+    return rt.line_control.report(line_id, rt.slot.require())
+
+
+@lines.get("/lines/{line_id}/operating-point", operation_id="get_operating_point",
+           response_model=OperatingPointResponse, responses=_ERRORS, dependencies=[ApiToken],
+           summary="The line's operating point (recipe) and where each value comes from")
+def get_operating_point(rt: Runtime, line_id: LineId) -> OperatingPointResponse:
+    rt.engine.require_line(line_id)
+    return rt.line_control.resolved(line_id, rt.slot.require()).response(line_id)
+
+
+@lines.put("/lines/{line_id}/operating-point", operation_id="put_operating_point",
+           response_model=OperatingPointResponse, responses=_ERRORS, dependencies=[AdminToken],
+           openapi_extra={"requestBody": {"required": True, "content": {
+               "application/json": {"schema": OperatingPointRequest.model_json_schema()}}}},
+           summary="Register the line's operating point: a new version, audit-logged (admin)")
+async def put_operating_point(rt: Runtime, request: Request, line_id: LineId
+                              ) -> OperatingPointResponse:
+    body = await _strict_body(request, OperatingPointRequest)
+    rt.engine.require_line(line_id)
+    return await run_in_threadpool(rt.line_control.register, line_id, body, rt.slot.require())
+
+
 models = APIRouter(tags=["models"])
 
 
@@ -300,7 +360,7 @@ def create_app(runtime: ServiceRuntime) -> FastAPI:
         lifespan=lifespan,
     )
     app.state.runtime = runtime
-    for r in (measurements, products, models, ops):
+    for r in (measurements, products, lines, models, ops):
         app.include_router(r)
 
     @app.exception_handler(ServiceError)

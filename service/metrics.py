@@ -80,6 +80,20 @@ class ServiceMetrics:
         self.model_warm = Gauge(
             "koopline_model_warm_seconds", "Seconds the last model load and solver warm-up took",
             registry=r)
+        self.envelope_clips = Counter(
+            "koopline_envelope_clips_total", "Values outside the envelope (measurements, "
+            "downstream_nominal, the line's latest readings) recorded and clipped for planning",
+            ["stage", "input", "source"], registry=r)
+        self.drift_z = Gauge(
+            "koopline_drift_z", "Drift z-score of a quality: EWMA of measured - predicted "
+            "(before correction) over its std under the bundle's validation residuals",
+            ["line", "stage", "quality"], registry=r)
+        self.drift_state = Gauge(
+            "koopline_drift_state", "Drift state of a quality: 0 ok, 1 drifting, 2 out_of_model",
+            ["line", "stage", "quality"], registry=r)
+        self.feedback_correction = Gauge(
+            "koopline_feedback_correction", "Bias correction added to a quality's predictions, "
+            "in the quality's unit", ["line", "stage", "quality"], registry=r)
 
         self._children: dict[tuple, object] = {}
 

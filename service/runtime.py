@@ -23,6 +23,8 @@ from koopline.service.contracts import (
 )
 from koopline.service.engine import ControlEngine, ModelSlot, ServedModel
 from koopline.service.errors import ServiceError
+from koopline.service.line_control import LineControl
+from koopline.service.lines import LineConfigFile, OperatingPointRegistry
 from koopline.service.metrics import ServiceMetrics
 from koopline.service.settings import ServiceSettings
 from koopline.service.state import make_store
@@ -55,11 +57,18 @@ class ServiceRuntime:
                                 max_objects=settings.state_max_objects,
                                 on_evict=self.metrics.evictions.inc)
         self.metrics.count_products_with(self.store.n_products)
+        self.line_config = LineConfigFile.load(settings.line_config)
         self.slot = ModelSlot(Registry(settings.model_store),
                               latency_budget_s=settings.latency_budget_ms / 1e3,
                               controller_config_path=settings.controller_config,
-                              metrics=self.metrics)
-        self.engine = ControlEngine(self.slot, self.store, self.metrics, lines=settings.lines)
+                              metrics=self.metrics, accept_schema=self.line_config.check)
+        line_dir = settings.line_dir or self.slot.registry.root / "lines"
+        self.line_registry = OperatingPointRegistry(
+            line_dir, redis_url=settings.redis_url if settings.state_backend == "redis" else None,
+            namespace=settings.state_namespace, refresh_s=settings.line_refresh_s)
+        self.line_control = LineControl(self.line_registry, self.line_config, self.metrics)
+        self.engine = ControlEngine(self.slot, self.store, self.metrics, self.line_control,
+                                    lines=settings.lines)
         self.offload = settings.offload == "always" or (
             settings.offload == "auto" and settings.state_backend != "memory")
         self.draining = False
@@ -118,6 +127,8 @@ class ServiceRuntime:
                 self.slot.last_error = "model load failed (see the log)"
                 self._notify()
                 return
+            for line_id in sorted({"default", *self.line_config.lines} - {"*"}):
+                self.line_control.resolved(line_id, m)  # a training-mean recipe: WARNING
             _freeze_heap()
             self.ready_at = time.monotonic()
             log.info("ready", extra={"model_version": m.version,
@@ -137,6 +148,7 @@ class ServiceRuntime:
             self._notify()
 
     def close(self) -> None:
+        self.line_registry.close()
         self.store.close()
 
     # --- models ----------------------------------------------------------------------

@@ -76,6 +76,15 @@ class ServiceSettings(BaseSettings):
         default=10.0, gt=0, description="wall-time deadline of one solve, milliseconds")
     controller_config: Path | None = Field(
         default=None, description="ControllerConfig file (TOML/JSON); default: its defaults")
+    line_dir: Path | None = Field(
+        default=None, description="folder of the lines' registered operating points and "
+        "audit logs (durable; shared by every replica); default: <model_store>/lines")
+    line_config: Path | None = Field(
+        default=None, description="line config file (JSON): per line operating point, "
+        "max_step, fallback, feedback and drift settings")
+    line_refresh_s: float = Field(
+        default=1.0, gt=0, description="a replica re-reads a line's registered operating "
+        "point at most this long after a change it was not told about (no Redis notice)")
     lines: Annotated[list[str] | None, NoDecode] = Field(
         default=None,
         description="line ids accepted (comma-separated); default: any (each line id keeps "

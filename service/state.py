@@ -104,7 +104,9 @@ class Commit:
     state: ProductState
     expected_rev: int
     stage: int
-    stage_inputs: dict[str, float]
+    stage_inputs: dict[str, float] | None
+    """the stage's measured inputs, the line's latest settings from now (None: leave them,
+    e.g. a quality measured later)"""
     idempotency_key: str | None = None
     idempotency: IdempotencyRecord | None = None
     complete: bool = False
@@ -217,7 +219,8 @@ class MemoryStateStore(StateStore):
                 ikey = (c.state.line_id, c.idempotency_key)
                 self._idem[ikey] = (c.idempotency.to_json(), now + self.ttl_s)
                 self._idem.move_to_end(ikey)
-            self._lines.setdefault(c.state.line_id, {})[c.stage] = dict(c.stage_inputs)
+            if c.stage_inputs is not None:
+                self._lines.setdefault(c.state.line_id, {})[c.stage] = dict(c.stage_inputs)
             evicted = 0
             while len(self._products) > self.max_products:
                 self._drop_oldest_product()
@@ -251,7 +254,7 @@ class MemoryStateStore(StateStore):
 
 
 # KEYS: product hash, idempotency key, line-settings hash, products zset
-# ARGV: expected rev, state JSON, ttl ms, idempotency JSON or '', stage, stage inputs JSON,
+# ARGV: expected rev, state JSON, ttl ms, idempotency JSON or '', stage, stage inputs JSON or '',
 #       zset member, expiry score (ms since epoch)
 _COMMIT_LUA = """
 local cur = redis.call('HGET', KEYS[1], 'rev')
@@ -260,8 +263,10 @@ if cur ~= ARGV[1] then return 0 end
 redis.call('HSET', KEYS[1], 'rev', tostring(tonumber(cur) + 1), 'data', ARGV[2])
 redis.call('PEXPIRE', KEYS[1], ARGV[3])
 if ARGV[4] ~= '' then redis.call('SET', KEYS[2], ARGV[4], 'PX', ARGV[3]) end
-redis.call('HSET', KEYS[3], ARGV[5], ARGV[6])
-redis.call('PEXPIRE', KEYS[3], ARGV[3])
+if ARGV[6] ~= '' then
+  redis.call('HSET', KEYS[3], ARGV[5], ARGV[6])
+  redis.call('PEXPIRE', KEYS[3], ARGV[3])
+end
 redis.call('ZADD', KEYS[4], ARGV[8], ARGV[7])
 return 1
 """
@@ -320,7 +325,8 @@ class RedisStateStore(StateStore):
             keys=[self._key("product", line, pid), idem_key, self._key("line", line),
                   f"{self._ns}:products"],
             args=[str(c.expected_rev), c.state.to_json(), ttl_ms, idem, str(c.stage),
-                  json.dumps(c.stage_inputs), f"{line}|{pid}", int(time.time() * 1000) + ttl_ms],
+                  "" if c.stage_inputs is None else json.dumps(c.stage_inputs), f"{line}|{pid}",
+                  int(time.time() * 1000) + ttl_ms],
         )
         return bool(ok)
 

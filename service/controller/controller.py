@@ -297,7 +297,9 @@ class FeedforwardController:
     # --- solve -------------------------------------------------------------------------------
     def solve(self, k: int, h_k: np.ndarray, *, nominal: StageValues | None = None,
               tracked: dict[str, float] | None = None, previous: StageValues | None = None,
-              deadline_s: float | None = None, solver: str | None = None) -> FeedforwardResult:
+              deadline_s: float | None = None, solver: str | None = None,
+              box: dict[int, dict[str, tuple[float, float]]] | None = None,
+              corrections: dict[str, float] | None = None) -> FeedforwardResult:
         """Plan ΔX for the downstream stages of a product that has passed stage k (1-based).
 
         ``h_k``: its latent mean after stage k.  ``nominal``: planned settings of downstream
@@ -306,7 +308,10 @@ class FeedforwardController:
         (e.g. {"l1": ...}, physical units; a stage-k one is predicted from h_k if absent).
         ``previous``: the last commanded ΔX per stage (for rate limits).  ``deadline_s``:
         wall-time budget (default: the config's).  ``solver`` overrides the config's
-        (``fast`` | ``ipopt`` | ``ipopt_compiled``).
+        (``fast`` | ``ipopt`` | ``ipopt_compiled``).  ``box``: absolute set-point limits per
+        stage and controllable input (the line's envelope), intersected with the schema's;
+        ``corrections``: per downstream quality, a bias added to the model's prediction
+        (measured-quality feedback: the target shifts by −bias).
         Bad arguments raise ValueError naming the field; solver trouble never raises.
         """
         t0 = time.perf_counter()
@@ -319,13 +324,18 @@ class FeedforwardController:
             raise ValueError(f"unknown solver {solver!r}; use fast, ipopt or ipopt_compiled")
         if k == self.n_stages or self.problems[k].n_z == 0:
             h_k = _finite_vector(h_k, self.mean_path.stages[k - 1].latent_dim, f"latent state of stage {k}")
-            res = self._no_decisions(k, h_k, nominal, tracked, t0, deadline, solver)
+            res = self._no_decisions(k, h_k, nominal, tracked, t0, deadline, solver, corrections)
             return res
         pr = self.problems[k]
         h_k = _finite_vector(h_k, pr.latent_dim, f"latent state of stage {k}")
         nom = self._nominal_for(pr, nominal)
-        p = self._parameters(pr, h_k, nom, tracked)
+        p = self._parameters(pr, h_k, nom, tracked, corrections)
         lo_d, hi_d = pr.delta_bounds(nom, previous)
+        for i, d in enumerate(pr.decisions):
+            lim = (box or {}).get(d.stage, {}).get(d.name)
+            if lim is not None:
+                x0 = nom[d.stage][d.index]
+                lo_d[i], hi_d[i] = max(lo_d[i], lim[0] - x0), min(hi_d[i], lim[1] - x0)
         s = pr.scales
         self.build()
         ev = self._thread_state()["fast"][k]
@@ -381,13 +391,14 @@ class FeedforwardController:
             predicted_without=_by_stage(pr, d0), predicted_with=_by_stage(pr, d1),
             solver=solver, message=out.message)
 
-    def _no_decisions(self, k, h_k, nominal, tracked, t0, deadline, solver) -> FeedforwardResult:
+    def _no_decisions(self, k, h_k, nominal, tracked, t0, deadline, solver,
+                      corrections=None) -> FeedforwardResult:
         """Stage N (or nothing controllable downstream): no commands; deviations if any."""
         pred: StageValues = {}
         if k < self.n_stages:
             pr = self.problems[k]
             nom = self._nominal_for(pr, nominal)
-            p = self._parameters(pr, h_k, nom, tracked)
+            p = self._parameters(pr, h_k, nom, tracked, corrections)
             self.build()
             ev = self._thread_state()["fast"][k]
             pred = _by_stage(pr, _safe_vec(lambda: ev.dev(np.zeros(0), p), pr.n_q))
@@ -423,7 +434,8 @@ class FeedforwardController:
         return out
 
     def _parameters(self, pr: FeedforwardProblem, h_k: np.ndarray, nom: dict[int, np.ndarray],
-                    tracked: dict[str, float] | None) -> np.ndarray:
+                    tracked: dict[str, float] | None,
+                    corrections: dict[str, float] | None = None) -> np.ndarray:
         tracked = tracked or {}
         for n, v in tracked.items():
             if n not in self._targets:
@@ -446,6 +458,8 @@ class FeedforwardController:
                     raise ValueError(
                         f"tracked: the value of {name!r} (stage {qt.tracked_stage}) is needed as the "
                         f"target of {qt.name!r}")
+        for j, qt in enumerate(pr.qualities):  # prediction + bias = target
+            tau[j] -= (corrections or {}).get(qt.name, 0.0)
         q, r = self._weights[pr.k]
         return pr.pack(h_k, [nom[ls] for ls in pr.stages], tau, q, r)
 
