@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import os
+from pathlib import Path
 
 from koopline.simulator.cli import _positive_int, duration
 
@@ -27,6 +28,16 @@ def _register_sim_bench(ss: argparse._SubParsersAction) -> None:
     b.add_argument("--out", default="bench/results", help="results folder")
     b.set_defaults(func=_sim_bench)
 
+    r = ss.add_parser(
+        "robustness", help="closed loop on plant variants, with and without feedback; echo "
+        "gateway vs the envelope; write bench/results/robustness.{json,md}")
+    r.add_argument("--variants", default=None, help="comma list (default: all)")
+    r.add_argument("--trials", default="1,2,3", help="e.g. 1,3")
+    r.add_argument("--echo-products", type=_positive_int, default=1000)
+    r.add_argument("--duration", type=duration, default=None, help="shorten each trial [s]")
+    r.add_argument("--out", default="bench/results", help="results folder")
+    r.set_defaults(func=_robustness)
+
 
 def _sim_bench(args) -> int:
     from koopline.bench.simulator import run_benchmark
@@ -35,6 +46,20 @@ def _sim_bench(args) -> int:
     print(f"generate {res['generate_trials']} trials in {res['generate_s']:.1f} s; "
           f"uncontrolled max deviation {res['uncontrolled_max_dev_um']} um")
     return 0
+
+
+def _robustness(args) -> int:
+    from koopline.bench.robustness import run_benchmark
+    from koopline.simulator.cli import trial_list
+    from koopline.simulator.variants import plant_variant
+
+    variants = args.variants.split(",") if args.variants else None
+    for v in variants or []:
+        plant_variant(v)  # a clear error naming the known ones
+    doc = run_benchmark(args.out, variants=variants, trials=trial_list(args.trials),
+                        echo_products=args.echo_products, duration_s=args.duration)
+    print((Path(args.out) / "robustness.md").read_text())
+    return 0 if all(t["met"] for t in doc["targets"]) else 1
 
 
 # --- koopline loadtest ------------------------------------------------------------------

@@ -58,7 +58,8 @@ def _free_port() -> int:
 class ServiceProcess:
     """A `koopline serve` child process on free loopback ports."""
 
-    def __init__(self, label: str, version: str, store: Path, log_dir: Path):
+    def __init__(self, label: str, version: str, store: Path, log_dir: Path,
+                 extra_env: dict[str, str] | None = None):
         self.label, self.version = label, version
         self.http_port, self.grpc_port = _free_port(), _free_port()
         self.token = "demo-" + secrets.token_hex(16)
@@ -67,7 +68,7 @@ class ServiceProcess:
                    KOOPLINE_MODEL_STORE=str(store), KOOPLINE_MODEL_VERSION=version,
                    KOOPLINE_HTTP_PORT=str(self.http_port), KOOPLINE_GRPC_PORT=str(self.grpc_port),
                    KOOPLINE_API_TOKENS=self.token, KOOPLINE_ADMIN_TOKEN=self.admin,
-                   KOOPLINE_ACCESS_LOG="false")
+                   KOOPLINE_ACCESS_LOG="false", **(extra_env or {}))
         log_dir.mkdir(parents=True, exist_ok=True)
         self.log_path = log_dir / f"service-{label}.log"
         self._log = open(self.log_path, "wb")  # noqa: SIM115 - closed in stop()
@@ -104,8 +105,9 @@ class ServiceProcess:
 
 
 @contextmanager
-def running_service(label: str, version: str, store: Path, log_dir: Path):
-    svc = ServiceProcess(label, version, store, log_dir)
+def running_service(label: str, version: str, store: Path, log_dir: Path,
+                    extra_env: dict[str, str] | None = None):
+    svc = ServiceProcess(label, version, store, log_dir, extra_env)
     try:
         ready_s = svc.wait_ready()
         log.info("service %s (%s) ready in %.1f s at %s", label, version, ready_s, svc.url)

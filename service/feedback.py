@@ -8,7 +8,9 @@ Per line, stage and quality the service keeps, from the qualities gateways measu
   ±``feedback.max_correction`` (in units of the quality's validation residual std σ, or of
   the quality when the bundle records none).  b is added to the predictions of later
   products (an EWMA run-to-run controller); in the feed-forward problem that is the target
-  shifted by −b;
+  shifted by −b.  By default (``feedback.gate = drift``) only where the drift monitor finds
+  the bias significant (state not ``ok``): on a plant that matches the model a correction
+  would only feed the residuals' noise into the commands;
 - the **drift z-score** z = m_raw / (σ·sqrt(λ/(2−λ))): m_raw's size in units of its own
   standard deviation were the residuals the bundle's validation residuals (white, std σ).
   σ = the bundle's ``test_nrmse`` of the quality × the quality's training std.
@@ -42,6 +44,11 @@ class FeedbackConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     enabled: bool = Field(default=True, description="add the correction to predictions")
+    gate: Literal["drift", "always"] = Field(
+        default="drift", description="drift: correct only a quality whose drift state is not "
+        "ok (a bias the monitor finds significant; on a plant that matches the model the "
+        "correction would only add the residuals' noise to the commands); always: correct "
+        "every quality")
     lambda_: float = Field(default=0.3, gt=0, le=1, alias="lambda",
                            description="EWMA weight of the newest residual [-]")
     max_correction: float = Field(
@@ -129,13 +136,16 @@ class QualityMonitor:
                 out[q] = r
         return out
 
-    def corrections(self, line_id: str, stages: range, fb: FeedbackConfig) -> dict[str, float]:
-        """quality -> correction of the line's stages in `stages` (empty when disabled)."""
+    def corrections(self, line_id: str, stages: range, fb: FeedbackConfig, dr: DriftConfig
+                    ) -> dict[str, float]:
+        """quality -> correction of the line's stages in `stages` (empty when disabled; with
+        the drift gate, only qualities whose state is not ok)."""
         if not fb.enabled:
             return {}
         with self._lock:
             return {q: f.correction for (line, k, q), f in self._q.items()
-                    if line == line_id and k in stages and f.correction}
+                    if line == line_id and k in stages and f.correction
+                    and (fb.gate == "always" or f.state(fb, dr) != "ok")}
 
     def reports(self, line_id: str) -> list[tuple[int, str, QualityFeedback]]:
         with self._lock:

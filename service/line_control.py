@@ -190,7 +190,8 @@ class LineControl:
             base[j] = d
         lc = self.line_config(line_id)
         mon = self.monitor(model)
-        corrections = mon.corrections(line_id, range(k + 1, schema.n_stages + 1), lc.feedback)
+        corrections = mon.corrections(line_id, range(k + 1, schema.n_stages + 1), lc.feedback,
+                                      lc.drift)
         hold = False
         if lc.drift.policy == "hold" and mon.worst_state(line_id, lc.feedback, lc.drift) != "ok":
             hold = True

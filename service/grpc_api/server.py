@@ -78,7 +78,7 @@ def response_to_proto(r: MeasurementResponse):
             for j, devs in r.predicted_deviation.items()},
         solver=pb2.SolverReport(status=r.solver.status, iterations=r.solver.iterations,
                                 solve_ms=r.solver.solve_ms),
-        deadline_met=r.deadline_met, fallback=r.fallback)
+        deadline_met=r.deadline_met, fallback=r.fallback, warnings=r.warnings)
 
 
 class QualityControlServicer(pb2_grpc.QualityControlServicer):

@@ -122,6 +122,16 @@ def test_bad_operating_point_changes_nothing(line_service):
     assert r.status_code == 422 and r.json()["field"] == "values.u2"
     now = _get(svc, "/lines/default/operating-point")
     assert now["version"] == 1 and now["values"]["2"]["u2"] == 3.0
+    # the contract is in the OpenAPI document, with the strict request bodies
+    spec = httpx.get(f"{svc.url}/openapi.json", timeout=10).json()
+    ops = {(path, m): op["operationId"] for path, item in spec["paths"].items()
+           for m, op in item.items()}
+    assert ops[("/lines/{line_id}/operating-point", "put")] == "put_operating_point"
+    assert ops[("/lines/{line_id}/operating-point", "get")] == "get_operating_point"
+    assert ops[("/lines/{line_id}", "get")] == "get_line"
+    assert ops[("/products/{product_id}/stages/{k}/quality", "post")] == "post_product_quality"
+    put = spec["paths"]["/lines/{line_id}/operating-point"]["put"]
+    assert "values" in put["requestBody"]["content"]["application/json"]["schema"]["properties"]
 
 
 def test_echo_gateway_never_leaves_the_envelope(line_service):

@@ -1,0 +1,62 @@
+"""The drift monitor on the R2R plant variants, through a real `koopline serve` process with
+the shipped SDK bundle: `drifting` on every plant the model never saw (and still so while the
+correction holds the deviation), `ok` on the plant it was trained on."""
+
+from __future__ import annotations
+
+import httpx
+import pytest
+from koopline.simulator.closed_loop import ServiceSupervisor, http_poster, run_trial
+from koopline.simulator.params import R2RParams
+from koopline.simulator.scenarios import Scenario
+from koopline.simulator.steady_state import nominal_operating_point, nominal_stage_values
+from koopline.simulator.variants import PLANT_VARIANTS
+from servicekit import ADMIN, API_TOKEN, AUTH, ROOT
+
+pytestmark = [pytest.mark.e2e, pytest.mark.slow]
+
+
+@pytest.fixture(scope="module")
+def r2r_service(tmp_path_factory):
+    from servicekit import ServeProcess
+
+    tmp = tmp_path_factory.mktemp("drift")
+    svc = ServeProcess(ROOT / "model_store" / "bundles", ROOT / ".cache" / "solvers",
+                       tmp / "logs", KOOPLINE_LINE_DIR=str(tmp / "lines"),
+                       KOOPLINE_LATENCY_BUDGET_MS="50")
+    try:
+        svc.wait_ready(timeout=600)  # compiles the shipped bundle's solver if not cached
+        yield svc
+    finally:
+        svc.stop()
+
+
+@pytest.mark.parametrize("variant", list(PLANT_VARIANTS))
+def test_drift_state_on_each_plant_variant(r2r_service, variant):
+    p = R2RParams()
+    xs, _ = nominal_stage_values(p)
+    line = f"drift-{variant}"
+    r = httpx.put(f"{r2r_service.url}/lines/{line}/operating-point", headers=ADMIN, timeout=30,
+                  json={"values": {n: v for x in xs for n, v in x.items()}})
+    assert r.status_code == 200, r.text
+    post, close = http_poster(r2r_service.url, API_TOKEN, timeout_s=30.0)
+    try:
+        sup = ServiceSupervisor("sdk", post, line_id=line)
+        run_trial(p, Scenario("flat", 120.0, nominal_operating_point(p)), sup, seed=1, trial=0,
+                  variant=PLANT_VARIANTS[variant])
+    finally:
+        close()
+    assert sup.stats.errors == 0, sup.stats.error_samples
+    rep = httpx.get(f"{r2r_service.url}/lines/{line}", headers=AUTH, timeout=30).json()
+    states = {(f["stage"], f["quality"]): f for f in rep["feedback"]}
+    pitches = [states[(k, f"l{k}")] for k in (1, 2, 3)]
+    assert all(f["samples"] >= 40 for f in pitches)
+    if variant == "nominal":
+        assert rep["drift"]["state"] == "ok", pitches
+        return
+    assert rep["drift"]["state"] == "drifting", pitches
+    drifting = [f for f in pitches if f["state"] == "drifting"]
+    # the correction holds the corrected residual well below the raw one: the state stays
+    assert drifting
+    for f in drifting:
+        assert abs(f["corrected_residual"]) < 0.5 * abs(f["raw_residual"]), f

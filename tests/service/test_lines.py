@@ -1,0 +1,105 @@
+"""Line config file, the operating point registry on disk and the source order (in process)."""
+
+from __future__ import annotations
+
+import json
+import threading
+
+import pytest
+from koopline.service.errors import ServiceError
+from koopline.service.feedback import DriftConfig, FeedbackConfig, QualityFeedback
+from koopline.service.lines import (
+    LineConfig,
+    LineConfigFile,
+    OperatingPointRegistry,
+    resolve_operating_point,
+)
+from servicekit import toy_schema
+
+MEAN = {1: {"a1": 5.0, "b1": 50.0}, 2: {"u2": 5.0, "b2": 50.0}, 3: {"u3": 5.0, "b3": 50.0}}
+
+
+def test_sources_in_order_registered_config_nominal_mean(tmp_path):
+    doc = json.loads(toy_schema().model_dump_json())
+    doc["format_version"] = 2
+    doc["stages"][2]["inputs"][0]["nominal"] = 4.0  # u3
+    from koopline.model_store.schema import StageSchema
+
+    schema = StageSchema.model_validate(doc)
+    reg = OperatingPointRegistry(tmp_path)
+    rec = reg.register("l1", {"u2": 2.0}, changed_by="t")
+    r = resolve_operating_point(schema, MEAN, rec, LineConfig(operating_point={"u2": 9.0, "b2": 40.0}))
+    assert r.values[2] == {"u2": 2.0, "b2": 40.0} and r.values[3]["u3"] == 4.0
+    assert r.sources[2] == {"u2": "registered", "b2": "line_config"}
+    assert r.sources[3] == {"u3": "schema_nominal", "b3": "training_mean"}
+    assert r.warnings == []  # only non-controllable inputs come from the mean
+    r0 = resolve_operating_point(toy_schema(), MEAN, None, LineConfig())
+    assert "['u2', 'u3']" in r0.warnings[0] and "training-data mean" in r0.warnings[0]
+
+
+def test_registry_versions_are_files_created_once(tmp_path):
+    reg = OperatingPointRegistry(tmp_path, refresh_s=0.0)
+    assert reg.current("l1") is None
+    a = reg.register("l1", {"u2": 2.0}, changed_by="anna", comment="first")
+    b = reg.register("l1", {"u2": 3.0}, changed_by="ben", expected_version=1)
+    assert (a.version, b.version) == (1, 2)
+    files = sorted(p.name for p in (tmp_path / "l1" / "operating-point").iterdir())
+    assert files == ["v000001.json", "v000002.json"]  # no temporary file left behind
+    assert OperatingPointRegistry(tmp_path).current("l1").values == {"u2": 3.0}
+    with pytest.raises(ServiceError, match="has operating point version 2, not 1"):
+        reg.register("l1", {"u2": 4.0}, changed_by="x", expected_version=1)
+    assert [e["version"] for e in reg.audit("l1")] == [1, 2]
+    assert reg.audit("l1")[0]["changed_by"] == "anna"
+    # racing writers never lose a version: each gets its own number
+    out, errs = [], []
+
+    def write(i):
+        try:
+            out.append(OperatingPointRegistry(tmp_path).register("l2", {"u2": float(i)},
+                                                                  changed_by=f"w{i}").version)
+        except ServiceError as e:  # noqa: PERF203
+            errs.append(e)
+
+    ts = [threading.Thread(target=write, args=(i,)) for i in range(8)]
+    for t in ts:
+        t.start()
+    for t in ts:
+        t.join()
+    assert not errs and sorted(out) == list(range(1, 9))
+
+
+def test_line_config_file_errors_name_the_problem(tmp_path):
+    p = tmp_path / "lines.json"
+    p.write_text('{"lines": {"a": {"fallback": "panic"}}}')
+    with pytest.raises(ValueError, match=r"lines.a.fallback"):
+        LineConfigFile.load(p)
+    p.write_text('{"lines": {"a": {"operating_point": {"zz": 1.0}}}}')
+    with pytest.raises(ValueError, match=r"lines.a.operating_point.zz: no such input"):
+        LineConfigFile.load(p).check(toy_schema())
+    p.write_text('{"lines": {"a": {"operating_point": {"u2": 11.0}}}}')
+    with pytest.raises(ValueError, match=r"operating_point.u2: 11.0 u is outside the physical"):
+        LineConfigFile.load(p).check(toy_schema())
+    p.write_text('{"lines": {"a": {"max_step": {"b2": 1.0}}}}')
+    with pytest.raises(ValueError, match=r"max_step.b2: not a controllable input"):
+        LineConfigFile.load(p).check(toy_schema())
+    p.write_text('{"lines": {"*": {"fallback": "recipe"}}}')
+    assert LineConfigFile.load(p).line("any").fallback == "recipe"
+
+
+def test_correction_is_bounded_and_the_state_follows_the_raw_residual():
+    fb, dr = FeedbackConfig(max_correction=3.0), DriftConfig(min_samples=5)
+    f = QualityFeedback(sigma=1.0)
+    for _ in range(50):
+        f.observe(10.0, fb, dr)  # the plant reads 10 sigma above the model
+    assert f.correction == 3.0  # bounded
+    assert f.state(fb, dr) == "out_of_model"
+    g = QualityFeedback(sigma=1.0)
+    for _ in range(100):
+        g.observe(2.0, fb, dr)
+    assert g.correction == pytest.approx(2.0) and g.state(fb, dr) == "drifting"
+    assert abs(g.corrected) < 0.1  # the correction holds it; the raw residual still says drift
+    h = QualityFeedback(sigma=1.0)
+    for i in range(50):
+        h.observe((-1) ** i * 0.5, fb, dr)
+    assert h.state(fb, dr) == "ok"
+    assert QualityFeedback(sigma=None).z(dr) is None
