@@ -35,6 +35,11 @@ def _register_sim_bench(ss: argparse._SubParsersAction) -> None:
     r.add_argument("--trials", default="1,2,3", help="e.g. 1,3")
     r.add_argument("--echo-products", type=_positive_int, default=1000)
     r.add_argument("--duration", type=duration, default=None, help="shorten each trial [s]")
+    r.add_argument("--baseline", default=None,
+                   help="comma list of variants that also run without supervisor (default: all)")
+    r.add_argument("--test-data", default="data/r2r/test",
+                   help="dataset folder whose manifest holds the calibrated test trials "
+                   "(each run also leaves them in out/robustness-test-trials)")
     r.add_argument("--out", default="bench/results", help="results folder")
     r.set_defaults(func=_robustness)
 
@@ -54,10 +59,12 @@ def _robustness(args) -> int:
     from koopline.simulator.variants import plant_variant
 
     variants = args.variants.split(",") if args.variants else None
-    for v in variants or []:
+    baseline = args.baseline.split(",") if args.baseline else None
+    for v in (variants or []) + (baseline or []):
         plant_variant(v)  # a clear error naming the known ones
     doc = run_benchmark(args.out, variants=variants, trials=trial_list(args.trials),
-                        echo_products=args.echo_products, duration_s=args.duration)
+                        echo_products=args.echo_products, duration_s=args.duration,
+                        test_data=args.test_data, baseline_variants=baseline)
     print((Path(args.out) / "robustness.md").read_text())
     return 0 if all(t["met"] for t in doc["targets"]) else 1
 

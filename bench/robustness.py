@@ -72,7 +72,8 @@ def _excursion(setpoints, op: dict[str, float], max_delta: dict[str, float]) -> 
 def run_benchmark(out_dir: str | Path = "bench/results", *, store: str | Path | None = None,
                   variants: list[str] | None = None, trials: list[int] | None = None,
                   echo_products: int = 1000, duration_s: float | None = None,
-                  test_data: str | None = "data/r2r/test") -> dict:
+                  test_data: str | None = "data/r2r/test",
+                  baseline_variants: list[str] | None = None) -> dict:
     from koopline.simulator.closed_loop import http_poster
 
     from koopline.demo import ROOT, _bundles, running_service
@@ -81,7 +82,9 @@ def run_benchmark(out_dir: str | Path = "bench/results", *, store: str | Path | 
     store = Path(store) if store else ROOT / "model_store" / "bundles"
     version = _bundles(store)["sdk"]
     scenarios = calibrated_test_trials(p, test_data)
+    _keep_calibration(p, scenarios)
     variants = variants or list(PLANT_VARIANTS)
+    baseline = set(variants if baseline_variants is None else baseline_variants)
     trials = trials or [1, 2, 3]
     schema = r2r_schema()
     ctrl = {v.name: v for st in schema.stages for v in st.controllable}
@@ -112,9 +115,10 @@ def run_benchmark(out_dir: str | Path = "bench/results", *, store: str | Path | 
                     variant = PLANT_VARIANTS[vname]
                     for t in trials:
                         sc = scenarios[t - 1]
-                        o = run_trial(p, sc, NoSupervisor(), seed=TEST_SEED, trial=t - 1,
-                                      config=cfg, duration_s=duration_s, variant=variant)
-                        results.append(_row(t, vname, "none", False, o))
+                        if vname in baseline:
+                            o = run_trial(p, sc, NoSupervisor(), seed=TEST_SEED, trial=t - 1,
+                                          config=cfg, duration_s=duration_s, variant=variant)
+                            results.append(_row(t, vname, "none", False, o))
                         for fb in (False, True):
                             lid = f"{'fb' if fb else 'nofb'}-{vname}-{t}"
                             rec = _Recorder(post)
@@ -134,29 +138,54 @@ def run_benchmark(out_dir: str | Path = "bench/results", *, store: str | Path | 
                             results.append(row)
                             log.info("%s: max %.1f um (drift %s)", lid, row["max_dev_um"],
                                      row["drift_state"])
+                            _write(out_dir, _document(version, variants, results, duration_s,
+                                                      None, setpoints, op, max_delta, False))
                 echo = _echo(post, p, scenarios[0], echo_products)
             finally:
                 close()
-    setpoints += echo
-    doc = {
+    doc = _document(version, variants, results, duration_s, echo, setpoints + echo, op,
+                    max_delta, True, echo_products)
+    _write(out_dir, doc)
+    return doc
+
+
+def _document(version, variants, results, duration_s, echo, setpoints, op, max_delta,
+              complete: bool, products: int = 0) -> dict:
+    return {
         "benchmark": "robustness",
+        "complete": complete,
         "machine": machine_info(),
         "timestamp": timestamp(),
         "model_version": version,
         "scored_on": "the plant's true pitches (no sensor noise or offset)",
+        "duration_s": duration_s or 300.0,
         "variants": {v: PLANT_VARIANTS[v].description for v in variants},
         "trials": results,
-        "envelope": {"products": echo_products,
+        "envelope": {"products": products,
                      "max_excursion_ratio": _excursion(setpoints, op, max_delta),
-                     "echo_max_excursion_ratio": _excursion(echo, op, max_delta),
+                     "echo_max_excursion_ratio": _excursion(echo or (), op, max_delta),
                      "answers_checked": len(setpoints)},
         "targets": _targets(results),
     }
+
+
+def _write(out_dir, doc: dict) -> None:
+    """The results so far (``complete`` false until the last row and the echo run)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     (out / "robustness.json").write_text(json.dumps(doc, indent=1) + "\n")
     (out / "robustness.md").write_text(_markdown(doc))
-    return doc
+
+
+def _keep_calibration(p: R2RParams, scenarios) -> None:
+    """The calibrated test trials as a manifest ``--test-data out/robustness-test-trials``
+    reads again (calibrating takes minutes)."""
+    from dataclasses import asdict
+
+    d = Path("out") / "robustness-test-trials"
+    d.mkdir(parents=True, exist_ok=True)
+    (d / "manifest.json").write_text(json.dumps(
+        {"parameters": asdict(p), "scenarios": [s.to_dict() for s in scenarios]}) + "\n")
 
 
 def _row(trial: int, variant: str, controller: str, feedback: bool, o) -> dict:

@@ -50,7 +50,9 @@ def line_registry(tmp_path_factory):
 @pytest.fixture
 def line_service(spawn, line_registry, tmp_path):
     def make(**env):
-        svc = spawn(line_registry, KOOPLINE_LINE_DIR=str(tmp_path / "lines"), **env)
+        # a generous solve budget: these tests are about planning, not latency (loaded hosts)
+        svc = spawn(line_registry, KOOPLINE_LINE_DIR=str(tmp_path / "lines"),
+                    KOOPLINE_LATENCY_BUDGET_MS="2000", **env)
         svc.wait_ready(timeout=300)  # the first compiles the bundle's solver (loaded host)
         return svc
     return make
