@@ -147,7 +147,7 @@ def _closed_loop(args) -> int:
 
     if args.results and args.plant_variant != "nominal":
         raise ValueError("--results records the nominal plant only; robustness on the plant "
-                         "variants is 'koopline bench robustness'")
+                         "variants is 'koopline sim robustness'")
     has_service = bool(args.service or args.grpc)
     wanted = (args.controllers.split(",") if args.controllers
               else ["none", "oracle"] + (["service"] if has_service else []))
