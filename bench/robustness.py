@@ -248,7 +248,8 @@ def _targets(rows: list[dict]) -> list[dict]:
 def _markdown(doc: dict) -> str:
     lines = ["# Robustness: plant variants the model never saw", "",
              f"{doc['timestamp']}, {doc['machine'].get('cpu_model', '')}; bundle "
-             f"{doc['model_version']}; scored on {doc['scored_on']}.", "",
+             f"{doc['model_version']}; test trials of {doc['duration_s']:g} s; scored on "
+             f"{doc['scored_on']}.", "",
              "| variant | trial | none | sdk | sdk + feedback | drift (fb) |",
              "|---|---|---|---|---|---|"]
     by = {(r["plant_variant"], r["trial"], r["controller"], r["feedback"]): r for r in doc["trials"]}
