@@ -5,7 +5,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 
-.PHONY: venv test lint demo demo-full bench data services proto loadgen clean
+.PHONY: venv test lint demo demo-full bench bench-overload bench-scaling data services proto loadgen lock clean
 
 venv: $(STAMP)
 
@@ -38,8 +38,13 @@ lint: venv
 test: venv services
 	$(VENV)/bin/ruff check .
 	@bash tests/ensure_loadgen.sh $(PY); rc=$$?; \
-	  if [ $$rc -eq 0 ]; then export KOOPLINE_REQUIRE_LOADGEN=1; elif [ $$rc -ne 3 ]; then exit $$rc; fi; \
+	  if [ $$rc -eq 0 ]; then export KLTEST_REQUIRE_LOADGEN=1; elif [ $$rc -ne 3 ]; then exit $$rc; fi; \
 	  echo "$(PY) -m pytest -q"; $(PY) -m pytest -q
+
+# The repository's own targets keep their datasets in data/ (the default is the user's data
+# directory); `make bench` retrains into the shipped bundles' folder and serves from it.
+demo demo-full bench: export KOOPLINE_DATASETS := $(CURDIR)/data
+bench: export KOOPLINE_MODEL_STORE := $(CURDIR)/model_store/bundles
 
 # The main job: the closed loop of simulator <-> service on the shipped reference bundle.
 demo: venv
@@ -60,12 +65,35 @@ BENCH_TOKENS := KOOPLINE_API_TOKENS=bench-$$($(PY) -c "import secrets; print(sec
 bench: venv services data loadgen
 	$(PY) -m koopline sim bench
 	$(PY) -m koopline model train-reference
-	$(PY) -m koopline model evaluate
+	$(PY) -m koopline model evaluate --preset r2r --train data/r2r/train --test data/r2r/test
 	$(PY) -m koopline controller bench -n 1000
 	$(BENCH_TOKENS) KOOPLINE_ACCESS_LOG=false $(PY) -m koopline loadtest --spawn --rate 300 --duration 60 --grpc-client native --out bench/results/service.json
 	$(PY) -m koopline loadtest --floor --rate 300 --duration 60 --grpc 127.0.0.1:50061 --out bench/results/grpc_floor.json
+	@$(MAKE) --no-print-directory bench-overload bench-scaling
 	$(PY) -m koopline demo --results --out out/bench-closed-loop
+	DEPLOY_RESULTS_DIR=bench/results $(PY) -m pytest -q -p no:cacheprovider tests/deploy/test_podman.py
 	-$(PY) ../shared/tools/check_results.py
+
+# The overload benchmark (saturation per protocol, 30 s at twice it, then normal load) and
+# the scaling one (solve time by line size, bytes per stored product); time themselves too.
+bench-overload: venv
+	$(BENCH_TOKENS) KOOPLINE_ACCESS_LOG=false $(PY) -m koopline loadtest --overload --spawn --rate 300 --out bench/results/overload.json
+
+bench-scaling: venv
+	$(PY) -m koopline controller scaling --out bench/results/scaling.json
+
+# The lock files of the images (deploy/Dockerfile installs them with --require-hashes):
+# serve = koopline[service], build = the wheel's build requirements, train = koopline[train]
+# with torch's CPU build.  Existing pins are kept; `make lock LOCK_UPGRADE=--upgrade` moves them.
+LOCK_ARGS := --generate-hashes --python-version 3.11 --python-platform x86_64-manylinux_2_28 \
+  --no-config --index-url https://pypi.org/simple --custom-compile-command "make lock"
+LOCK_TORCH ?= --extra-index-url https://download.pytorch.org/whl/cpu --index-strategy unsafe-best-match
+lock: venv
+	$(PY) -m pip install -q uv
+	$(VENV)/bin/uv pip compile pyproject.toml --extra service $(LOCK_ARGS) $(LOCK_UPGRADE) -o requirements/serve.lock
+	$(VENV)/bin/uv pip compile requirements/build.in $(LOCK_ARGS) $(LOCK_UPGRADE) -o requirements/build.lock
+	$(VENV)/bin/uv pip compile pyproject.toml --extra train --override requirements/train-overrides.txt \
+	  $(LOCK_ARGS) $(LOCK_TORCH) $(LOCK_UPGRADE) -o requirements/train.lock
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .ruff_cache

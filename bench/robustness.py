@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import logging
+import secrets
 import tempfile
 import time
 from pathlib import Path
@@ -70,17 +71,19 @@ def _excursion(setpoints, op: dict[str, float], max_delta: dict[str, float]) -> 
 
 
 def run_benchmark(out_dir: str | Path = "bench/results", *, store: str | Path | None = None,
+                  shipped: bool = True,
                   variants: list[str] | None = None, trials: list[int] | None = None,
                   echo_products: int = 1000, duration_s: float | None = None,
                   test_data: str | None = "data/r2r/test",
                   baseline_variants: list[str] | None = None) -> dict:
     from koopline.simulator.closed_loop import http_poster
 
-    from koopline.demo import ROOT, _bundles, running_service
+    from koopline.demo import ROOT, _bundles
+    from koopline.serve_process import ServeProcess
 
     p = R2RParams()
     store = Path(store) if store else ROOT / "model_store" / "bundles"
-    version = _bundles(store)["sdk"]
+    version = _bundles(store, shipped)["sdk"]
     scenarios = calibrated_test_trials(p, test_data)
     _keep_calibration(p, scenarios)
     variants = variants or list(PLANT_VARIANTS)
@@ -99,17 +102,22 @@ def run_benchmark(out_dir: str | Path = "bench/results", *, store: str | Path | 
     with tempfile.TemporaryDirectory() as tmp:
         conf = Path(tmp) / "lines.json"
         conf.write_text(json.dumps(_line_config(rows_fb + ["echo"], rows_nofb)))
-        env = {"KOOPLINE_LINE_DIR": str(Path(tmp) / "lines"), "KOOPLINE_LINE_CONFIG": str(conf),
-               "KOOPLINE_LATENCY_BUDGET_MS": "50"}
-        with running_service("robustness", version, store, Path(tmp) / "logs", env) as svc:
-            admin = {"Authorization": f"Bearer {svc.admin}"}
-            auth = {"Authorization": f"Bearer {svc.token}"}
+        token, admin_token = "bench-" + secrets.token_hex(16), "admin-" + secrets.token_hex(16)
+        with ServeProcess({"model_store": store, "model_version": version, "api_tokens": [token],
+                           "admin_token": admin_token, "access_log": False,
+                           "shipped_bundles": shipped, "line_dir": Path(tmp) / "lines",
+                           "line_config": conf,
+                           "latency_budget_ms": 50},
+                          log_path=Path(tmp) / "logs" / "service-robustness.log") as svc:
+            svc.wait_ready()
+            admin = {"Authorization": f"Bearer {admin_token}"}
+            auth = {"Authorization": f"Bearer {token}"}
             for lid in [*rows_fb, *rows_nofb, "echo"]:
                 r = httpx.put(f"{svc.url}/lines/{lid}/operating-point", headers=admin,
                               json={"values": recipe, "changed_by": "bench-robustness",
                                     "comment": "the plant's nominal recipe"}, timeout=30)
                 r.raise_for_status()
-            post, close = http_poster(svc.url, svc.token, timeout_s=30.0)
+            post, close = http_poster(svc.url, token, timeout_s=30.0)
             try:
                 for vname in variants:
                     variant = PLANT_VARIANTS[vname]

@@ -86,7 +86,7 @@ class SDKConfig(BaseModel):
     threads: int | None = Field(
         default=1, ge=1, description="torch CPU threads; 1 is fastest for these small networks "
         "(more threads only add contention); None: torch's default")
-    progress: bool = True
+    progress: bool | None = None  # None: a bar only on a terminal
 
     @model_validator(mode="after")
     def _positive_dims(self) -> SDKConfig:
@@ -347,6 +347,7 @@ class SDKRegressor:
         return self
 
     def _train_phase(self, Xn, Yn, tr, val, params, label, rng) -> None:
+        from koopline.model_store.settings import progress_disable
         from tqdm.auto import tqdm
 
         c, net, d = self.config, self.net_, self._dims
@@ -362,7 +363,7 @@ class SDKRegressor:
         xv = [x[val] for x in Xn]
         yv = [y[val] for y in Yn]
         best, best_state, since = float("inf"), None, 0
-        bar = tqdm(range(c.max_epochs), desc=f"SDK {label}", disable=not c.progress, leave=False,
+        bar = tqdm(range(c.max_epochs), desc=f"SDK {label}", disable=progress_disable(c.progress), leave=False,
                    mininterval=0.5)
         for epoch in bar:
             net.train()
@@ -525,15 +526,20 @@ class SDKRegressor:
 
 def export_bundle(model: SDKRegressor, dest, *, data_fingerprint: str = "", metrics: dict | None = None,
                   version: str | None = None, nominal_inputs: list[dict[str, float]] | None = None,
-                  input_coupling: list[dict[str, dict[str, float]]] | None = None):
+                  input_coupling: list[dict[str, dict[str, float]]] | None = None,
+                  recipe: dict | None = None):
     """Write `model` as a bundle of kind ``sdk``: the mean path plus the full torch state
-    (``sdk_state.npz``) so the model can be reloaded for analysis or retraining."""
+    (``sdk_state.npz``) so the model can be reloaded for analysis or retraining.  `recipe`
+    (``{"preset": name, "settings": {...}}``, see model_store.training) goes into the
+    manifest's ``training.recipe``."""
     from koopline.model_store.bundle import write_bundle
 
     model._require_fitted()
     training = {"config": model.config.model_dump(), "epochs": len(model.history_),
                 "best_epoch": model.best_epoch_, "fit_seconds": model.fit_seconds_,
                 "final": model.history_[-1] if model.history_ else None}
+    if recipe is not None:
+        training["recipe"] = recipe
     return write_bundle(dest, schema=model.schema, mean_path=model.to_mean_path(), kind=model.kind,
                         nominal_inputs=nominal_inputs, training=training,
                         data_fingerprint=data_fingerprint, metrics=metrics,

@@ -41,6 +41,7 @@ __all__ = [
     "SolverReport",
     "SolverStatus",
     "StageRecord",
+    "StateHealth",
 ]
 
 #: product and line ids: printable, no spaces or slashes (they appear in URL paths)
@@ -124,6 +125,9 @@ class MeasurementResponse(_Wire):
         description="the solve failed or timed out: the commands hold the planning base "
         "clipped into the envelope (ΔX = 0 where it was inside), or return to the line's "
         "operating point where the line is configured so (fallback = recipe)")
+    advisory: bool = Field(
+        default=False, description="the line runs in advisory mode (KOOPLINE_ADVISORY_LINES): "
+        "the commands are recommendations for an operator, not to be applied by the gateway")
     warnings: list[str] = Field(
         default_factory=list, description="what was flagged: values outside the envelope "
         "that were clipped for planning, a drift hold, a step limit that yielded")
@@ -199,10 +203,26 @@ class ActivationResponse(_Wire):
     warm_s: float = Field(description="seconds spent loading and warming the solver")
 
 
+class StateHealth(_Wire):
+    """The product state store as the last background check found it (never waited on)."""
+
+    backend: str = Field(description="'memory' or 'redis'")
+    up: bool = Field(description="the store answered its last check")
+    checked_s_ago: float | None = Field(
+        default=None, description="seconds since that check (None: checked on every call)")
+    state_lost: int = Field(
+        default=0, description="times the store was found to have lost its contents (a new "
+        "store epoch: e.g. Redis restarted without persistence)")
+    state_lost_s_ago: float | None = Field(
+        default=None, description="seconds since the last such loss; within a TTL of it, "
+        "products missing from the store get 409 state_lost")
+
+
 class ReadinessResponse(_Wire):
     ready: bool
     model_version: str | None = None
     reason: str | None = None
+    state: StateHealth | None = Field(default=None, description="the state store's health")
 
 
 # --- the line: operating point, envelope, feedback, drift (plant-floor.md §1-3) --------------

@@ -216,7 +216,8 @@ class LineControl:
                 else:
                     sp = c.setpoint
                 sp = min(max(sp, lo), hi)  # never outside, even by rounding
-                out[j][name] = Command(delta=sp - x0, setpoint=sp)
+                # the solver's own command where it stands (its ΔX exactly, not re-derived)
+                out[j][name] = c if sp == c.setpoint else Command(delta=sp - x0, setpoint=sp)
         return out
 
     def committed(self, line_id: str, clips: list[tuple[int, str, str]],
