@@ -20,6 +20,7 @@ def build_parser() -> argparse.ArgumentParser:
     import koopline.demo as koopline_demo
     import koopline.shadow as koopline_shadow
     from koopline.bench import cli as bench_cli
+    from koopline.gateway import cli as gateway_cli
     from koopline.model_store import cli as model_cli
     from koopline.model_store import line_cli
     from koopline.service import cli as service_cli
@@ -35,6 +36,7 @@ def build_parser() -> argparse.ArgumentParser:
     model_cli.register(sub)
     line_cli.register(sub)
     service_cli.register(sub)
+    gateway_cli.register(sub)
     bench_cli.register(sub, sim_group)
     koopline_demo.register(sub)
     koopline_shadow.register(sub)
