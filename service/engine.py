@@ -22,19 +22,32 @@ import logging
 import math
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from koopline.model_store.bundle import Bundle, BundleError
 from koopline.model_store.registry import Registry
-from koopline.model_store.schema import StageSchema
-from koopline.service.contracts import MeasurementRequest, MeasurementResponse
+from koopline.model_store.schema import StageSchema, ValueRejected
+from koopline.service.contracts import (
+    MeasurementRequest,
+    MeasurementResponse,
+    QualityPostRequest,
+    QualityPostResponse,
+)
 from koopline.service.controller import ControllerConfig, FeedforwardController
 from koopline.service.errors import ServiceError
+from koopline.service.line_control import LineControl
 from koopline.service.metrics import ServiceMetrics
-from koopline.service.plan import PostResult, admit, check_idempotency_key, plan_post
-from koopline.service.state import ProductState, StateStore, StateStoreError
+from koopline.service.plan import (
+    PostResult,
+    admit,
+    check_idempotency_key,
+    plan_post,
+    rejected_value,
+)
+from koopline.service.state import Commit, ProductState, StateStore, StateStoreError
 
 __all__ = [
     "ControlEngine",
@@ -116,8 +129,12 @@ class ModelSlot:
     def __init__(self, registry: Registry, *, latency_budget_s: float,
                  controller_config_path: Path | None = None,
                  solver_cache: Path | None = None,
-                 metrics: ServiceMetrics | None = None) -> None:
+                 metrics: ServiceMetrics | None = None,
+                 accept_schema: Callable[[StageSchema], None] | None = None) -> None:
         self.registry = registry
+        self.accept_schema = accept_schema
+        """raises ValueError if the deployment's configuration does not fit a schema (the
+        line config file names an input it lacks)"""
         self.latency_budget_s = latency_budget_s
         self.controller_config_path = controller_config_path
         self.solver_cache = solver_cache  # where the config file names none
@@ -173,6 +190,12 @@ class ModelSlot:
                     bundle = self.registry.verify(version)
                 except BundleError as e:
                     raise ServiceError(409, "bundle_refused", str(e), field="version") from None
+                if self.accept_schema is not None:
+                    try:
+                        self.accept_schema(bundle.schema)
+                    except ValueError as e:
+                        raise ServiceError(409, "bundle_refused", f"bundle {version}: {e}",
+                                           field="version") from None
                 if old is not None and _layout(old.schema) != _layout(bundle.schema):
                     raise ServiceError(
                         409, "incompatible_schema",
@@ -245,10 +268,12 @@ class ControlEngine:
     """Stage posts and product look-ups over a model slot and a state store (thread-safe)."""
 
     def __init__(self, slot: ModelSlot, store: StateStore, metrics: ServiceMetrics, *,
-                 lines: list[str] | None = None, advisory_lines: list[str] | None = None) -> None:
+                 line_control: LineControl | None = None, lines: list[str] | None = None,
+                 advisory_lines: list[str] | None = None) -> None:
         self.slot = slot
         self.store = store
         self.metrics = metrics
+        self.line_control = line_control
         self._lines = set(lines) if lines else None
         self._advisory = frozenset(advisory_lines or ())
 
@@ -300,10 +325,15 @@ class ControlEngine:
                 plan = plan_post(model, post, state, rev,
                                  line_settings=lambda: self.store.line_settings(line),
                                  deadline_s=self.slot.latency_budget_s,
-                                 advisory=line in self._advisory)
+                                 advisory=line in self._advisory, line_control=self.line_control)
                 if self.store.commit(plan.commit):
                     self._record_metrics(k, plan.result.response)
                     self._record_measured(model.schema, k, req.quality or {}, plan.commit.state)
+                    if self.line_control is not None:
+                        self.line_control.committed(line, plan.clips,
+                                                    plan.result.response.commands)
+                        self.line_control.observe(line, model, k, req.quality or {},
+                                                  plan.commit.state.stages[-1].predicted_quality)
                     return plan.result
             raise ServiceError(409, "concurrent_update",
                                f"product {pid!r} was updated concurrently; retry",
@@ -341,6 +371,70 @@ class ControlEngine:
             for q, dev in qs.items():
                 m.child(m.predicted_deviation, str(j), q, "without").set(dev.without)
                 m.child(m.predicted_deviation, str(j), q, "with").set(dev.with_)
+
+    # --- POST /products/{id}/stages/{k}/quality ---------------------------------------------
+    def post_quality(self, product_id: str, k: int, req: QualityPostRequest) -> QualityPostResponse:
+        """Qualities of stage k measured after the stage post (a sensor downstream): stored
+        with the product's stage record and fed back; raises ServiceError (nothing stored)."""
+        model = self.slot.require()
+        schema = model.schema
+        if not 1 <= k <= schema.n_stages:
+            raise ServiceError(404, "unknown_stage", f"stage {k} does not exist: line "
+                               f"{schema.line!r} has stages 1..{schema.n_stages}", field="k",
+                               stage=k)
+        self.require_line(req.line_id)
+        try:
+            schema.values(k, req.quality, kind="quality", exact=False)
+        except ValueRejected as e:
+            raise rejected_value(e, "quality", "quality") from None
+        try:
+            for _ in range(_MAX_COMMIT_TRIES):
+                state, rev = self.store.load(req.line_id, product_id)
+                if state is None:
+                    raise ServiceError(404, "unknown_product",
+                                       f"no state for product {product_id!r} on line "
+                                       f"{req.line_id!r} (never posted, or expired)",
+                                       field="product_id")
+                if state.last_stage < k:
+                    raise ServiceError(409, "missing_stage",
+                                       f"product {product_id!r}: stage {k} is not recorded yet "
+                                       f"(last recorded stage {state.last_stage}): post its "
+                                       "measurements first", field="k", stage=k,
+                                       expected_stage=state.last_stage + 1)
+                rec = state.stages[k - 1]
+                again = sorted(set(req.quality) & set(rec.quality))
+                if again:
+                    raise ServiceError(409, "quality_already_recorded",
+                                       f"product {product_id!r} stage {k}: {again} already "
+                                       "measured", field=f"quality.{again[0]}", stage=k)
+                new_rec = rec.model_copy(update={"quality": {**rec.quality, **req.quality}})
+                stages = [*state.stages[:k - 1], new_rec, *state.stages[k:]]
+                new_state = state.model_copy(update={"stages": stages})
+                commit = Commit(state=new_state, expected_rev=rev, stage=k, stage_inputs=None,
+                                complete=state.last_stage >= schema.n_stages)
+                if self.store.commit(commit):
+                    break
+            else:
+                raise ServiceError(409, "concurrent_update",
+                                   f"product {product_id!r} was updated concurrently; retry",
+                                   field="product_id", stage=k)
+        except StateStoreError as e:
+            raise ServiceError(503, "state_unavailable", str(e)) from None
+        residual = {q: v - rec.predicted_quality[q] for q, v in req.quality.items()
+                    if q in rec.predicted_quality}
+        if self.line_control is not None and rec.model_version == model.version:
+            # (another model's residuals say nothing)
+            self.line_control.observe(req.line_id, model, k, dict(req.quality),
+                                      rec.predicted_quality)
+        self._record_measured(schema, k, dict(req.quality), new_state)
+        return QualityPostResponse(product_id=product_id, line_id=req.line_id, stage=k,
+                                   residual=residual)
+
+    def require_line(self, line_id: str) -> None:
+        if self._lines is not None and line_id not in self._lines:
+            raise ServiceError(404, "unknown_line",
+                               f"line_id {line_id!r} is not a line served here; lines: "
+                               f"{sorted(self._lines or ())}", field="line_id")
 
     # --- GET /products/{id} -------------------------------------------------------------
     def product(self, line_id: str, product_id: str) -> ProductState:

@@ -101,6 +101,20 @@ class ServiceMetrics:
         self.state_lost = Counter(
             "koopline_state_lost_total", "Times the state store was found to have lost its "
             "contents (a new store epoch: e.g. Redis restarted without persistence)", registry=r)
+        self.envelope_clips = Counter(
+            "koopline_envelope_clips_total", "Values outside the envelope (measurements, "
+            "downstream_nominal, the line's latest readings) recorded and clipped for planning",
+            ["stage", "input", "source"], registry=r)
+        self.drift_z = Gauge(
+            "koopline_drift_z", "Drift z-score of a quality: EWMA of measured - predicted "
+            "(before correction) over its std under the bundle's validation residuals",
+            ["line", "stage", "quality"], registry=r)
+        self.drift_state = Gauge(
+            "koopline_drift_state", "Drift state of a quality: 0 ok, 1 drifting, 2 out_of_model",
+            ["line", "stage", "quality"], registry=r)
+        self.feedback_correction = Gauge(
+            "koopline_feedback_correction", "Bias correction added to a quality's predictions, "
+            "in the quality's unit", ["line", "stage", "quality"], registry=r)
 
         self._children: dict[tuple, object] = {}
 

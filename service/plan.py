@@ -23,7 +23,7 @@ import hashlib
 import json
 import math
 from collections.abc import Callable, Collection, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -42,8 +42,10 @@ from koopline.service.state import Commit, IdempotencyRecord, ProductState
 if TYPE_CHECKING:
     from koopline.service.controller import FeedforwardResult
     from koopline.service.engine import ServedModel
+    from koopline.service.line_control import LineControl
 
-__all__ = ["PostPlan", "PostResult", "StagePost", "admit", "check_idempotency_key", "plan_post"]
+__all__ = ["PostPlan", "PostResult", "StagePost", "admit", "check_idempotency_key", "plan_post",
+           "rejected_value"]
 
 _IDEM_PATTERN_CHARS = set(map(chr, range(0x21, 0x7F))) - {"|"}
 _NO_SOLVE = SolverReport(status="none", iterations=0, solve_ms=0.0)
@@ -116,7 +118,7 @@ def request_fingerprint(k: int, req: MeasurementRequest) -> str:
     return hashlib.sha256(f"{k}|{text}".encode()).hexdigest()
 
 
-def _rejected(e: ValueRejected, where: str, what: str) -> ServiceError:
+def rejected_value(e: ValueRejected, where: str, what: str) -> ServiceError:
     """The 422 of a value :meth:`StageSchema.values` refused, for request field `where`."""
     if e.reason == "unknown":
         return ServiceError(422, f"unknown_{what}", f"{where}.{e.name}: {e}",
@@ -151,12 +153,12 @@ def admit(schema: StageSchema, k: int, req: MeasurementRequest, idempotency_key:
     try:
         x = schema.values(k, req.measurements)
     except ValueRejected as e:
-        raise _rejected(e, "measurements", "measurement") from None
+        raise rejected_value(e, "measurements", "measurement") from None
     if req.quality:
         try:
             schema.values(k, req.quality, kind="quality", exact=False)
         except ValueRejected as e:
-            raise _rejected(e, "quality", "quality") from None
+            raise rejected_value(e, "quality", "quality") from None
     planned: dict[int, np.ndarray] = {}
     for j, values in (req.downstream_nominal or {}).items():
         if not k < j <= n:
@@ -167,7 +169,7 @@ def admit(schema: StageSchema, k: int, req: MeasurementRequest, idempotency_key:
         try:
             planned[j] = schema.values(j, values, exact=False)
         except ValueRejected as e:
-            raise _rejected(e, f"downstream_nominal.{j}", "input") from None
+            raise rejected_value(e, f"downstream_nominal.{j}", "input") from None
     return StagePost(k, req, x, planned, key, fp)
 
 
@@ -178,22 +180,29 @@ def admit(schema: StageSchema, k: int, req: MeasurementRequest, idempotency_key:
 @dataclass(frozen=True, eq=False)
 class PostPlan:
     """What one post answers and stores: ``commit`` (the new state, for the store's
-    compare-and-set) and ``result`` (the answer, once committed)."""
+    compare-and-set) and ``result`` (the answer, once committed); ``clips``: (stage, input,
+    source) of every value clipped into the line's envelope (counted once committed)."""
 
     commit: Commit
     result: PostResult
+    clips: list[tuple[int, str, str]] = field(default_factory=list)
 
 
 def plan_post(model: ServedModel, post: StagePost, state: ProductState | None, rev: int, *,
               line_settings: Callable[[], Mapping[int, Mapping[str, float]]],
               deadline_s: float, now: _dt.datetime | None = None,
-              advisory: bool = False) -> PostPlan:
+              advisory: bool = False, line_control: LineControl | None = None) -> PostPlan:
     """The answer to `post` for a product in `state` (revision `rev`) under `model`.
 
     ``line_settings`` reads the line's latest measured inputs (called only when downstream
     stages are planned); ``deadline_s``: the solve's wall-time budget; ``now``: the stage
     time when the request has none (default: the clock); ``advisory``: the line runs in
-    advisory mode (the answer says so; nothing else changes).  Writes nothing.  Raises
+    advisory mode (the answer says so; nothing else changes); ``line_control``: the line's
+    operating point, envelope and feedback (:mod:`~koopline.service.line_control`): the
+    downstream settings are based on the operating point and clipped into the envelope, the
+    solve is boxed by it and its targets corrected, the commands finished inside it, and
+    what was clipped is flagged in ``warnings`` (None: the bundle's nominal settings and the
+    schema's bounds only).  Writes nothing.  Raises
     :class:`ServiceError` 409 (``missing_stage``, ``product_complete``,
     ``stage_already_recorded``, ``replay_out_of_range``).
     """
@@ -222,15 +231,32 @@ def plan_post(model: ServedModel, post: StagePost, state: ProductState | None, r
     tracked.update(measured)
     ts = req.timestamp or now or _dt.datetime.now(_dt.UTC)
 
+    warnings: list[str] = []
+    clips: list[tuple[int, str, str]] = []
+    if line_control is not None:
+        warnings, clips = line_control.check_measurements(model, k, req.measurements)
     if k < n:
         previous = None
         if stages:  # this product's plan from its last stage
             previous = {j: {name: c.delta for name, c in cmds.items()}
                         for j, cmds in stages[-1].commands.items() if j > k} or None
-        res = model.controller.solve_planned(
-            k, h, _downstream_nominal(model, post, line_settings()), tracked,
-            previous=previous, deadline_s=deadline_s)
-        commands, deviation = _wire_commands(res)
+        if line_control is None:
+            res = model.controller.solve_planned(
+                k, h, _downstream_nominal(model, post, line_settings()), tracked,
+                previous=previous, deadline_s=deadline_s)
+            commands, deviation = _wire_commands(res)
+        else:
+            lp = line_control.plan(req.line_id, model, k, req.downstream_nominal or {},
+                                   line_settings())
+            warnings += lp.warnings
+            clips += lp.clips
+            base = {j: np.array([lp.base[j][name] for name in schema.stage(j).input_names],
+                                dtype=float) for j in range(k + 1, n + 1)}
+            res = model.controller.solve_planned(
+                k, h, base, tracked, previous=previous, deadline_s=deadline_s, box=lp.box,
+                corrections=lp.corrections)
+            commands, deviation = _wire_commands(res)
+            commands = line_control.finish(req.line_id, lp, commands, res.fallback)
         solver = SolverReport(status=res.status, iterations=res.iterations,
                               solve_ms=res.solve_s * 1e3)
         deadline_met, fallback = res.deadline_met, res.fallback
@@ -241,7 +267,7 @@ def plan_post(model: ServedModel, post: StagePost, state: ProductState | None, r
     resp = MeasurementResponse(
         product_id=req.product_id, line_id=req.line_id, stage=k, model_version=model.version,
         timestamp=ts, commands=commands, predicted_deviation=deviation, solver=solver,
-        deadline_met=deadline_met, fallback=fallback, advisory=advisory)
+        deadline_met=deadline_met, fallback=fallback, advisory=advisory, warnings=warnings)
     result = PostResult(resp, None, False)
     record = StageRecord(
         stage=k, timestamp=ts, model_version=model.version, measurements=req.measurements,
@@ -255,7 +281,7 @@ def plan_post(model: ServedModel, post: StagePost, state: ProductState | None, r
                     idempotency_key=key,
                     idempotency=IdempotencyRecord(post.fingerprint, result.body)
                     if key is not None else None, complete=k == n)
-    return PostPlan(commit, result)
+    return PostPlan(commit, result, clips)
 
 
 def _check_order(state: ProductState | None, k: int, n: int, pid: str) -> None:

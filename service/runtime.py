@@ -25,6 +25,8 @@ from koopline.service.contracts import (
 )
 from koopline.service.engine import ControlEngine, ModelSlot, ServedModel
 from koopline.service.errors import ServiceError
+from koopline.service.line_control import LineControl
+from koopline.service.lines import LineConfigFile, OperatingPointRegistry
 from koopline.service.metrics import ServiceMetrics
 from koopline.service.settings import ServiceSettings
 from koopline.service.state import StateStoreError, make_store
@@ -76,12 +78,19 @@ class ServiceRuntime:
             (lambda: self._store_products) if self.store.remote else self.store.n_products)
         registry = Registry(settings.model_store,
                             shipped=SHIPPED_ROOT if settings.shipped_bundles else None)
+        self.line_config = LineConfigFile.load(settings.line_config)
         self.slot = ModelSlot(registry, latency_budget_s=settings.latency_budget_ms / 1e3,
                               controller_config_path=settings.controller_config,
                               solver_cache=settings.solver_cache,
-                              metrics=self.metrics)
-        self.engine = ControlEngine(self.slot, self.store, self.metrics, lines=settings.lines,
-                                    advisory_lines=settings.advisory_lines)
+                              metrics=self.metrics, accept_schema=self.line_config.check)
+        line_dir = settings.line_dir or self.slot.registry.root / "lines"
+        self.line_registry = OperatingPointRegistry(
+            line_dir, redis_url=settings.redis_url if settings.state_backend == "redis" else None,
+            namespace=settings.state_namespace, refresh_s=settings.line_refresh_s)
+        self.line_control = LineControl(self.line_registry, self.line_config, self.metrics)
+        self.engine = ControlEngine(self.slot, self.store, self.metrics,
+                                    line_control=self.line_control,
+                                    lines=settings.lines, advisory_lines=settings.advisory_lines)
         self.offload = settings.offload == "always" or (
             settings.offload == "auto" and settings.state_backend != "memory")
         self.draining = False
@@ -179,6 +188,8 @@ class ServiceRuntime:
                 self.slot.last_error = "model load failed (see the log)"
                 self._notify()
                 return
+            for line_id in sorted({"default", *self.line_config.lines} - {"*"}):
+                self.line_control.resolved(line_id, m)  # a training-mean recipe: WARNING
             _freeze_heap()
             self.ready_at = time.monotonic()
             log.info("ready", extra={"model_version": m.version,
@@ -201,6 +212,7 @@ class ServiceRuntime:
         self._stop_monitor.set()
         if self._monitor is not None:
             self._monitor.join(5.0)
+        self.line_registry.close()
         self.store.close()
 
     # --- models ----------------------------------------------------------------------

@@ -272,7 +272,9 @@ class FeedforwardController:
     # --- solve -------------------------------------------------------------------------------
     def solve(self, k: int, h_k: np.ndarray, *, nominal: StageValues | None = None,
               tracked: dict[str, float] | None = None, previous: StageValues | None = None,
-              deadline_s: float | None = None, solver: str | None = None) -> FeedforwardResult:
+              deadline_s: float | None = None, solver: str | None = None,
+              box: dict[int, dict[str, tuple[float, float]]] | None = None,
+              corrections: dict[str, float] | None = None) -> FeedforwardResult:
         """Plan ΔX for the downstream stages of a product that has passed stage k (1-based).
 
         ``h_k``: its latent mean after stage k.  ``nominal``: planned settings of downstream
@@ -281,7 +283,10 @@ class FeedforwardController:
         qualities at stages ≤ k (e.g. {"l1": ...}, physical units; a stage-k one is
         predicted from h_k if absent).  ``previous``: the last commanded ΔX per stage (for
         rate limits).  ``deadline_s``: wall-time budget (default: the config's).  ``solver``
-        overrides the config's (``fast`` | ``ipopt`` | ``ipopt_compiled``).
+        overrides the config's (``fast`` | ``ipopt`` | ``ipopt_compiled``).  ``box``: absolute
+        set-point limits per stage and controllable input (the line's envelope), intersected
+        with the schema's; ``corrections``: per downstream quality, a bias added to the
+        model's prediction (measured-quality feedback: the target shifts by −bias).
         Bad arguments raise ValueError naming the field; solver trouble never raises.
         """
         t0 = time.perf_counter()
@@ -290,19 +295,22 @@ class FeedforwardController:
                              f"latent state of stage {k}")
         pr = self.problems.get(k)
         nom = self._nominal_for(pr, nominal) if pr is not None else None
-        return self._solve(k, h_k, nom, tracked, previous, deadline, solver, t0)
+        return self._solve(k, h_k, nom, tracked, previous, deadline, solver, t0, box, corrections)
 
     def solve_planned(self, k: int, h_k: np.ndarray, nominal: Mapping[int, np.ndarray],
                       tracked: Mapping[str, float], *, previous: StageValues | None = None,
-                      deadline_s: float | None = None) -> FeedforwardResult:
+                      deadline_s: float | None = None,
+                      box: Mapping[int, Mapping[str, tuple[float, float]]] | None = None,
+                      corrections: Mapping[str, float] | None = None) -> FeedforwardResult:
         """:meth:`solve` for a caller that holds checked values (the service), with the
         config's solver: ``h_k`` this model's finite latent after stage k; ``nominal`` every
         downstream stage's complete input vector (schema order and units, checked against
-        the schema); only ``tracked`` is checked here."""
+        the schema); only ``tracked`` is checked here.  ``box``, ``corrections``: as in
+        :meth:`solve`."""
         t0 = time.perf_counter()
         deadline, solver = self._solve_args(k, deadline_s, None)
         return self._solve(k, h_k, nominal if k < self.n_stages else None, tracked, previous,
-                           deadline, solver, t0)
+                           deadline, solver, t0, box, corrections)
 
     def _solve_args(self, k: int, deadline_s: float | None, solver: str | None) -> tuple[float, str]:
         deadline = self.config.deadline_s if deadline_s is None else float(deadline_s)
@@ -316,13 +324,15 @@ class FeedforwardController:
 
     def _solve(self, k: int, h_k: np.ndarray, nom: Mapping[int, np.ndarray] | None,
                tracked: Mapping[str, float] | None, previous: StageValues | None,
-               deadline: float, solver: str, t0: float) -> FeedforwardResult:
+               deadline: float, solver: str, t0: float,
+               box: Mapping[int, Mapping[str, tuple[float, float]]] | None = None,
+               corrections: Mapping[str, float] | None = None) -> FeedforwardResult:
         if k == self.n_stages:  # nothing downstream
             elapsed = time.perf_counter() - t0
             return FeedforwardResult(k, "optimal", False, elapsed <= deadline, 0, elapsed, 0.0,
                                      solver=solver, message="no decision variables downstream")
         pr = self.problems[k]
-        p = self._parameters(pr, h_k, nom, tracked)
+        p = self._parameters(pr, h_k, nom, tracked, corrections)
         if self.build_info is None:  # a cold controller: its one-time build is no part of
             tb = time.perf_counter()  # the solve's time or deadline
             self.build()
@@ -335,6 +345,11 @@ class FeedforwardController:
                                      pr, _EMPTY, _EMPTY, d, d, solver,
                                      "no decision variables downstream")
         lo_d, hi_d = pr.delta_bounds(nom, previous)
+        for i, d in enumerate(pr.decisions):
+            lim = (box or {}).get(d.stage, {}).get(d.name)
+            if lim is not None:
+                x0 = nom[d.stage][d.index]
+                lo_d[i], hi_d[i] = max(lo_d[i], lim[0] - x0), min(hi_d[i], lim[1] - x0)
         s = pr.scales
         zero = np.zeros(pr.n_z)
         t_end = t0 + deadline
@@ -408,7 +423,8 @@ class FeedforwardController:
         return out
 
     def _parameters(self, pr: FeedforwardProblem, h_k: np.ndarray, nom: Mapping[int, np.ndarray],
-                    tracked: Mapping[str, float] | None) -> np.ndarray:
+                    tracked: Mapping[str, float] | None,
+                    corrections: Mapping[str, float] | None = None) -> np.ndarray:
         tracked = tracked or {}
         for n, v in tracked.items():
             if n not in self._targets:
@@ -431,6 +447,8 @@ class FeedforwardController:
                     raise ValueError(
                         f"tracked: the value of {name!r} (stage {qt.tracked_stage}) is needed as the "
                         f"target of {qt.name!r}")
+        for j, qt in enumerate(pr.qualities):  # prediction + bias = target
+            tau[j] -= (corrections or {}).get(qt.name, 0.0)
         q, r = self._weights[pr.k]
         return pr.pack(h_k, [nom[ls] for ls in pr.stages], tau, q, r)
 
