@@ -59,24 +59,40 @@ def progress_disable(progress: bool | None) -> bool | None:
     return None if progress is None else not progress
 
 
-class KooplineSettings(BaseSettings):
+def comma_list(v):
+    """A comma-separated variable as a list of its non-empty, stripped items (lists pass)."""
+    if isinstance(v, str):
+        return [t.strip() for t in v.split(",") if t.strip()]
+    return v
+
+
+class RegistrySettings(BaseSettings):
+    """What the offline side and the service share: where bundles and compiled controllers
+    live (env prefix ``KOOPLINE_``)."""
+
+    model_store: Path = Field(
+        default_factory=default_registry_root,
+        description="the user's bundle registry (default: user_data_dir('koopline')/models); "
+        "publish and activate write here")
+    shipped_bundles: bool = Field(
+        default=True, description="fall back to the shipped reference bundles: versions "
+        "not in model_store are looked up there, and their own active alias applies while "
+        "model_store is empty")
+    solver_cache: Path = Field(
+        default_factory=default_solver_cache,
+        description="compiled-controller cache directory (default: "
+        "user_cache_dir('koopline')/solvers); processes may share it")
+
+
+class KooplineSettings(RegistrySettings):
     """Settings of the CLI's offline commands and clients (env prefix ``KOOPLINE_``).
 
     The service's own settings are :class:`koopline.service.settings.ServiceSettings`
-    (which shares ``model_store`` and ``solver_cache`` with this class)."""
+    (both share :class:`RegistrySettings`)."""
 
     model_config = SettingsConfigDict(env_prefix=ENV_PREFIX, extra="ignore",
                                       validate_default=True)
 
-    model_store: Path = Field(
-        default_factory=default_registry_root,
-        description="the user's bundle registry (publish/activate write here; the shipped "
-        "reference bundles are the fallback while it is empty)")
-    shipped_bundles: bool = Field(
-        default=True, description="the shipped reference bundles are the registry's "
-        "fallback (see koopline.model_store.registry)")
-    solver_cache: Path = Field(default_factory=default_solver_cache,
-                               description="compiled-controller cache directory")
     tools_dir: Path = Field(default_factory=default_tools_dir,
                             description="build directory of the compiled load tools")
     datasets: Path = Field(default_factory=default_datasets_dir,
@@ -95,12 +111,7 @@ class KooplineSettings(BaseSettings):
         default=None, description="progress bars: unset = only on a terminal; true/false "
         "= always/never")
 
-    @field_validator("api_tokens", mode="before")
-    @classmethod
-    def _split_tokens(cls, v):
-        if isinstance(v, str):
-            return [t.strip() for t in v.split(",") if t.strip()]
-        return v
+    _split_tokens = field_validator("api_tokens", mode="before")(comma_list)
 
     def client_token(self) -> str | None:
         """The bearer token a client sends: KOOPLINE_API_TOKEN, else the first of

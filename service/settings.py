@@ -10,10 +10,10 @@ import logging
 from pathlib import Path
 from typing import Annotated, Literal
 
-from koopline.model_store.settings import default_registry_root, default_solver_cache
+from koopline.model_store.settings import RegistrySettings, comma_list
 from koopline.service.state import DEFAULT_MAX_OBJECTS, DEFAULT_MAX_PRODUCTS, redact_url
 from pydantic import Field, SecretStr, field_validator, model_validator
-from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+from pydantic_settings import NoDecode, SettingsConfigDict
 
 __all__ = ["PLACEHOLDER_SECRETS", "ServiceSettings"]
 
@@ -35,25 +35,13 @@ def _check_token(name: str, value: str) -> None:
         raise ValueError(f"{name}: tokens must be at least {MIN_TOKEN_LENGTH} characters")
 
 
-class ServiceSettings(BaseSettings):
+class ServiceSettings(RegistrySettings):
     """Configuration of ``koopline serve`` (env prefix ``KOOPLINE_``)."""
 
     model_config = SettingsConfigDict(env_prefix="KOOPLINE_", extra="forbid",
                                       validate_default=True)
 
-    # --- model ---------------------------------------------------------------------------
-    model_store: Path = Field(
-        default_factory=default_registry_root,
-        description="the user's bundle registry directory (default: "
-        "user_data_dir('koopline')/models); activation writes its alias here")
-    shipped_bundles: bool = Field(
-        default=True, description="fall back to the shipped reference bundles: versions "
-        "not in model_store are looked up there, and their own active alias applies while "
-        "model_store is empty")
-    solver_cache: Path = Field(
-        default_factory=default_solver_cache,
-        description="compiled-controller cache directory (default: "
-        "user_cache_dir('koopline')/solvers); processes may share it")
+    # --- model (model_store, shipped_bundles, solver_cache: RegistrySettings) ------------
     model_version: str | None = Field(
         default=None, description="bundle version to serve (default: the registry's active one)")
 
@@ -163,26 +151,12 @@ class ServiceSettings(BaseSettings):
     drain_s: float = Field(
         default=1.0, ge=0, description="on SIGTERM: seconds reported not-ready before stopping")
 
-    @field_validator("api_tokens", mode="before")
-    @classmethod
-    def _split_tokens(cls, v):
-        if isinstance(v, str):
-            return [t.strip() for t in v.split(",") if t.strip()]
-        return v
-
-    @field_validator("advisory_lines", mode="before")
-    @classmethod
-    def _split_advisory(cls, v):
-        if isinstance(v, str):
-            return [t.strip() for t in v.split(",") if t.strip()]
-        return v
+    _split_lists = field_validator("api_tokens", "advisory_lines", mode="before")(comma_list)
 
     @field_validator("lines", mode="before")
     @classmethod
     def _split_lines(cls, v):
-        if isinstance(v, str):
-            return [t.strip() for t in v.split(",") if t.strip()] or None
-        return v
+        return (comma_list(v) or None) if isinstance(v, str) else v
 
     @model_validator(mode="after")
     def _secrets(self) -> ServiceSettings:
