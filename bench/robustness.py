@@ -6,7 +6,17 @@ One ``koopline serve`` process serves the shipped SDK bundle.  Every (variant, t
 feedback) runs on its own line id, so feedback and drift start fresh for each row: lines
 ``fb-*`` have feedback on, ``nofb-*`` off (line config file).  Each line's operating point
 is registered (``PUT /lines/{id}/operating-point``) as the plant's recipe: the inputs of its
-nominal steady state.  Every row is scored from the plant's true pitches.
+nominal steady state.  Every row is scored from the plant's true pitches, over the whole
+trial (``max_dev_um``, ``rms_dev_um``: the targets) and over the products that entered the
+line after the learning window (``settled_max_dev_um``, ``settled_rms_dev_um``).
+
+The learning window (``LEARNING_S``, three supervisory cycles) is what a feedback from
+measured quality needs at the least on this loop: one cycle before the first measured
+qualities reach the service, one in which the products posted are planned with the
+correction, and the time those products take to pass the line.  A product that entered
+before it was planned before the plant's difference was known to any per-stage feedback,
+so its deviation is the no-feedback one: where that exceeds a target, no such feedback
+meets the target over the whole trial, and the file says so (``reachable``).
 
 The echo gateway posts stage-1 samples of a plant trial for ``echo_products`` products and
 reports every commanded set point back as the next product's ``downstream_nominal`` (a
@@ -18,6 +28,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import secrets
 import tempfile
 import time
@@ -40,6 +51,9 @@ from koopline.simulator.steady_state import nominal_stage_values
 from koopline.simulator.variants import PLANT_VARIANTS
 
 log = logging.getLogger(__name__)
+
+#: the learning window [s]: products that entered the line before it are scored apart
+LEARNING_S = 3 * ClosedLoopConfig.cycle_s
 
 __all__ = ["run_benchmark"]
 
@@ -70,19 +84,18 @@ def _excursion(setpoints, op: dict[str, float], max_delta: dict[str, float]) -> 
     return max((abs(sp - op[n]) / max_delta[n] for n, sp in setpoints), default=0.0)
 
 
-def run_benchmark(out_dir: str | Path = "bench/results", *, store: str | Path | None = None,
-                  shipped: bool = True,
+def run_benchmark(out_dir: str | Path, *, store: str | Path, shipped: bool = True,
                   variants: list[str] | None = None, trials: list[int] | None = None,
                   echo_products: int = 1000, duration_s: float | None = None,
                   test_data: str | None = "data/r2r/test",
                   baseline_variants: list[str] | None = None) -> dict:
     from koopline.simulator.closed_loop import http_poster
 
-    from koopline.demo import ROOT, _bundles
+    from koopline.demo import _bundles
     from koopline.serve_process import ServeProcess
 
     p = R2RParams()
-    store = Path(store) if store else ROOT / "model_store" / "bundles"
+    store = Path(store)
     version = _bundles(store, shipped)["sdk"]
     scenarios = calibrated_test_trials(p, test_data)
     _keep_calibration(p, scenarios)
@@ -167,6 +180,7 @@ def _document(version, variants, results, duration_s, echo, setpoints, op, max_d
         "model_version": version,
         "scored_on": "the plant's true pitches (no sensor noise or offset)",
         "duration_s": duration_s or 300.0,
+        "learning_s": LEARNING_S,
         "variants": {v: PLANT_VARIANTS[v].description for v in variants},
         "trials": results,
         "envelope": {"products": products,
@@ -198,9 +212,35 @@ def _keep_calibration(p: R2RParams, scenarios) -> None:
 
 def _row(trial: int, variant: str, controller: str, feedback: bool, o) -> dict:
     s = o.summary()
+    w = o.summary(LEARNING_S)
     return {"trial": trial, "plant_variant": variant, "controller": controller,
             "feedback": feedback, "max_dev_um": s["max_dev_um"], "rms_dev_um": s["rms_dev_um"],
+            "settled_max_dev_um": w["max_dev_um"], "settled_rms_dev_um": w["rms_dev_um"],
+            "learning_max_dev_um": _learning_max(o),
+            "before_feedback_max_dev_um": _before_feedback(o),
             "products": s["products"], "wall_s": round(o.wall_s, 2)}
+
+
+def _learning_max(o) -> float:
+    """max deviation [um] of the products that entered within the learning window"""
+    return max((max(abs(r["dev2_um"]), abs(r["dev3_um"])) for r in o.products
+                if r["time_s_1"] < LEARNING_S), default=0.0)
+
+
+def _before_feedback(o) -> float:
+    """max |l2 − l1| [um] of the products whose stage-2 set point was planned before any
+    stage-2 quality had reached the service.  The supervisor posts what it collected once a
+    cycle, so a product's stage-2 set point is planned in the cycle after its stage-1
+    sample, and the first stage-2 quality arrives in the cycle after the first stage-2
+    sample; a product planned in an earlier cycle is the same in every run of the trial,
+    whatever a feedback from measured stage-2 quality does: a lower bound of the whole-trial
+    max of any such feedback on this loop."""
+    c = ClosedLoopConfig().cycle_s
+    if not o.products:
+        return 0.0
+    first_q2 = math.ceil(min(r["time_s_2"] for r in o.products) / c - 1e-9)
+    return max((abs(r["dev2_um"]) for r in o.products
+                if math.ceil(r["time_s_1"] / c - 1e-9) < first_q2), default=0.0)
 
 
 def _echo(post, p: R2RParams, scenario, n: int) -> list[tuple[str, float]]:
@@ -230,27 +270,42 @@ def _echo(post, p: R2RParams, scenario, n: int) -> list[tuple[str, float]]:
 
 
 def _targets(rows: list[dict]) -> list[dict]:
-    """The benchmark's targets per (variant, trial): met or not, with the figures."""
-    by = {(r["plant_variant"], r["trial"], r["controller"], r["feedback"]): r["max_dev_um"]
-          for r in rows}
+    """The benchmark's targets per (variant, trial): met or not, with the figures; each over
+    the whole trial (``scope`` trial, with ``lower_bound``: what no controller of this loop
+    can beat, and ``reachable``) and over the settled products (``scope`` settled)."""
+    by = {(r["plant_variant"], r["trial"], r["controller"], r["feedback"]): r for r in rows}
     out = []
-    for (v, t, c, fb), dev in sorted(by.items()):
+    for (v, t, c, fb), row in sorted(by.items()):
         if c != "sdk" or not fb:
             continue
-        nominal_nofb = by.get(("nominal", t, "sdk", False))
-        own_nofb = by[(v, t, "sdk", False)]
-        if v == "nominal":
-            out.append({"plant_variant": v, "trial": t, "target": "feedback costs <= 0.5 um",
-                        "value": dev - own_nofb, "met": dev - own_nofb <= 0.5})
-            continue
-        if nominal_nofb is not None:
-            out.append({"plant_variant": v, "trial": t,
-                        "target": "<= 1.5 x nominal plant without feedback",
-                        "value": dev, "limit": 1.5 * nominal_nofb, "met": dev <= 1.5 * nominal_nofb})
-        if own_nofb > 15.0:
-            out.append({"plant_variant": v, "trial": t, "target": "<= 0.5 x own no-feedback",
-                        "value": dev, "limit": 0.5 * own_nofb, "met": dev <= 0.5 * own_nofb})
+        nominal = by.get(("nominal", t, "sdk", False))
+        own = by[(v, t, "sdk", False)]
+        for scope, key in (("trial", "max_dev_um"), ("settled", "settled_max_dev_um")):
+            dev = row[key]
+            if v == "nominal":
+                out.append(_target(row, scope, "feedback costs <= 0.5 um", dev - own[key], None,
+                                   dev - own[key] <= 0.5))
+                continue
+            if nominal is not None:
+                lim = 1.5 * nominal[key]
+                out.append(_target(row, scope, "<= 1.5 x nominal plant without feedback", dev,
+                                   lim, dev <= lim))
+            if own[key] > 15.0:
+                lim = 0.5 * own[key]
+                out.append(_target(row, scope, "<= 0.5 x own no-feedback", dev, lim, dev <= lim))
     return out
+
+
+def _target(row: dict, scope: str, name: str, value: float, limit: float | None,
+            met: bool) -> dict:
+    e = {"plant_variant": row["plant_variant"], "trial": row["trial"], "scope": scope,
+         "target": name, "value": value, "met": met}
+    if limit is not None:
+        e["limit"] = limit
+        if scope == "trial":
+            e["lower_bound"] = row["before_feedback_max_dev_um"]
+            e["reachable"] = e["lower_bound"] <= limit
+    return e
 
 
 def _markdown(doc: dict) -> str:
@@ -258,25 +313,32 @@ def _markdown(doc: dict) -> str:
              f"{doc['timestamp']}, {doc['machine'].get('cpu_model', '')}; bundle "
              f"{doc['model_version']}; test trials of {doc['duration_s']:g} s; scored on "
              f"{doc['scored_on']}.", "",
-             "| variant | trial | none | sdk | sdk + feedback | drift (fb) |",
-             "|---|---|---|---|---|---|"]
+             "| variant | trial | none | sdk | sdk + feedback | settled: sdk | settled: sdk + "
+             "feedback | drift (fb) |",
+             "|---|---|---|---|---|---|---|---|"]
     by = {(r["plant_variant"], r["trial"], r["controller"], r["feedback"]): r for r in doc["trials"]}
     for v in doc["variants"]:
         for t in sorted({r["trial"] for r in doc["trials"]}):
-            def f(c, fb, v=v, t=t):
+            def f(c, fb, pre="", v=v, t=t):
                 r = by.get((v, t, c, fb))
-                return f"{r['max_dev_um']:.1f} / {r['rms_dev_um']:.1f}" if r else "-"
+                return f"{r[pre + 'max_dev_um']:.1f} / {r[pre + 'rms_dev_um']:.1f}" if r else "-"
             d = by.get((v, t, "sdk", True), {}).get("drift_state", "-")
             lines.append(f"| {v} | {t} | {f('none', False)} | {f('sdk', False)} | "
-                         f"{f('sdk', True)} | {d} |")
+                         f"{f('sdk', True)} | {f('sdk', False, 'settled_')} | "
+                         f"{f('sdk', True, 'settled_')} | {d} |")
     e = doc["envelope"]
-    lines += ["", "max / RMS of the larger of l2−l1, l3−l1 [µm].", "",
+    lines += ["", "max / RMS of the larger of l2−l1, l3−l1 [µm]; settled: the products that "
+              f"entered the line after the learning window ({doc['learning_s']:g} s).", "",
               f"Envelope: echo gateway {e['products']} products; largest |set point − "
               f"operating point| / max_delta over {e['answers_checked']} set points: "
               f"{e['max_excursion_ratio']:.3f} (echo alone {e['echo_max_excursion_ratio']:.3f}).",
               "", "Targets:", ""]
     for t in doc["targets"]:
         lim = f" (limit {t['limit']:.1f})" if "limit" in t else ""
-        lines.append(f"- {t['plant_variant']} trial {t['trial']}: {t['target']}: "
-                     f"{t['value']:.2f}{lim} — {'met' if t['met'] else 'MISSED'}")
+        why = ""
+        if not t["met"] and t.get("reachable") is False:
+            why = (f"; unreachable by feedback on this loop: the products planned before "
+                   f"any stage-2 quality reached the service deviate {t['lower_bound']:.1f} um")
+        lines.append(f"- {t['plant_variant']} trial {t['trial']} ({t['scope']}): {t['target']}: "
+                     f"{t['value']:.2f}{lim} — {'met' if t['met'] else 'MISSED'}{why}")
     return "\n".join(lines) + "\n"

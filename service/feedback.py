@@ -4,15 +4,19 @@ Per line, stage and quality the service keeps, from the qualities gateways measu
 
 - the **raw residual** r = measured − predicted (the model's own prediction for that product,
   before any correction) and its EWMA m_raw (weight ``drift.lambda_``);
-- the **correction** b, an EWMA of r with weight ``feedback.lambda_``, clipped to
-  ±``feedback.max_correction`` (in units of the quality's validation residual std σ, or of
-  the quality when the bundle records none).  b is added to the predictions of later
+- the **correction** b, an EWMA of r with weight ``feedback.lambda_`` (started at the first
+  residual), clipped to ±``feedback.max_correction`` × the quality's spread in the training
+  data (its training std; the quality's unit where the bundle records none): a plant further
+  from the model than the whole range the model was trained on is not one a bias can fix.
+  b is added to the predictions of later
   products (an EWMA run-to-run controller); in the feed-forward problem that is the target
   shifted by −b.  By default (``feedback.gate = drift``) only where the drift monitor finds
   the bias significant (state not ``ok``): on a plant that matches the model a correction
   would only feed the residuals' noise into the commands;
-- the **drift z-score** z = m_raw / (σ·sqrt(λ/(2−λ))): m_raw's size in units of its own
-  standard deviation were the residuals the bundle's validation residuals (white, std σ).
+- the **drift z-score** z = m_raw / sd(m_raw): m_raw's size in units of its own standard
+  deviation were the residuals the bundle's validation residuals (white, std σ).  m_raw
+  starts at the first residual, so after n residuals sd² = σ²·(V + (1−λ)^(2(n−1))·(1 − V))
+  with V = λ/(2−λ) (exact from the first sample on, so a state needs only a few samples);
   σ = the bundle's ``test_nrmse`` of the quality × the quality's training std.
 
 State: ``ok`` while |z| < ``drift.z_drifting``; ``drifting`` beyond it (the raw residual is
@@ -52,8 +56,9 @@ class FeedbackConfig(BaseModel):
     lambda_: float = Field(default=0.3, gt=0, le=1, alias="lambda",
                            description="EWMA weight of the newest residual [-]")
     max_correction: float = Field(
-        default=20.0, gt=0, description="largest |correction|, in validation residual stds "
-        "of the quality (or in its unit where the bundle has none)")
+        default=1.0, gt=0, description="largest |correction|, as a multiple of the quality's "
+        "spread in the training data (its training std; the quality's unit where the bundle "
+        "records none)")
 
 
 class DriftConfig(BaseModel):
@@ -64,7 +69,7 @@ class DriftConfig(BaseModel):
     lambda_: float = Field(default=0.05, gt=0, le=1, alias="lambda",
                            description="EWMA weight of the raw residual [-]")
     z_drifting: float = Field(default=5.0, gt=0, description="|z| from which a quality drifts")
-    min_samples: int = Field(default=20, ge=1, description="measurements before any state")
+    min_samples: int = Field(default=5, ge=1, description="measurements before any state")
     policy: Literal["warn", "hold"] = Field(
         default="warn", description="warn: flag answers; hold: ΔX = 0 (flagged) while drifting")
 
@@ -75,13 +80,15 @@ class QualityFeedback:
 
     sigma: float | None
     """validation residual std [quality unit], None if the bundle has none"""
+    spread: float | None = None
+    """the quality's std in the training data [quality unit], None if the bundle has none"""
     n: int = 0
     correction: float = 0.0
     raw: float = 0.0
     corrected: float = 0.0
 
     def bound(self, fb: FeedbackConfig) -> float:
-        return fb.max_correction * (self.sigma if self.sigma else 1.0)
+        return fb.max_correction * (self.spread if self.spread else 1.0)
 
     def observe(self, residual: float, fb: FeedbackConfig, dr: DriftConfig) -> None:
         corrected = residual - self.correction
@@ -91,14 +98,16 @@ class QualityFeedback:
             self.raw += dr.lambda_ * (residual - self.raw)
             self.corrected += dr.lambda_ * (corrected - self.corrected)
         lim = self.bound(fb)
-        self.correction = min(max(self.correction + fb.lambda_ * (residual - self.correction),
-                                  -lim), lim)
+        c = residual if self.n == 0 else self.correction + fb.lambda_ * (residual - self.correction)
+        self.correction = min(max(c, -lim), lim)
         self.n += 1
 
     def z(self, dr: DriftConfig) -> float | None:
         if not self.sigma or not self.n:
             return None
-        return self.raw / (self.sigma * math.sqrt(dr.lambda_ / (2.0 - dr.lambda_)))
+        v = dr.lambda_ / (2.0 - dr.lambda_)
+        v += (1.0 - dr.lambda_) ** (2 * (self.n - 1)) * (1.0 - v)
+        return self.raw / (self.sigma * math.sqrt(v))
 
     def state(self, fb: FeedbackConfig, dr: DriftConfig) -> DriftState:
         z = self.z(dr)
@@ -112,9 +121,12 @@ class QualityFeedback:
 class QualityMonitor:
     """Feedback and drift of every line, for one served model (thread-safe)."""
 
-    def __init__(self, sigma: dict[tuple[int, str], float | None]) -> None:
+    def __init__(self, sigma: dict[tuple[int, str], float | None],
+                 spread: dict[tuple[int, str], float | None] | None = None) -> None:
         self.sigma = sigma
         """(stage, quality) -> validation residual std of the served bundle"""
+        self.spread = spread or {}
+        """(stage, quality) -> the quality's training std in the served bundle"""
         self._q: dict[tuple[str, int, str], QualityFeedback] = {}
         self._lock = threading.Lock()
 
@@ -130,7 +142,8 @@ class QualityMonitor:
                 key = (line_id, stage, q)
                 f = self._q.get(key)
                 if f is None:
-                    f = self._q[key] = QualityFeedback(self.sigma.get((stage, q)))
+                    f = self._q[key] = QualityFeedback(self.sigma.get((stage, q)),
+                                                       self.spread.get((stage, q)))
                 r = v - predicted[q]
                 f.observe(r, fb, dr)
                 out[q] = r

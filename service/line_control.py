@@ -242,7 +242,7 @@ class LineControl:
             return cur[1]
         with self._lock:
             if self._monitor is None or self._monitor[0] != model.version:
-                self._monitor = (model.version, QualityMonitor(validation_sigma(model)))
+                self._monitor = (model.version, QualityMonitor(*quality_scales(model)))
                 self._last.clear()
             return self._monitor[1]
 
@@ -291,13 +291,16 @@ class LineControl:
             clipped_values=self._clips.get(line_id, 0))
 
 
-def validation_sigma(model) -> dict[tuple[int, str], float | None]:
-    """(stage, quality) -> the bundle's validation residual std [quality unit]: its test
-    NRMSE times the quality's training std; None where the bundle records none."""
+def quality_scales(model) -> tuple[dict[tuple[int, str], float | None],
+                                   dict[tuple[int, str], float | None]]:
+    """(stage, quality) -> the bundle's validation residual std [quality unit] (its test
+    NRMSE times the quality's training std), and -> the quality's training std; None where
+    the bundle records none."""
     m = model.bundle.manifest
     nrmse = (m.metrics or {}).get("test_nrmse", {}) if isinstance(m.metrics, dict) else {}
     norm = m.normalisation or []
-    out: dict[tuple[int, str], float | None] = {}
+    sigma: dict[tuple[int, str], float | None] = {}
+    spread: dict[tuple[int, str], float | None] = {}
     for k, st in enumerate(model.schema.stages, start=1):
         for i, q in enumerate(st.qualities):
             e = nrmse.get(model.schema.quality_key(k, q.name))
@@ -305,5 +308,6 @@ def validation_sigma(model) -> dict[tuple[int, str], float | None]:
                 sd = float(norm[k - 1]["y_std"][i])
             except (IndexError, KeyError, TypeError):
                 sd = None
-            out[(k, q.name)] = float(e) * sd if e is not None and sd else None
-    return out
+            spread[(k, q.name)] = sd if sd and math.isfinite(sd) and sd > 0 else None
+            sigma[(k, q.name)] = float(e) * sd if e is not None and spread[(k, q.name)] else None
+    return sigma, spread

@@ -337,21 +337,23 @@ class TrialOutcome:
     trial: int
     controller: str
     products: list[dict[str, float]]
-    """per complete product: product_id, time_s_3, l2−l1, l3−l1 [um] from the plant's true
+    """per complete product: product_id, time_s_1..3, l2−l1, l3−l1 [um] from the plant's true
     pitches (``dev2_um``, ``dev3_um``: the score, which a sensor's noise or offset cannot
     hide or fake) and as measured (``measured_dev2_um``, ``measured_dev3_um``)"""
     recording: PlantRecording
     wall_s: float
 
-    def deviations_um(self) -> tuple[np.ndarray, np.ndarray]:
-        d2 = np.array([r["dev2_um"] for r in self.products])
-        d3 = np.array([r["dev3_um"] for r in self.products])
+    def deviations_um(self, entered_after_s: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        rows = [r for r in self.products if r["time_s_1"] >= entered_after_s]
+        d2 = np.array([r["dev2_um"] for r in rows])
+        d3 = np.array([r["dev3_um"] for r in rows])
         return d2, d3
 
-    def summary(self) -> dict[str, float]:
-        """max and RMS of l2−l1 and l3−l1 over the products; the headline figure is the
-        larger of the two."""
-        d2, d3 = self.deviations_um()
+    def summary(self, entered_after_s: float = 0.0) -> dict[str, float]:
+        """max and RMS of l2−l1 and l3−l1 over the products (those that entered the line at
+        or after `entered_after_s` [s] of the trial); the headline figure is the larger of
+        the two."""
+        d2, d3 = self.deviations_um(entered_after_s)
         s = {
             "max_dev2_um": float(np.max(np.abs(d2))), "max_dev3_um": float(np.max(np.abs(d3))),
             "rms_dev2_um": float(np.sqrt(np.mean(d2**2))), "rms_dev3_um": float(np.sqrt(np.mean(d3**2))),
@@ -372,7 +374,8 @@ def complete_products(samples: Iterable[StageSample]) -> list[dict[str, float]]:
         if set(st) != {1, 2, 3}:
             continue
         l1, m1 = st[1].true_qualities["l1"], st[1].qualities["l1"]
-        rows.append({"product_id": pid, "time_s_3": st[3].time_s,
+        rows.append({"product_id": pid, "time_s_1": st[1].time_s, "time_s_2": st[2].time_s,
+                     "time_s_3": st[3].time_s,
                      "dev2_um": st[2].true_qualities["l2"] - l1,
                      "dev3_um": st[3].true_qualities["l3"] - l1,
                      "measured_dev2_um": st[2].qualities["l2"] - m1,

@@ -55,7 +55,8 @@ def test_drift_state_on_each_plant_variant(r2r_service, variant):
         assert rep["drift"]["state"] == "ok", pitches
         return
     # drifting, or out_of_model where the raw residual exceeds what the correction may hold
-    # (thermal expansion +30 %, thin web: 30-45 um against a bound of 20 validation stds)
+    # (thermal expansion +30 %: the stage-I pitch reads ~70 um above the model, more than its
+    # whole spread in the training data, the default bound)
     assert rep["drift"]["state"] in ("drifting", "out_of_model"), pitches
     drifting = [f for f in pitches if f["state"] == "drifting"]
     # the correction holds the corrected residual well below the raw one: the state stays

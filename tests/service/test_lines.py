@@ -87,19 +87,35 @@ def test_line_config_file_errors_name_the_problem(tmp_path):
 
 
 def test_correction_is_bounded_and_the_state_follows_the_raw_residual():
-    fb, dr = FeedbackConfig(max_correction=3.0), DriftConfig(min_samples=5)
-    f = QualityFeedback(sigma=1.0)
+    fb, dr = FeedbackConfig(max_correction=0.3), DriftConfig(min_samples=5)
+    f = QualityFeedback(sigma=1.0, spread=10.0)  # bound: 0.3 x the training spread
     for _ in range(50):
         f.observe(10.0, fb, dr)  # the plant reads 10 sigma above the model
     assert f.correction == 3.0  # bounded
     assert f.state(fb, dr) == "out_of_model"
-    g = QualityFeedback(sigma=1.0)
+    g = QualityFeedback(sigma=1.0, spread=10.0)
     for _ in range(100):
         g.observe(2.0, fb, dr)
     assert g.correction == pytest.approx(2.0) and g.state(fb, dr) == "drifting"
     assert abs(g.corrected) < 0.1  # the correction holds it; the raw residual still says drift
-    h = QualityFeedback(sigma=1.0)
+    h = QualityFeedback(sigma=1.0, spread=10.0)
     for i in range(50):
         h.observe((-1) ** i * 0.5, fb, dr)
     assert h.state(fb, dr) == "ok"
     assert QualityFeedback(sigma=None).z(dr) is None
+
+
+def test_drift_z_is_exact_from_the_first_sample_and_the_correction_starts_there():
+    fb, dr = FeedbackConfig(), DriftConfig.model_validate({"lambda": 0.05, "min_samples": 1})
+    f = QualityFeedback(sigma=2.0, spread=50.0)
+    f.observe(2.0, fb, dr)  # one residual of 1 sigma is a z of 1, not 1/sqrt(lambda/(2-lambda))
+    assert f.z(dr) == pytest.approx(1.0) and f.state(fb, dr) == "ok"
+    assert f.correction == pytest.approx(2.0)  # the EWMA starts at the first residual
+    for _ in range(400):
+        f.observe(2.0, fb, dr)  # a steady 1-sigma bias: z tends to 1 / sqrt(lambda/(2-lambda))
+    assert f.z(dr) == pytest.approx(1.0 / (0.05 / 1.95) ** 0.5, rel=1e-6)
+    assert f.state(fb, dr) == "drifting"
+    # unit without a recorded spread: max_correction is in the quality's own unit
+    g = QualityFeedback(sigma=None)
+    g.observe(7.0, FeedbackConfig(max_correction=3.0), dr)
+    assert g.correction == 3.0
