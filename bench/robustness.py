@@ -228,19 +228,27 @@ def _learning_max(o) -> float:
 
 
 def _before_feedback(o) -> float:
-    """max |l2 − l1| [um] of the products whose stage-2 set point was planned before any
-    stage-2 quality had reached the service.  The supervisor posts what it collected once a
-    cycle, so a product's stage-2 set point is planned in the cycle after its stage-1
-    sample, and the first stage-2 quality arrives in the cycle after the first stage-2
-    sample; a product planned in an earlier cycle is the same in every run of the trial,
-    whatever a feedback from measured stage-2 quality does: a lower bound of the whole-trial
-    max of any such feedback on this loop."""
+    """max |l_k − l1| [um] (k = 2, 3) of the products whose stage-k set point was last
+    planned before any stage-k quality had reached the service.  The supervisor posts what it
+    collected once a cycle: a product's stage-2 set point is planned in the cycle after its
+    stage-1 sample, its stage-3 set point re-planned in the cycle after its stage-2 sample,
+    and the first stage-k quality arrives in the cycle after the first stage-k sample.  Such
+    a product is the same in every run of the trial, whatever a feedback from measured
+    stage-k quality does: a lower bound of the whole-trial max of any per-stage feedback on
+    this loop."""
     c = ClosedLoopConfig().cycle_s
     if not o.products:
         return 0.0
-    first_q2 = math.ceil(min(r["time_s_2"] for r in o.products) / c - 1e-9)
-    return max((abs(r["dev2_um"]) for r in o.products
-                if math.ceil(r["time_s_1"] / c - 1e-9) < first_q2), default=0.0)
+
+    def cycle(t: float) -> int:
+        return math.ceil(t / c - 1e-9)
+
+    out = 0.0
+    for k, planned_at in ((2, "time_s_1"), (3, "time_s_2")):
+        first = cycle(min(r[f"time_s_{k}"] for r in o.products))
+        out = max([out] + [abs(r[f"dev{k}_um"]) for r in o.products
+                           if cycle(r[planned_at]) < first])
+    return out
 
 
 def _echo(post, p: R2RParams, scenario, n: int) -> list[tuple[str, float]]:
@@ -337,8 +345,9 @@ def _markdown(doc: dict) -> str:
         lim = f" (limit {t['limit']:.1f})" if "limit" in t else ""
         why = ""
         if not t["met"] and t.get("reachable") is False:
-            why = (f"; unreachable by feedback on this loop: the products planned before "
-                   f"any stage-2 quality reached the service deviate {t['lower_bound']:.1f} um")
+            why = (f"; unreachable by per-stage feedback on this loop: the products planned "
+                   f"before any quality of that stage reached the service deviate "
+                   f"{t['lower_bound']:.1f} um")
         lines.append(f"- {t['plant_variant']} trial {t['trial']} ({t['scope']}): {t['target']}: "
                      f"{t['value']:.2f}{lim} — {'met' if t['met'] else 'MISSED'}{why}")
     return "\n".join(lines) + "\n"
