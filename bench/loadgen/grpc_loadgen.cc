@@ -1,217 +1,120 @@
 // koopline-grpc-loadgen: the compiled gRPC load generator behind `koopline loadtest
-// --grpc-client native`.
+// --grpc-client native` and the overload benchmark (bench/overload.py).
 //
-// Same load as the Python client (service/loadtest.py): open loop at a fixed rate (request i
-// is due at t0 + i/rate whatever the answers did); each request is one stage post of a
-// product sequence: a product whose stage-k answer came back moves on to stage k+1 after
-// the transit time, otherwise a new product enters at stage 1.  Latency is measured from
-// issuing the call to its completion callback (end to end over loopback), with the C++
-// callback API, so the generator's own cost is a few microseconds per call instead of the
+// Same load as the Python client (bench/loadtest.py): open loop (request i of a segment is
+// due at the segment's start + i/rate whatever the answers did); each request is one stage
+// post of a product sequence: a product whose stage-k answer came back moves on to stage
+// k+1 after the transit time, otherwise a new product enters at stage 1.  With the C++
+// callback API the generator's own cost is a few microseconds per call instead of the
 // Python client's fraction of a millisecond.
 //
 // Protocol with the driving Python process (all text, one item per line):
 //   stdin  (plan):  "rate <r>" "warmup <s>" "duration <s>" "transit <s>" "target <host:port>"
-//                   "line <id>" "prefix <p>" "token <t>" (optional) "stages <N>"
+//                   "line <id>" "prefix <p>" "token <t>" (optional) "connections <n>"
+//                   (optional: n channels, each its own connection, calls round robin;
+//                   default 1) "stages <N>"
 //                   "inputs <k> <name>..." / "qualities <k> <name>..." per stage,
 //                   then one "product" line per planned product: for each stage k the
 //                   input values, then the quality values ("nan": not measured), then
-//                   "end".  After the warm-up the generator prints "warm" and waits for
-//                   a line "go" on stdin (the driver reads the server's metrics between).
-//   stdout (results of the measured phase): "ok <latency_ms> <solve_ms|-1> <fallback 0/1>"
-//                   or "err <grpc-code-name> <message>" per request, then
-//                   "summary <sent> <elapsed_s> <max_schedule_lag_ms>".
-// Errors in the plan: a message on stderr and exit status 2.
+//                   "end".  Product j of the run uses product line j mod (their number).
+//                   Instead of "duration", the measured run may be phases: one line
+//                   "phase <rate_rps> <duration_s>" per phase, run one after the other
+//                   ("rate" is then the warm-up's rate, needed only with a warm-up).
+//                   After the warm-up the generator prints "warm" and waits for a line
+//                   "go" on stdin (the driver reads the server's metrics between).
+//   stdout (results of the measured run, in completion order):
+//     fixed rate:   "ok <latency_ms> <solve_ms|-1> <fallback 0/1>" or
+//                   "err <grpc-code-name> <message>" per request, latency from issuing the
+//                   call to its completion callback;
+//     phases:       "post <phase> <due_s> <latency_ms> <outcome> <solve_ms|-1> <fallback 0/1>
+//                   [message]" per request: phase 0-based, due_s its due time in seconds
+//                   from the measured start, latency from the due time (open loop: a
+//                   generator that falls behind books its own delay), outcome "ok" or the
+//                   gRPC status code name (CLIENT_TIMEOUT: still unanswered 30 s after the
+//                   last due time, cancelled by the generator);
+//                   then "summary <sent> <elapsed_s> <max_schedule_lag_ms>".
+// Errors in the plan: a message on stderr and exit status 2; no connection: status 3.
 
 #include <grpcpp/grpcpp.h>
+#include <time.h>
 
-#include <cerrno>
+#include <algorithm>
 #include <chrono>
 #include <cmath>
 #include <condition_variable>
 #include <cstdio>
-#include <cstdlib>
-#include <deque>
 #include <iostream>
 #include <memory>
 #include <mutex>
 #include <set>
-#include <sstream>
 #include <string>
-#include <thread>
 #include <vector>
 
 #include "koopline.grpc.pb.h"
+#include "plan.h"
 
 namespace {
 
-using Clock = std::chrono::steady_clock;
 using koopline::v1::MeasurementRequest;
 using koopline::v1::MeasurementResponse;
 using koopline::v1::QualityControl;
-
-[[noreturn]] void die(const std::string& what) {
-  std::cerr << "koopline-grpc-loadgen: " << what << std::endl;
-  std::exit(2);
-}
-
-struct StageData {
-  std::vector<double> x;  // inputs, in the plan's order of names
-  std::vector<double> y;  // qualities; NaN: not measured
-};
-
-struct Plan {
-  double rate = 0, warmup = 0, duration = 0, transit = 0.2;
-  std::string target, line = "default", prefix = "lt", token;
-  int stages = 0;
-  std::vector<std::vector<std::string>> inputs, qualities;  // per stage
-  std::vector<std::vector<StageData>> products;             // product -> stage
-};
-
-// A plan number: the whole token must be a finite decimal ("nan" where `allow_nan`).
-double number(const std::string& tok, const std::string& what, bool allow_nan = false) {
-  if (allow_nan && tok == "nan") return NAN;
-  errno = 0;
-  char* end = nullptr;
-  double v = std::strtod(tok.c_str(), &end);
-  bool underflow = errno == ERANGE && std::fabs(v) < 1.0;
-  if (tok.empty() || end != tok.c_str() + tok.size() || !std::isfinite(v) ||
-      (errno == ERANGE && !underflow))
-    die("plan: " + what + ": '" + tok + "' is not a finite number");
-  return v;
-}
-
-double number_of(std::istringstream& ls, const std::string& what) {
-  std::string tok;
-  ls >> tok;
-  return number(tok, what);
-}
-
-Plan read_plan(std::istream& in) {
-  Plan p;
-  std::string line;
-  while (std::getline(in, line)) {
-    std::istringstream ls(line);
-    std::string key;
-    ls >> key;
-    if (key.empty()) continue;
-    if (key == "end") break;
-    if (key == "rate") p.rate = number_of(ls, key);
-    else if (key == "warmup") p.warmup = number_of(ls, key);
-    else if (key == "duration") p.duration = number_of(ls, key);
-    else if (key == "transit") p.transit = number_of(ls, key);
-    else if (key == "target") ls >> p.target;
-    else if (key == "line") ls >> p.line;
-    else if (key == "prefix") ls >> p.prefix;
-    else if (key == "token") ls >> p.token;
-    else if (key == "stages") {
-      ls >> p.stages;
-      if (p.stages < 1 || p.stages > 64) die("plan: 'stages' must be 1..64");
-      p.inputs.assign(p.stages, {});
-      p.qualities.assign(p.stages, {});
-    } else if (key == "inputs" || key == "qualities") {
-      int k = 0;
-      ls >> k;
-      if (k < 1 || k > p.stages) die("plan: '" + key + "' names stage " + std::to_string(k) +
-                                     " outside 1.." + std::to_string(p.stages));
-      auto& names = (key == "inputs" ? p.inputs : p.qualities)[k - 1];
-      for (std::string n; ls >> n;) names.push_back(n);
-    } else if (key == "product") {
-      std::vector<StageData> prod(p.stages);
-      for (int k = 0; k < p.stages; ++k) {
-        auto read = [&](size_t n, std::vector<double>& out) {
-          for (size_t i = 0; i < n; ++i) {
-            std::string tok;
-            if (!(ls >> tok)) die("plan: product " + std::to_string(p.products.size()) +
-                                  " has too few values");
-            out.push_back(number(tok, "product " + std::to_string(p.products.size()), true));
-          }
-        };
-        read(p.inputs[k].size(), prod[k].x);
-        read(p.qualities[k].size(), prod[k].y);
-      }
-      std::string extra;
-      if (ls >> extra) die("plan: product " + std::to_string(p.products.size()) +
-                           " has more values than the stages name");
-      p.products.push_back(std::move(prod));
-    } else {
-      die("plan: unknown line '" + key + "'");
-    }
-  }
-  if (!(p.rate > 0) || !(p.duration > 0) || p.warmup < 0) die("plan: rate and duration must be > 0");
-  if (p.target.empty()) die("plan: no target");
-  if (p.stages == 0 || p.products.empty()) die("plan: no stages or no products");
-  return p;
-}
+using loadplan::now_ns;
+using loadplan::Phase;
+using loadplan::Plan;
 
 struct Result {
   bool ok;
   double latency_ms, solve_ms;
   bool fallback;
-  std::string error;
+  std::string error;  // fixed rate: "<code> <message>"
+  // phases
+  size_t phase = 0;
+  double due_s = 0;
+  std::string code, message;
 };
 
-// Which stage post comes next: a due later stage of a product in the line, else a new one.
-class Sequencer {
- public:
-  Sequencer(const Plan& plan) : plan_(plan) {}
-  // (product index, stage 1-based)
-  std::pair<long, int> next(Clock::time_point now) {
-    std::lock_guard<std::mutex> g(mu_);
-    if (!due_.empty() && due_.front().when <= now) {
-      auto d = due_.front();
-      due_.pop_front();
-      return {d.product, d.stage};
-    }
-    return {next_++, 1};
+void sleep_until_ns(long long t) {
+  timespec ts{static_cast<time_t>(t / 1000000000LL), static_cast<long>(t % 1000000000LL)};
+  while (clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &ts, nullptr) == EINTR) {
   }
-  void done(long product, int stage, Clock::time_point now) {
-    if (stage >= plan_.stages) return;
-    auto when = now + std::chrono::duration_cast<Clock::duration>(
-                          std::chrono::duration<double>(plan_.transit));
-    std::lock_guard<std::mutex> g(mu_);
-    due_.push_back({when, product, stage + 1});
-  }
-
- private:
-  struct Due {
-    Clock::time_point when;
-    long product;
-    int stage;
-  };
-  const Plan& plan_;
-  std::mutex mu_;
-  std::deque<Due> due_;
-  long next_ = 0;
-};
+}
 
 class Runner {
  public:
-  Runner(const Plan& plan, std::shared_ptr<grpc::Channel> ch)
-      : plan_(plan), stub_(QualityControl::NewStub(ch)), seq_(plan) {}
+  Runner(const Plan& plan, const std::vector<std::shared_ptr<grpc::Channel>>& channels)
+      : plan_(plan), seq_(plan) {
+    for (const auto& ch : channels) stubs_.push_back(QualityControl::NewStub(ch));
+  }
 
-  // Runs one phase of `seconds`; returns the results and fills sent/elapsed/lag.
-  std::vector<Result> phase(double seconds, long* sent, double* elapsed_s, double* max_lag_ms) {
-    const long n = static_cast<long>(seconds * plan_.rate);
-    const auto t0 = Clock::now();
+  // Runs the segments (open loop); returns the results and fills sent/elapsed/lag.
+  // `from_due`: latencies from each post's due time (else from issuing the call).
+  std::vector<Result> run(const std::vector<Phase>& segments, bool from_due, long* sent,
+                          double* elapsed_s, double* max_lag_ms) {
+    from_due_ = from_due;  // no call of an earlier run is still in flight
+    loadplan::Schedule sched(segments);
+    const long long t0 = now_ns();
     double lag = 0;
-    for (long i = 0; i < n; ++i) {
-      auto due = t0 + std::chrono::duration_cast<Clock::duration>(
-                          std::chrono::duration<double>(i / plan_.rate));
-      std::this_thread::sleep_until(due);
-      auto now = Clock::now();
-      lag = std::max(lag, std::chrono::duration<double, std::milli>(now - due).count());
+    for (; !sched.done(); sched.advance()) {
+      const double due_s = sched.due_s();
+      const long long due = t0 + static_cast<long long>(std::llround(due_s * 1e9));
+      sleep_until_ns(due);
+      const long long now = now_ns();
+      lag = std::max(lag, (now - due) / 1e6);
       auto [product, stage] = seq_.next(now);
-      issue(product, stage);
+      issue(product, stage, sched.phase(), due_s, due);
     }
     std::unique_lock<std::mutex> g(mu_);
     // stragglers: 30 s, as the Python client; then cancel them (each completes with
     // CANCELLED, an error of the run) and wait for every callback before going on
     if (!cv_.wait_for(g, std::chrono::seconds(30), [&] { return in_flight_.empty(); })) {
-      for (auto* c : in_flight_) c->ctx.TryCancel();
+      for (auto* c : in_flight_) {
+        c->cancelled = true;
+        c->ctx.TryCancel();
+      }
       cv_.wait(g, [&] { return in_flight_.empty(); });
     }
-    *sent = n;
-    *elapsed_s = std::chrono::duration<double>(Clock::now() - t0).count();
+    *sent = sched.total();
+    *elapsed_s = (now_ns() - t0) / 1e9;
     *max_lag_ms = lag;
     std::vector<Result> out;
     out.swap(results_);
@@ -225,13 +128,19 @@ class Runner {
     MeasurementResponse resp;
     long product;
     int stage;
-    Clock::time_point t_send;
+    size_t phase;
+    double due_s;
+    long long t_due, t_send;
+    bool cancelled = false;  // by the generator, after the straggler wait (guarded by mu_)
   };
 
-  void issue(long product, int stage) {
+  void issue(long product, int stage, size_t phase, double due_s, long long t_due) {
     auto* c = new Call;
     c->product = product;
     c->stage = stage;
+    c->phase = phase;
+    c->due_s = due_s;
+    c->t_due = t_due;
     const auto& data = plan_.products[product % plan_.products.size()][stage - 1];
     c->req.set_stage(stage);
     c->req.set_product_id(plan_.prefix + "-" + std::to_string(product));
@@ -247,25 +156,36 @@ class Runner {
       std::lock_guard<std::mutex> g(mu_);
       in_flight_.insert(c);
     }
-    c->t_send = Clock::now();
-    stub_->async()->PostMeasurements(&c->ctx, &c->req, &c->resp,
-                                     [this, c](grpc::Status s) { complete(c, s); });
+    auto& stub = stubs_[turn_++ % stubs_.size()];
+    c->t_send = now_ns();
+    stub->async()->PostMeasurements(&c->ctx, &c->req, &c->resp,
+                                    [this, c](grpc::Status s) { complete(c, s); });
   }
 
   void complete(Call* c, const grpc::Status& s) {
-    auto now = Clock::now();
+    const long long now = now_ns();
     Result r{};
-    r.latency_ms = std::chrono::duration<double, std::milli>(now - c->t_send).count();
+    r.latency_ms = (now - (from_due_ ? c->t_due : c->t_send)) / 1e6;
+    r.phase = c->phase;
+    r.due_s = c->due_s;
     if (s.ok()) {
       r.ok = true;
       r.solve_ms = c->resp.solver().status() == "none" ? -1.0 : c->resp.solver().solve_ms();
       r.fallback = c->resp.fallback();
+      r.code = "ok";
       seq_.done(c->product, c->stage, now);
     } else {
       r.ok = false;
-      r.error = code_name(s.error_code()) + " " + s.error_message();
+      r.solve_ms = -1;
+      r.code = code_name(s.error_code());
+      r.message = s.error_message();
+      r.error = r.code + " " + r.message;
     }
     std::lock_guard<std::mutex> g(mu_);
+    if (!s.ok() && c->cancelled) {
+      r.code = "CLIENT_TIMEOUT";
+      r.message = "unanswered 30 s after the last due time: cancelled by the generator";
+    }
     in_flight_.erase(c);
     delete c;
     results_.push_back(std::move(r));
@@ -284,8 +204,10 @@ class Runner {
   }
 
   const Plan& plan_;
-  std::unique_ptr<QualityControl::Stub> stub_;
-  Sequencer seq_;
+  std::vector<std::unique_ptr<QualityControl::Stub>> stubs_;
+  size_t turn_ = 0;  // the scheduling thread's only
+  loadplan::Sequencer seq_;
+  bool from_due_ = false;  // set by run() before its first call
   std::mutex mu_;
   std::condition_variable cv_;
   std::set<Call*> in_flight_;  // issued, callback not yet run (guarded by mu_)
@@ -295,35 +217,55 @@ class Runner {
 }  // namespace
 
 int main() {
+  loadplan::program() = "koopline-grpc-loadgen";
   std::ios::sync_with_stdio(false);
-  Plan plan = read_plan(std::cin);
-  auto channel = grpc::CreateChannel(plan.target, grpc::InsecureChannelCredentials());
-  if (!channel->WaitForConnected(std::chrono::system_clock::now() + std::chrono::seconds(10))) {
-    std::cerr << "koopline-grpc-loadgen: cannot connect to " << plan.target << " within 10 s"
-              << std::endl;
-    return 3;
+  Plan plan = loadplan::read_plan(std::cin);
+  std::vector<std::shared_ptr<grpc::Channel>> channels;
+  const int n = plan.connections > 0 ? plan.connections : 1;
+  for (int i = 0; i < n; ++i) {
+    if (n == 1) {
+      channels.push_back(grpc::CreateChannel(plan.target, grpc::InsecureChannelCredentials()));
+      continue;
+    }
+    // a connection of its own per channel (no shared subchannel pool): with several serve
+    // processes on one port (SO_REUSEPORT) the kernel spreads connections, not calls
+    grpc::ChannelArguments args;
+    args.SetInt(GRPC_ARG_USE_LOCAL_SUBCHANNEL_POOL, 1);
+    args.SetString(GRPC_ARG_PRIMARY_USER_AGENT_STRING, "ch" + std::to_string(i));
+    channels.push_back(
+        grpc::CreateCustomChannel(plan.target, grpc::InsecureChannelCredentials(), args));
   }
-  Runner runner(plan, channel);
+  for (auto& ch : channels) {
+    if (!ch->WaitForConnected(std::chrono::system_clock::now() + std::chrono::seconds(10))) {
+      std::cerr << "koopline-grpc-loadgen: cannot connect to " << plan.target << " within 10 s"
+                << std::endl;
+      return 3;
+    }
+  }
+  Runner runner(plan, channels);
   long sent;
   double elapsed, lag;
-  if (plan.warmup > 0) runner.phase(plan.warmup, &sent, &elapsed, &lag);
+  if (plan.warmup > 0) runner.run({{plan.rate, plan.warmup}}, false, &sent, &elapsed, &lag);
   std::cout << "warm" << std::endl;
   std::string go;
   if (!std::getline(std::cin, go) || go != "go") return 0;  // the driver gave up
-  auto results = runner.phase(plan.duration, &sent, &elapsed, &lag);
+  auto results = runner.run(plan.measured(), plan.phased(), &sent, &elapsed, &lag);
   std::string out;
-  out.reserve(results.size() * 32);
-  char buf[96];
+  out.reserve(results.size() * 48);
+  char buf[160];
   for (const auto& r : results) {
-    if (r.ok) {
+    if (plan.phased()) {
+      std::snprintf(buf, sizeof buf, "post %zu %.6f %.6f %s %.6f %d", r.phase, r.due_s,
+                    r.latency_ms, r.code.c_str(), r.solve_ms, r.fallback ? 1 : 0);
+      out += buf;
+      if (!r.message.empty()) out += " " + loadplan::one_line(r.message);
+      out += "\n";
+    } else if (r.ok) {
       std::snprintf(buf, sizeof buf, "ok %.6f %.6f %d\n", r.latency_ms, r.solve_ms,
                     r.fallback ? 1 : 0);
       out += buf;
     } else {
-      std::string msg = r.error;
-      for (auto& ch : msg)
-        if (ch == '\n' || ch == '\r') ch = ' ';
-      out += "err " + msg.substr(0, 300) + "\n";
+      out += "err " + loadplan::one_line(r.error) + "\n";
     }
   }
   std::snprintf(buf, sizeof buf, "summary %ld %.6f %.6f\n", sent, elapsed, lag);
