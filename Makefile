@@ -25,8 +25,8 @@ proto:
 services:
 	@bash tests/ensure_services.sh
 
-# The compiled gRPC load generator of `koopline loadtest` (Debian's gRPC C++ packages are
-# installed first when missing).
+# The compiled load generators of `koopline loadtest` and its --overload benchmark (gRPC:
+# Debian's gRPC C++ packages are installed first when missing; HTTP: g++ alone).
 loadgen: venv
 	@bash tests/ensure_loadgen.sh $(PY)
 
@@ -76,7 +76,7 @@ bench: venv services data loadgen
 
 # The overload benchmark (saturation per protocol, 30 s at twice it, then normal load) and
 # the scaling one (solve time by line size, bytes per stored product); time themselves too.
-bench-overload: venv
+bench-overload: venv loadgen
 	$(BENCH_TOKENS) KOOPLINE_ACCESS_LOG=false $(PY) -m koopline loadtest --overload --spawn --rate 300 --out bench/results/overload.json
 
 bench-scaling: venv

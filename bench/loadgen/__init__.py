@@ -1,5 +1,5 @@
-"""The compiled gRPC load generator (``grpc_loadgen.cc``), a canned-answer C++ server
-(``canned_server.cc``, for the latency floor), and their build.
+"""The compiled load generators (gRPC: ``grpc_loadgen.cc``; HTTP/1.1: ``http_loadgen.cc``), a
+canned-answer C++ gRPC server (``canned_server.cc``, for the latency floor), and their build.
 
 The Python gRPC client costs a fraction of a millisecond of CPU and several thread hand-offs
 per call on the same 2 cores as the service, which the benchmark then books as service
@@ -9,6 +9,13 @@ sources, .proto and compiler into ``<tools_dir>/loadgen/<hash>/`` (the settings'
 ``tools_dir``: ``KOOPLINE_TOOLS_DIR``, else ``user_cache_dir('koopline')/tools``) with
 ``protoc``, ``grpc_cpp_plugin`` and ``pkg-config grpc++`` (Debian: ``make loadgen`` installs :data:`DEBIAN_PACKAGES` when
 missing, then builds).
+
+``koopline-http-loadgen`` (:data:`HTTP_GENERATOR`) is the same load over HTTP/1.1 keep-alive
+connections (POSIX sockets and epoll, the C++ standard library alone): it needs only a C++
+compiler (``$CXX``, else ``g++``) and is built apart, into ``<tools_dir>/loadgen/http-<hash>/``.
+Both generators read one plan format (``plan.h``: a fixed rate, or phases) and print one
+result line per post; see the header comments of the ``.cc`` files and
+:mod:`koopline.bench.overload`.
 """
 
 from __future__ import annotations
@@ -23,13 +30,17 @@ from pathlib import Path
 
 from koopline.model_store.settings import default_tools_dir
 
-__all__ = ["CANNED", "DEBIAN_PACKAGES", "GENERATOR", "LoadgenUnavailable", "ensure_built",
-           "missing_tools"]
+__all__ = ["CANNED", "DEBIAN_PACKAGES", "GENERATOR", "HTTP_GENERATOR", "LoadgenUnavailable",
+           "ensure_built", "missing_tools"]
 
 HERE = Path(__file__).resolve().parent
 GENERATOR = "koopline-grpc-loadgen"
 CANNED = "koopline-grpc-canned"
+HTTP_GENERATOR = "koopline-http-loadgen"
 _SOURCES = {GENERATOR: HERE / "grpc_loadgen.cc", CANNED: HERE / "canned_server.cc"}
+_HTTP_SOURCES = {HTTP_GENERATOR: HERE / "http_loadgen.cc"}
+#: headers every program's hash covers
+_HEADERS = (HERE / "plan.h",)
 PROTO = HERE.parents[1] / "service" / "grpc_api" / "koopline.proto"
 #: what the build needs, as Debian packages
 DEBIAN_PACKAGES = ("libgrpc++-dev protobuf-compiler-grpc libprotobuf-dev protobuf-compiler "
@@ -75,14 +86,51 @@ def missing_tools() -> str | None:
 
 
 def ensure_built(name: str = GENERATOR, tools_dir: Path | None = None) -> Path:
-    """The path of program `name` (:data:`GENERATOR` or :data:`CANNED`), compiling both
-    first when needed into `tools_dir` (default: the user's cache; about 30 s; the tools
-    are probed once per process).
+    """The path of program `name` (:data:`GENERATOR` or :data:`CANNED`: compiling both first
+    when needed, about 30 s; :data:`HTTP_GENERATOR`: a few seconds, a C++ compiler alone)
+    in `tools_dir` (default: the user's cache; the tools are probed once per process).
 
     Raises :class:`LoadgenUnavailable` naming what is missing or what failed."""
-    if name not in _SOURCES:
-        raise ValueError(f"unknown program {name!r}; known: {sorted(_SOURCES)}")
-    return _built(Path(tools_dir) if tools_dir is not None else default_tools_dir()) / name
+    if name not in _SOURCES and name not in _HTTP_SOURCES:
+        raise ValueError(f"unknown program {name!r}; known: "
+                         f"{sorted([*_SOURCES, *_HTTP_SOURCES])}")
+    root = Path(tools_dir) if tools_dir is not None else default_tools_dir()
+    return (_built(root) if name in _SOURCES else _built_http(root)) / name
+
+
+def _compiler() -> str:
+    cxx = os.environ.get("CXX", "g++")
+    path = shutil.which(cxx)
+    if path is None:
+        raise LoadgenUnavailable(f"no C++ compiler: {cxx!r} not found (set CXX or install g++)")
+    return path
+
+
+def _sources_hash(sources, extra: str) -> str:
+    return hashlib.sha256(b"".join(src.read_bytes() for src in (*sources, *_HEADERS))
+                          + extra.encode()).hexdigest()
+
+
+@functools.cache
+def _built_http(tools_dir: Path) -> Path:
+    """The build directory of the HTTP generator, built now where it is not yet."""
+    cxx = _compiler()
+    version = _run([cxx, "--version"], f"{cxx} --version").splitlines()[0]
+    h = _sources_hash(_HTTP_SOURCES.values(), version)
+    directory = tools_dir / "loadgen" / f"http-{h[:20]}"
+    if all((directory / exe).is_file() for exe in _HTTP_SOURCES):
+        return directory
+    work = directory / f"tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+    work.mkdir(parents=True)
+    try:
+        for exe, src in _HTTP_SOURCES.items():
+            _run([cxx, "-std=c++17", "-O2", f"-I{HERE}", str(src), "-o", str(work / exe)],
+                 f"compiling {src.name}")
+        for exe in _HTTP_SOURCES:
+            os.replace(work / exe, directory / exe)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    return directory
 
 
 @functools.cache
@@ -92,8 +140,7 @@ def _built(tools_dir: Path) -> Path:
     versions = _run([protoc, "--version"], "protoc --version") + _run(
         [pkg, "--modversion", "grpc++", "protobuf"], "pkg-config --modversion") + _run(
         [cxx, "--version"], f"{cxx} --version").splitlines()[0]
-    h = hashlib.sha256(b"".join(src.read_bytes() for src in _SOURCES.values())
-                       + PROTO.read_bytes() + versions.encode()).hexdigest()
+    h = _sources_hash(_SOURCES.values(), PROTO.read_text() + versions)
     directory = tools_dir / "loadgen" / h[:20]
     if all((directory / exe).is_file() for exe in _SOURCES):
         return directory
@@ -104,7 +151,8 @@ def _built(tools_dir: Path) -> Path:
               f"--plugin=protoc-gen-grpc={plugin}", str(PROTO)], "protoc (C++ code)")
         flags = _run([pkg, "--cflags", "--libs", "grpc++", "protobuf"], "pkg-config").split()
         for exe, src in _SOURCES.items():
-            _run([cxx, "-std=c++17", "-O2", f"-I{work}", str(src), str(work / "koopline.pb.cc"),
+            _run([cxx, "-std=c++17", "-O2", f"-I{work}", f"-I{HERE}", str(src),
+                  str(work / "koopline.pb.cc"),
                   str(work / "koopline.grpc.pb.cc"), "-o", str(work / exe), *flags,
                   "-lpthread"], f"compiling {src.name}")
         for exe in _SOURCES:
