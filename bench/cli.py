@@ -163,6 +163,11 @@ def _register_loadtest(sub: argparse._SubParsersAction) -> None:
                    help="--overload: seconds of normal load after it (default 10)")
     p.add_argument("--saturation", type=float, default=None,
                    help="--overload: take this saturation rate instead of searching for it")
+    p.add_argument("--overload-client", choices=("auto", "native", "python"), default="auto",
+                   help="--overload: load generators of both protocols: the compiled ones "
+                   "(HTTP: needs g++; gRPC: libgrpc++-dev, see `make loadgen`), the Python "
+                   "asyncio clients, or auto: the compiled one of each protocol where it "
+                   "builds (default); the result file records which ran")
     p.add_argument("--serve-pid", type=int, help="pid of the serve process (for rss_mb)")
     p.add_argument("--out", help="write the results JSON here (and a .md next to it)")
     p.add_argument("--max-errors", type=int, default=None,
@@ -214,7 +219,8 @@ def _overload(args: argparse.Namespace, token: str | None, protocols: list[str])
                          overload_s=args.overload_s, saturation_rps=args.saturation,
                          baseline_s=args.baseline_s, after_s=args.after_s,
                          warmup_s=args.warmup, seed=args.seed, line_id=args.line_id,
-                         spawn=args.spawn, out=args.out)
+                         spawn=args.spawn, out=args.out, client=args.overload_client,
+                         tools_dir=args.settings.tools_dir)
     doc = run_overload(cfg)
     print(markdown(doc))
     return 0

@@ -471,28 +471,44 @@ def _run_grpc(cfg: LoadtestConfig, seq: Sequencer, duration: float) -> ProtocolR
 
 def _plan_text(cfg: LoadtestConfig, source: ProductSource, prefix: str, n_products: int) -> str:
     """The compiled generator's plan (see grpc_loadgen.cc): settings, names, products."""
-    for what, v in (("line id", cfg.line_id), ("token", cfg.token or ""), ("address", cfg.grpc)):
-        if any(ch.isspace() for ch in v):
-            raise ValueError(f"the {what} {v[:4]!r}… contains white space")
+    check_plan_words({"line id": cfg.line_id, "token": cfg.token or "", "address": cfg.grpc})
     lines = [f"rate {cfg.rate_rps!r}", f"warmup {cfg.warmup_s!r}", f"duration {cfg.duration_s!r}",
              f"transit {_TRANSIT_S!r}", f"target {cfg.grpc}", f"line {cfg.line_id}",
              f"prefix {prefix}", f"stages {source.n_stages}"]
     if cfg.token:
         lines.append(f"token {cfg.token}")
-    stages = source.schema.stages
-    for k, st in enumerate(stages, start=1):
-        lines.append(" ".join(["inputs", str(k), *st.input_names]))
-        lines.append(" ".join(["qualities", str(k), *st.quality_names]))
-    for j in range(n_products):
-        prod = source.product(j)
-        vals: list[str] = ["product"]
-        for k, st in enumerate(stages, start=1):
-            x, y = prod[k]
-            vals += [repr(float(x[n])) for n in st.input_names]
-            vals += [repr(float(y[n])) if n in y else "nan" for n in st.quality_names]
-        lines.append(" ".join(vals))
+    lines += plan_stage_lines(source)
+    lines += [plan_product_line(source, j) for j in range(n_products)]
     lines.append("end")
     return "\n".join(lines) + "\n"
+
+
+def check_plan_words(values: dict[str, str]) -> None:
+    """A compiled generator's plan is white-space separated: refuse values with white space
+    (`values`: what -> value)."""
+    for what, v in values.items():
+        if any(ch.isspace() for ch in v):
+            raise ValueError(f"the {what} {v[:4]!r}… contains white space")
+
+
+def plan_stage_lines(source: ProductSource) -> list[str]:
+    """The plan's "inputs"/"qualities" lines: each stage's names, in the products' order."""
+    lines = []
+    for k, st in enumerate(source.schema.stages, start=1):
+        lines.append(" ".join(["inputs", str(k), *st.input_names]))
+        lines.append(" ".join(["qualities", str(k), *st.quality_names]))
+    return lines
+
+
+def plan_product_line(source: ProductSource, j: int) -> str:
+    """Product j's "product" line: per stage its inputs, then its qualities ("nan": none)."""
+    prod = source.product(j)
+    vals: list[str] = ["product"]
+    for k, st in enumerate(source.schema.stages, start=1):
+        x, y = prod[k]
+        vals += [repr(float(x[n])) for n in st.input_names]
+        vals += [repr(float(y[n])) if n in y else "nan" for n in st.quality_names]
+    return " ".join(vals)
 
 
 def _run_grpc_native(cfg: LoadtestConfig, source: ProductSource, prefix: str, exe: Path,

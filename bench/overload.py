@@ -17,10 +17,26 @@ twice that rate for 30 s, then normal load, against a real `koopline serve`.
   the normal latency (2 × the baseline's accepted p99, at least baseline p99 + 1 ms),
   minus the end of the overload (0 when none).
 
-Both clients are the project's Python asyncio ones (HTTP/1.1 keep-alive pool; grpc.aio), so
-on 2 cores the client's own CPU competes with the server's: the file says so
-(``client``), and the achieved offered rate (``offered_rps``) is what was sent, not what was
-asked for.  Run on a quiet machine.
+Clients (``client``: ``auto``, ``native`` or ``python``; ``koopline loadtest --overload
+--overload-client``).  On 2 cores a Python client's own CPU competes with the server's (the
+grpc.aio client "saturated" the service at ~290 req/s where the compiled one held 300 req/s
+at p99 3 ms), so each protocol is driven by a compiled generator where it builds
+(:mod:`koopline.bench.loadgen`): ``koopline-http-loadgen`` (HTTP/1.1 keep-alive connections,
+epoll, one thread; needs only g++) and ``koopline-grpc-loadgen`` (gRPC C++ callback API;
+needs the gRPC C++ development packages).  Each run (the warm-up, every probe, the overload
+run) is one generator process fed a text plan on stdin: the target, ``connections <n>``
+(HTTP connections, or gRPC channels each with a connection of its own), the line, token
+and prefix, the stages' names and product lines (product j uses line j mod their number,
+at most :data:`PLAN_PRODUCTS`), and the load as ``phase <rate_rps> <duration_s>`` lines,
+run one after the other, open loop; it prints ``warm``, waits for ``go``, runs, then prints
+one line per post ``post <phase> <due_s> <latency_ms> <outcome> <solve_ms> <fallback>
+[detail]`` (outcome: the HTTP status or ``error`` with what happened; ``ok`` or the gRPC
+status code name) and ``summary <sent> <elapsed_s> <max_schedule_lag_ms>``; a bad plan
+exits with status 2 and a message naming the problem.  ``auto`` falls back to the
+project's Python asyncio clients (HTTP/1.1 keep-alive pool; grpc.aio) per protocol, with a
+warning; the file records which client each protocol used (``clients``, and ``client`` per
+overload run), and the achieved offered rate (``offered_rps``) is what was sent, not what
+was asked for.  Run on a quiet machine.
 """
 
 from __future__ import annotations
@@ -29,13 +45,17 @@ import asyncio
 import json
 import logging
 import math
+import subprocess
+import tempfile
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 from urllib.parse import urlsplit
 
 import numpy as np
 
-__all__ = ["OverloadConfig", "run_overload"]
+__all__ = ["CLIENTS", "OverloadConfig", "run_overload"]
 
 log = logging.getLogger("koopline.loadtest")
 
@@ -43,6 +63,12 @@ ACCEPT_FRACTION = 0.999
 ACCEPTED_P99_MS = 10.0
 TARGETS = {"saturation_rps": 800, "accepted_p99_ms": 10.0, "refused_p99_ms": 2.0,
            "other_errors": 0, "recovery_s": 1.0}
+CLIENTS = ("auto", "native", "python")
+#: a compiled generator's plan holds at most this many product lines (reused cyclically,
+#: each post with a product id of its own): a 30 s overload at thousands of posts per second
+#: would otherwise be a plan of tens of MB
+PLAN_PRODUCTS = 20_000
+_REFUSED_HTTP = ("overloaded", "deadline_exceeded")
 
 
 @dataclass(frozen=True)
@@ -68,6 +94,8 @@ class OverloadConfig:
     line_id: str = "default"
     spawn: bool = False
     out: str | None = None
+    client: str = "auto"  # auto | native | python, for both protocols (see the docstring)
+    tools_dir: Path | None = None  # where the compiled generators are built (None: the cache)
 
 
 @dataclass
@@ -83,6 +111,10 @@ class Run:
     posts: list[Post] = field(default_factory=list)
     sent: int = 0
     max_lag_ms: float = 0.0
+
+
+#: one open-loop run: (schedule [(rate per s, seconds), ...], product-id prefix) -> Run
+Runner = Callable[[list[tuple[float, float]], str], Run]
 
 
 async def _drive(schedule: list[tuple[float, float]], seq, one) -> Run:
@@ -126,7 +158,7 @@ def _http_runner(cfg: OverloadConfig):
                     code = orjson.loads(data).get("error", "")
                 except orjson.JSONDecodeError:
                     pass
-                refused = status == 503 and code in ("overloaded", "deadline_exceeded")
+                refused = status == 503 and code in _REFUSED_HTTP
                 run.posts.append(Post(due_rel, lat, "refused" if refused else "error",
                                       f"HTTP {status} {code}"))
             except Exception as e:  # noqa: BLE001 - every failure is an error of the run
@@ -141,6 +173,13 @@ def _http_runner(cfg: OverloadConfig):
         return out
 
     return main
+
+
+def _python_runner(main, source) -> Runner:
+    """A Python client's coroutine `main(schedule, seq)` as a :data:`Runner`."""
+    from koopline.bench.loadtest import Sequencer
+
+    return lambda schedule, prefix: asyncio.run(main(schedule, Sequencer(source, prefix)))
 
 
 def _grpc_runner(cfg: OverloadConfig):
@@ -188,6 +227,124 @@ def _grpc_runner(cfg: OverloadConfig):
     return main
 
 
+# --------------------------------------------------------------------------------------
+# the compiled generators (koopline.bench.loadgen): one process per run
+# --------------------------------------------------------------------------------------
+
+class NativeRunner:
+    """A :data:`Runner` driving one protocol's compiled generator (`exe`): per run, one
+    process fed a phased plan (see the module docstring), its ``post`` lines classified as
+    the Python clients classify their answers."""
+
+    def __init__(self, cfg: OverloadConfig, proto: str, exe: Path, source) -> None:
+        from koopline.bench.loadtest import _TRANSIT_S, check_plan_words, plan_stage_lines
+
+        if proto == "http":
+            u = urlsplit(cfg.url)
+            host, port = u.hostname or "127.0.0.1", u.port or 80
+            target = f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
+            connections = cfg.connections
+        else:
+            target, connections = cfg.grpc, max(1, cfg.grpc_channels)
+        check_plan_words({"line id": cfg.line_id, "token": cfg.token or "", "address": target})
+        self.proto, self.exe, self.source = proto, exe, source
+        self._head = [f"target {target}", f"connections {connections}", f"line {cfg.line_id}",
+                      f"transit {_TRANSIT_S!r}", f"stages {source.n_stages}",
+                      *([f"token {cfg.token}"] if cfg.token else []), *plan_stage_lines(source)]
+        self._products: list[str] = []  # product lines, made once, as far as needed
+
+    def plan(self, schedule: list[tuple[float, float]], prefix: str) -> str:
+        """The plan of one run of `schedule` (its phases) with product ids `prefix`-j."""
+        from koopline.bench.loadtest import plan_product_line
+
+        posts = sum(int(secs * rate) for rate, secs in schedule)
+        n = min(posts + 1, PLAN_PRODUCTS)
+        while len(self._products) < n:
+            self._products.append(plan_product_line(self.source, len(self._products)))
+        return "\n".join([*self._head, f"prefix {prefix}",
+                          *(f"phase {float(r)!r} {float(secs)!r}" for r, secs in schedule),
+                          *self._products[:n], "end"]) + "\n"
+
+    def __call__(self, schedule: list[tuple[float, float]], prefix: str) -> Run:
+        plan = self.plan(schedule, prefix)
+        timeout = sum(secs for _, secs in schedule) + 30 + 60  # the stragglers' 30 s, slack
+        with tempfile.TemporaryFile("w+") as err:
+            proc = subprocess.Popen([str(self.exe)], stdin=subprocess.PIPE,
+                                    stdout=subprocess.PIPE, stderr=err, text=True)
+            try:
+                try:
+                    proc.stdin.write(plan)
+                    proc.stdin.flush()
+                except BrokenPipeError:  # it refused the plan: its message says why
+                    pass
+                if proc.stdout.readline().strip() != "warm":
+                    proc.wait(10)
+                    err.seek(0)
+                    raise RuntimeError(f"{self.exe.name} exited with status {proc.returncode}: "
+                                       f"{err.read().strip()[-1000:]}")
+                out, _ = proc.communicate("go\n", timeout=timeout)
+            finally:
+                if proc.poll() is None:
+                    proc.kill()
+                    proc.wait(5)
+        run = parse_posts(self.proto, out)
+        if run is None:
+            raise RuntimeError(f"{self.exe.name} reported no summary (exit status "
+                               f"{proc.returncode})")
+        return run
+
+
+def parse_posts(proto: str, text: str) -> Run | None:
+    """A compiled generator's phased output as a Run, every post classified (None: no
+    summary line, the run did not finish)."""
+    run, summary = Run(), False
+    for line in text.splitlines():
+        kind, _, rest = line.partition(" ")
+        if kind == "summary":
+            sent, _, lag = rest.split()
+            run.sent, run.max_lag_ms, summary = int(sent), float(lag), True
+            continue
+        if kind != "post":
+            continue
+        _phase, due_s, lat, outcome, _solve, _fallback, *detail = rest.split(" ", 6)
+        text_ = detail[0] if detail else ""
+        if proto == "grpc":
+            if outcome == "ok":
+                post = Post(float(due_s), float(lat), "accepted")
+            else:  # the code name, as the Python client's detail
+                post = Post(float(due_s), float(lat),
+                            "refused" if outcome == "RESOURCE_EXHAUSTED" else "error", outcome)
+        elif outcome == "200":
+            post = Post(float(due_s), float(lat), "accepted")
+        elif outcome == "error":  # no answer: what happened ("connect: ...", "timeout: ...")
+            post = Post(float(due_s), float(lat), "error", text_)
+        else:
+            refused = outcome == "503" and text_ in _REFUSED_HTTP
+            post = Post(float(due_s), float(lat), "refused" if refused else "error",
+                        f"HTTP {outcome} {text_}")
+        run.posts.append(post)
+    return run if summary else None
+
+
+def _native_program(proto: str, choice: str, tools_dir: Path | None) -> Path | None:
+    """The protocol's compiled generator, or None for the Python client (``auto``: where the
+    compiled one cannot be built, with a warning saying why)."""
+    if choice not in CLIENTS:
+        raise ValueError(f"unknown client {choice!r}; use one of {', '.join(CLIENTS)}")
+    if choice == "python":
+        return None
+    from koopline.bench.loadgen import GENERATOR, HTTP_GENERATOR, LoadgenUnavailable, ensure_built
+
+    try:
+        return ensure_built(HTTP_GENERATOR if proto == "http" else GENERATOR, tools_dir)
+    except LoadgenUnavailable as e:
+        if choice == "native":
+            raise ValueError(f"client native: the compiled {proto} generator: {e}") from None
+        log.warning("compiled %s load generator unavailable (%s): using the Python client",
+                    proto, e)
+        return None
+
+
 def _p99(values: list[float]) -> float | None:
     return round(float(np.percentile(values, 99)), 3) if values else None
 
@@ -199,15 +356,12 @@ def _holds(run: Run) -> tuple[bool, float, float | None]:
     return frac >= ACCEPT_FRACTION and p99 is not None and p99 <= ACCEPTED_P99_MS, frac, p99
 
 
-def saturation(cfg: OverloadConfig, runner, source, prefix: str) -> tuple[float, list[dict]]:
+def saturation(cfg: OverloadConfig, runner: Runner, prefix: str) -> tuple[float, list[dict]]:
     """The highest rate that held (see the module docstring) and every probe's figures."""
-    from koopline.bench.loadtest import Sequencer
-
     probes = []
 
     def probe(rate: float) -> bool:
-        seq = Sequencer(source, f"{prefix}-{int(rate)}-{len(probes)}")
-        run = asyncio.run(runner([(rate, cfg.probe_s)], seq))
+        run = runner([(rate, cfg.probe_s)], f"{prefix}-{int(rate)}-{len(probes)}")
         ok, frac, p99 = _holds(run)
         probes.append({"offered_rps": round(rate, 1), "accepted_fraction": round(frac, 5),
                        "accepted_p99_ms": p99, "holds": ok,
@@ -235,13 +389,12 @@ def saturation(cfg: OverloadConfig, runner, source, prefix: str) -> tuple[float,
     return round(good, 1), probes
 
 
-def overload_run(cfg: OverloadConfig, runner, source, prefix: str, sat_rps: float) -> dict:
-    from koopline.bench.loadtest import Sequencer
-
+def overload_run(cfg: OverloadConfig, runner: Runner, prefix: str, sat_rps: float,
+                 client: str = "python") -> dict:
     over = 2 * sat_rps
     schedule = [(cfg.normal_rps, cfg.baseline_s), (over, cfg.overload_s),
                 (cfg.normal_rps, cfg.after_s)]
-    run = asyncio.run(runner(schedule, Sequencer(source, prefix)))
+    run = runner(schedule, prefix)
     t_over, t_end = cfg.baseline_s, cfg.baseline_s + cfg.overload_s
     base = [p.latency_ms for p in run.posts if p.t_due < t_over and p.outcome == "accepted"]
     in_over = [p for p in run.posts if t_over <= p.t_due < t_end]
@@ -275,7 +428,7 @@ def overload_run(cfg: OverloadConfig, runner, source, prefix: str, sat_rps: floa
                    "after_posts": len(after), "after_not_normal": len(bad_after),
                    "after_errors": sum(p.outcome != "accepted" for p in after)},
         "max_schedule_lag_ms": round(run.max_lag_ms, 3),
-        "client": "python",
+        "client": client,
     }
 
 
@@ -284,7 +437,6 @@ def run_overload(cfg: OverloadConfig) -> dict:
     from koopline.bench.loadtest import (
         LoadtestConfig,
         ProductSource,
-        Sequencer,
         _get,
         _spawn,
         _write_results,
@@ -302,6 +454,10 @@ def run_overload(cfg: OverloadConfig) -> dict:
             raise ValueError(f"{name} must be a finite number > 0, got {v}")
     if not cfg.step > 1:
         raise ValueError(f"step must be > 1, got {cfg.step}")
+    # the compiled generators are built (or found missing) before anything starts
+    programs = {proto: _native_program(proto, cfg.client, cfg.tools_dir)
+                for proto in cfg.protocols}
+    clients = {proto: "python" if exe is None else "native" for proto, exe in programs.items()}
     lt = LoadtestConfig(url=cfg.url, grpc=cfg.grpc, token=cfg.token, seed=cfg.seed,
                         line_id=cfg.line_id)
     spawned = None
@@ -317,29 +473,35 @@ def run_overload(cfg: OverloadConfig) -> dict:
         run_id = f"ov{int(time.time())}"
         sat, over, probes = {}, {}, {}
         for proto in cfg.protocols:
-            runner = _http_runner(cfg) if proto == "http" else _grpc_runner(cfg)
+            exe = programs[proto]
+            if exe is not None:
+                runner: Runner = NativeRunner(cfg, proto, exe, source)
+            else:
+                runner = _python_runner(_http_runner(cfg) if proto == "http"
+                                        else _grpc_runner(cfg), source)
+            log.info("overload %s: %s client", proto, clients[proto])
             if cfg.warmup_s > 0:
-                asyncio.run(runner([(cfg.normal_rps, cfg.warmup_s)],
-                                   Sequencer(source, f"{run_id}-{proto}-w")))
+                runner([(cfg.normal_rps, cfg.warmup_s)], f"{run_id}-{proto}-w")
             if cfg.saturation_rps is not None:
                 sat[proto], probes[proto] = cfg.saturation_rps, []
             else:
-                sat[proto], probes[proto] = saturation(cfg, runner, source,
-                                                       f"{run_id}-{proto}-s")
+                sat[proto], probes[proto] = saturation(cfg, runner, f"{run_id}-{proto}-s")
             if sat[proto] <= 0:
                 log.warning("%s: not even %.0f req/s held; the overload run is skipped",
                             proto, cfg.start_rps)
                 continue
-            over[proto] = overload_run(cfg, runner, source, f"{run_id}-{proto}-o", sat[proto])
+            over[proto] = overload_run(cfg, runner, f"{run_id}-{proto}-o", sat[proto],
+                                       clients[proto])
         refused = _refused_metrics(cfg.url)
     finally:
         if spawned is not None:
             spawned.stop()
-    doc = {"saturation_rps": sat, "overload": over, "probes": probes,
+    doc = {"saturation_rps": sat, "overload": over, "probes": probes, "clients": clients,
            "server_refused_total": refused,
            "criteria": {"accepted_fraction": ACCEPT_FRACTION, "accepted_p99_ms": ACCEPTED_P99_MS},
            "targets": TARGETS,
-           "config": {k: v for k, v in cfg.__dict__.items() if k not in ("token", "out")},
+           "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in cfg.__dict__.items()
+                      if k not in ("token", "out")},
            "model_version": schema.model_version, "machine": machine_info(),
            "timestamp": timestamp()}
     if cfg.out:
@@ -377,10 +539,14 @@ def markdown(doc: dict) -> str:
         lines.append(f"| {proto} | {sat} | {o.get('offered_rps')} | {o.get('accepted')} | "
                      f"{o.get('refused')} | {o.get('other_errors')} | {o.get('accepted_p99_ms')} "
                      f"| {o.get('refused_p99_ms')} | {o.get('recovery_s')} | {o.get('client')} |")
+    clients = doc.get("clients", {})
+    names = {"native": "the compiled generator", "python": "the Python asyncio client"}
+    used = "; ".join(f"{proto}: {names.get(c, c)}" for proto, c in clients.items())
     lines += ["", "Saturation: the highest offered rate with ≥ 99.9 % of posts accepted and "
               "accepted p99 ≤ 10 ms; then twice that rate for the overload.  Latency from each "
-              "post's scheduled send time, end to end; the Python clients share the 2 cores "
-              "with the server.",
+              "post's scheduled send time, end to end.  Clients: "
+              f"{used or 'not recorded'} (on the same cores as the server; a Python client's "
+              "own CPU competes with it).",
               f"Targets: {json.dumps(doc['targets'])}.  Rerun on a quiet machine before "
               "quoting.", ""]
     return "\n".join(lines)
