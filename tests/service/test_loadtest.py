@@ -64,6 +64,19 @@ def native_generator():
         pytest.skip(f"compiled load generator unavailable: {e}")
 
 
+@pytest.fixture(scope="module")
+def http_generator():
+    """The compiled HTTP load generator (a C++ compiler alone); required as the gRPC one."""
+    from koopline.bench.loadgen import HTTP_GENERATOR, LoadgenUnavailable, ensure_built
+
+    try:
+        return ensure_built(HTTP_GENERATOR)
+    except LoadgenUnavailable as e:
+        if os.environ.get("KLTEST_REQUIRE_LOADGEN"):
+            pytest.fail(f"the compiled HTTP load generator must build here: {e}")
+        pytest.skip(f"compiled HTTP load generator unavailable: {e}")
+
+
 def _loadtest(toy_registry, solver_cache, tmp_path, *args: str, **serve_env: str):
     http, grpc_port = free_port(), free_port()
     out = tmp_path / "service.json"
@@ -222,11 +235,16 @@ def test_floor_measures_canned_python_and_cxx_servers(native_generator, toy_regi
 @pytest.mark.e2e
 @pytest.mark.slow
 @pytest.mark.parametrize("deadline_ms,outcome", [("0.001", "refused"), ("10000", "accepted")])
+@pytest.mark.parametrize("client", ["native", "python"])
 def test_overload_benchmark_classifies_every_post(toy_registry, solver_cache, tmp_path,
-                                                  deadline_ms, outcome):
+                                                  deadline_ms, outcome, client, request):
     """The overload benchmark's document on a short run: a deadline no post can meet makes
     every post a refusal (HTTP 503, gRPC RESOURCE_EXHAUSTED), a long one none; each post is
-    counted once and the documented fields are there."""
+    counted once and the documented fields are there; with either client (the compiled
+    generators, or the Python ones), recorded in the file."""
+    if client == "native":  # skips where they cannot be built
+        request.getfixturevalue("native_generator")
+        request.getfixturevalue("http_generator")
     http, grpc_port = free_port(), free_port()
     out = tmp_path / "overload.json"
     env = {**os.environ, "KOOPLINE_MODEL_STORE": str(toy_registry),
@@ -237,13 +255,15 @@ def test_overload_benchmark_classifies_every_post(toy_registry, solver_cache, tm
         [sys.executable, "-m", "koopline", "loadtest", "--overload", "--spawn",
          "--url", f"http://127.0.0.1:{http}", "--grpc", f"127.0.0.1:{grpc_port}",
          "--rate", "40", "--saturation", "40", "--overload-s", "1", "--baseline-s", "1",
-         "--after-s", "1", "--warmup", "0.5", "--out", str(out)],
+         "--after-s", "1", "--warmup", "0.5", "--overload-client", client, "--out", str(out)],
         cwd=ROOT, env=env, capture_output=True, text=True, timeout=240)
     assert r.returncode == 0, r.stdout + r.stderr
     doc = json.loads(out.read_text())
     assert doc["saturation_rps"] == {"http": 40.0, "grpc": 40.0}
+    assert doc["clients"] == {"http": client, "grpc": client}
     for proto in ("http", "grpc"):
         o = doc["overload"][proto]
+        assert o["client"] == client
         assert {"offered_rps", "duration_s", "accepted", "refused", "other_errors",
                 "accepted_p99_ms", "refused_p99_ms", "recovery_s"} <= set(o)
         assert o["sent"] == 80 and o["accepted"] + o["refused"] + o["other_errors"] == 80
@@ -258,4 +278,7 @@ def test_overload_benchmark_classifies_every_post(toy_registry, solver_cache, tm
     # warm-up 20, baseline 40, overload 80, after 40 per protocol
     assert refused_server == (0 if outcome == "accepted" else 2 * (20 + 40 + 80 + 40))
     assert doc["machine"]["cores"] >= 1 and doc["timestamp"]
-    assert (tmp_path / "overload.md").read_text().startswith("# Overload")
+    md = (tmp_path / "overload.md").read_text()
+    assert md.startswith("# Overload")
+    name = "the compiled generator" if client == "native" else "the Python asyncio client"
+    assert f"Clients: http: {name}; grpc: {name}" in md
