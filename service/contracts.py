@@ -267,6 +267,12 @@ class EnvelopeEntry(_Wire):
     low: float = Field(description="the lowest set point admissible now")
     high: float = Field(description="the highest set point admissible now")
     last_setpoint: float | None = Field(description="the last set point commanded on the line")
+    lag_s: float | None = Field(
+        default=None, description="time constant [s] with which the line's actuator follows "
+        "a command on this input (line config, else schema; null: not declared)")
+    commanded: bool = Field(
+        default=True, description="false: the actuator lags more than the line's lead_s, so "
+        "answers plan the product with the input's reading and do not command it")
 
 
 class FeedbackReport(_Wire):

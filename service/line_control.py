@@ -50,6 +50,8 @@ class Plan:
     warnings: list[str]
     clips: list[tuple[int, str, str]]
     """(stage, input, source) of every value clipped: counted once the post is committed"""
+    held: frozenset[tuple[int, str]] = frozenset()
+    """(stage, input) of the lagging inputs: planned at their base with ΔX = 0, not commanded"""
 
 
 def _fmt(v: float) -> str:
@@ -119,6 +121,17 @@ class LineControl:
     def _max_step(self, line_id: str, v: Input) -> float | None:
         return self.line_config(line_id).max_step.get(v.name, v.max_step)
 
+    def lag_s(self, line_id: str, v: Input) -> float | None:
+        """The time constant [s] with which the line's actuator follows a command on
+        controllable input `v` (the line config's, else the schema's; None: not declared)."""
+        return self.line_config(line_id).lag_s.get(v.name, v.lag_s)
+
+    def commanded(self, line_id: str, v: Input) -> bool:
+        """Whether answers command `v`: not when its actuator lags more than the line's
+        ``lead_s`` (a command would barely reach the product it is planned for)."""
+        lag = self.lag_s(line_id, v)
+        return lag is None or lag <= self.line_config(line_id).lead_s
+
     def _box(self, line_id: str, v: Input, op: float) -> tuple[float, float, bool]:
         """(low, high, step limit yielded) of controllable input `v` now."""
         lo, hi = v.bounds
@@ -163,13 +176,15 @@ class LineControl:
              latest: dict[int, dict[str, float]]) -> Plan:
         """Base settings of stages k+1..N: `planned` (downstream_nominal), else the line's
         `latest` readings, else the operating point; controllable ones clipped into the
-        envelope (flagged)."""
+        envelope (flagged).  A lagging input (see :meth:`commanded`) is boxed at its base:
+        the product is planned with the value it will meet, and it is not commanded."""
         schema = model.schema
         r = self.resolved(line_id, model)
         warnings: list[str] = []
         clips: list[tuple[int, str, str]] = []
         base: dict[int, dict[str, float]] = {}
         box: dict[int, dict[str, tuple[float, float]]] = {}
+        held: set[tuple[int, str]] = set()
         for j in range(k + 1, schema.n_stages + 1):
             d = dict(r.values[j])
             src = dict.fromkeys(d, "operating_point")
@@ -187,6 +202,9 @@ class LineControl:
                 box[j][v.name] = (lo, hi)
                 d[v.name] = self._clip(j, v.name, d[v.name], lo, hi, src[v.name], warnings,
                                        clips)
+                if not self.commanded(line_id, v):
+                    held.add((j, v.name))
+                    box[j][v.name] = (d[v.name], d[v.name])
             base[j] = d
         lc = self.line_config(line_id)
         mon = self.monitor(model)
@@ -196,17 +214,20 @@ class LineControl:
         if lc.drift.policy == "hold" and mon.worst_state(line_id, lc.feedback, lc.drift) != "ok":
             hold = True
             warnings.append("drift hold: the line's plant differs from the model; ΔX = 0")
-        return Plan(base, box, r.values, corrections, hold, warnings, clips)
+        return Plan(base, box, r.values, corrections, hold, warnings, clips, frozenset(held))
 
     def finish(self, line_id: str, plan: Plan, commands: dict[int, dict[str, Command]],
                fallback: bool) -> dict[int, dict[str, Command]]:
         """The answer's commands inside the envelope: a hold or a fallback holds the base
-        (ΔX = 0), or returns to the operating point where the line says ``recipe``."""
+        (ΔX = 0), or returns to the operating point where the line says ``recipe``.  Lagging
+        inputs (``plan.held``) are left out: the line keeps their set points."""
         recipe = fallback and self.line_config(line_id).fallback == "recipe"
         out: dict[int, dict[str, Command]] = {}
         for j, cmds in commands.items():
             out[j] = {}
             for name, c in cmds.items():
+                if (j, name) in plan.held:
+                    continue
                 lo, hi = plan.box[j][name]
                 x0 = plan.base[j][name]
                 if plan.hold or (fallback and not recipe):
@@ -218,6 +239,8 @@ class LineControl:
                 sp = min(max(sp, lo), hi)  # never outside, even by rounding
                 # the solver's own command where it stands (its ΔX exactly, not re-derived)
                 out[j][name] = c if sp == c.setpoint else Command(delta=sp - x0, setpoint=sp)
+            if not out[j]:
+                del out[j]
         return out
 
     def committed(self, line_id: str, clips: list[tuple[int, str, str]],
@@ -276,7 +299,9 @@ class LineControl:
                 env.append(EnvelopeEntry(stage=k, input=v.name, bounds=v.bounds,
                                          max_delta=v.max_delta, max_step=self._max_step(line_id, v),
                                          low=lo, high=hi,
-                                         last_setpoint=self._last.get((line_id, v.name))))
+                                         last_setpoint=self._last.get((line_id, v.name)),
+                                         lag_s=self.lag_s(line_id, v),
+                                         commanded=self.commanded(line_id, v)))
         mon = self.monitor(model)
         fb = [FeedbackReport(stage=k, quality=q, samples=f.n, correction=f.correction,
                              raw_residual=f.raw if f.n else None,

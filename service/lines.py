@@ -22,6 +22,15 @@ the rest (the operating point moved far), the step limit yields (flagged).  The 
 base (``downstream_nominal``, else the line's latest readings, else the operating point)
 is clipped into the envelope and every clip is flagged: ΔX = 0 then holds a set point
 inside it.
+
+Lagging actuators: a controllable input whose actuator follows its set point with a time
+constant (``lag_s``, the line config's else the schema's) longer than the time a command has
+before its product's sample (the line's ``lead_s``) cannot move the product it would be
+planned for: a chamber with τ = 30 s gets 1.7 % of the way in 0.5 s.  Such an input is
+planned at its reading (the value the product will meet) with ΔX = 0 and is not commanded:
+the answers leave its set point where the line holds it.  (Commanding it against its own
+lagging reading, as if the product would meet the commanded value, drives the actuator as
+an integrator whose error the product pays; the fresher the reading, the less damped.)
 """
 
 from __future__ import annotations
@@ -29,6 +38,7 @@ from __future__ import annotations
 import datetime as _dt
 import json
 import logging
+import math
 import os
 import re
 import threading
@@ -68,6 +78,15 @@ class LineConfig(BaseModel):
     max_step: dict[str, float] = Field(
         default_factory=dict, description="controllable input -> largest change between "
         "consecutive products' set points (overrides the schema's)")
+    lag_s: dict[str, float] = Field(
+        default_factory=dict, description="controllable input -> time constant [s] with which "
+        "the line's actuator follows a command on it (first order; overrides the schema's "
+        "lag_s; 0: it follows at once)")
+    lead_s: float = Field(
+        default=0.5, gt=0, description="how long before its product's sample a command takes "
+        "effect on this line [s] (the gateway's lead_s): a controllable input whose lag_s "
+        "exceeds it cannot move the product it would be planned for (a first-order actuator "
+        "gets less than 63 % of the way in that time) and is not commanded per product")
     fallback: Literal["hold", "recipe"] = Field(
         default="hold", description="what a failed solve answers: hold the planning base "
         "(clipped into the envelope) or return to the operating point")
@@ -117,6 +136,13 @@ class LineConfigFile(BaseModel):
                                      "controllable input")
                 if not v > 0:
                     raise ValueError(f"line config: lines.{lid}.max_step.{name} must be > 0")
+            for name, v in lc.lag_s.items():
+                if name not in inputs or not inputs[name].controllable:
+                    raise ValueError(f"line config: lines.{lid}.lag_s.{name}: not a "
+                                     "controllable input")
+                if not (math.isfinite(v) and v >= 0):
+                    raise ValueError(f"line config: lines.{lid}.lag_s.{name} must be a "
+                                     "finite number ≥ 0")
 
 
 class OperatingPointRecord(BaseModel):

@@ -84,6 +84,64 @@ def test_line_config_file_errors_name_the_problem(tmp_path):
         LineConfigFile.load(p).check(toy_schema())
     p.write_text('{"lines": {"*": {"fallback": "recipe"}}}')
     assert LineConfigFile.load(p).line("any").fallback == "recipe"
+    p.write_text('{"lines": {"a": {"lag_s": {"b2": 30.0}}}}')
+    with pytest.raises(ValueError, match=r"lag_s.b2: not a controllable input"):
+        LineConfigFile.load(p).check(toy_schema())
+    p.write_text('{"lines": {"a": {"lag_s": {"u2": -1.0}}}}')
+    with pytest.raises(ValueError, match=r"lag_s.u2 must be a finite number"):
+        LineConfigFile.load(p).check(toy_schema())
+
+
+def _two_lever_model():
+    """A stub served model: the toy line whose stages 2 and 3 also have a chamber g2 / g3
+    (controllable, its actuator lagging), for LineControl in process."""
+    from types import SimpleNamespace
+
+    from koopline.model_store.schema import StageSchema
+
+    doc = json.loads(toy_schema().model_dump_json())
+    for k in (2, 3):
+        doc["stages"][k - 1]["inputs"].append(
+            {"name": f"g{k}", "unit": "degC", "physical_range": [0, 100], "controllable": True,
+             "bounds": [20, 80], "max_delta": 20.0})
+    schema = StageSchema.model_validate(doc)
+    nominal = {k: {**MEAN[k], **({f"g{k}": 50.0} if k > 1 else {})} for k in MEAN}
+    return SimpleNamespace(schema=schema, nominal=nominal, version="m1",
+                           bundle=SimpleNamespace(manifest=SimpleNamespace(metrics={},
+                                                                           normalisation=[])))
+
+
+def test_a_lagging_actuator_is_planned_at_its_reading_and_not_commanded(tmp_path):
+    from koopline.service.contracts import Command
+    from koopline.service.line_control import LineControl
+    from koopline.service.metrics import ServiceMetrics
+
+    model = _two_lever_model()
+    cfg = LineConfigFile.model_validate({"lines": {
+        "slow": {"lag_s": {"g2": 30.0, "g3": 30.0}},  # 30 s chambers, 0.5 s lead: held
+        "quick": {"lag_s": {"g2": 0.2}, "lead_s": 0.5}}})  # settles within the lead
+    cfg.check(model.schema)
+    lc = LineControl(OperatingPointRegistry(tmp_path), cfg, ServiceMetrics(process=False))
+    latest = {2: {"u2": 5.0, "b2": 50.0, "g2": 53.0}, 3: {"u3": 5.0, "b3": 50.0, "g3": 51.0}}
+    plan = lc.plan("slow", model, 1, {}, latest)
+    assert plan.held == {(2, "g2"), (3, "g3")}
+    # the product meets the chambers as they read: ΔX = 0 there, the rest free in the envelope
+    assert plan.base[2]["g2"] == 53.0 and plan.box[2]["g2"] == (53.0, 53.0)
+    assert plan.box[3]["g3"] == (51.0, 51.0) and plan.box[2]["u2"] == (1.0, 9.0)
+    solved = {2: {"u2": Command(delta=1.0, setpoint=6.0), "g2": Command(delta=0.0, setpoint=53.0)},
+              3: {"u3": Command(delta=-1.0, setpoint=4.0),
+                  "g3": Command(delta=0.0, setpoint=51.0)}}
+    for fallback in (False, True):  # a fallback leaves the chambers alone too
+        out = lc.finish("slow", plan, solved, fallback)
+        assert {j: set(c) for j, c in out.items()} == {2: {"u2"}, 3: {"u3"}}
+    lc.committed("slow", plan.clips, lc.finish("slow", plan, solved, False))
+    env = {e.input: e for e in lc.report("slow", model).envelope}
+    assert not env["g2"].commanded and env["g2"].lag_s == 30.0 and env["g2"].last_setpoint is None
+    assert env["u2"].commanded and env["u2"].last_setpoint == 6.0
+    # an actuator that settles within the lead is commanded as before
+    quick = lc.plan("quick", model, 1, {}, latest)
+    assert quick.held == set() and quick.box[2]["g2"] == (30.0, 70.0)  # op 50 ± max_delta
+    assert set(lc.finish("quick", quick, solved, False)[2]) == {"u2", "g2"}
 
 
 def test_correction_is_bounded_and_the_state_follows_the_raw_residual():
