@@ -258,6 +258,27 @@ def _http_reference(path: Path) -> dict[tuple[int, str], float]:
     return {(t["trial"], t["controller"]): t["max_dev_um"] for t in doc["trials"]}
 
 
+_SERVICE_COUNTERS = ("koopline_fallbacks_total", "koopline_deadline_misses_total")
+
+
+def _service_counters(url: str) -> dict[str, float]:
+    """The service's fallback and deadline-miss counters (label sets summed): a fallback
+    holds the planning base for its product, so a trial's figure depends on how many there
+    were (a loaded host misses solve deadlines)."""
+    from prometheus_client.parser import text_string_to_metric_families
+
+    out = dict.fromkeys(_SERVICE_COUNTERS, 0.0)
+    try:
+        text = httpx.get(url + "/metrics", timeout=5.0).text
+    except httpx.HTTPError:
+        return out
+    for fam in text_string_to_metric_families(text):
+        for smp in fam.samples:
+            if smp.name in out:
+                out[smp.name] += smp.value
+    return out
+
+
 def run_benchmark(*, trials: list[int], speed: float, out: Path, results: Path | None,
                   none_speed: float = 10.0,
                   duration_s: float | None = None, test_data: str = "data/r2r/test",
@@ -278,19 +299,26 @@ def run_benchmark(*, trials: list[int], speed: float, out: Path, results: Path |
     scen_file.write_text(json.dumps(scen, indent=1))
     (out / "manifest.json").write_text(json.dumps({"parameters": asdict(p), "scenarios": scen}))
     store = ROOT / "model_store" / "bundles"
-    version = _bundles(store)["sdk"]
+    version = _bundles(store, True)["sdk"]
     rows, gateway = [], {}
     t_start = time.monotonic()
-    with running_service("sdk", version, store, out / "logs") as svc:
-        sec = Secrets.create(out / "secrets", token=svc.token)
+    token = "gw-" + secrets.token_hex(16)
+    # the R2R line's config (its lagging chambers) as in the HTTP closed loop (koopline demo)
+    with running_service("sdk", version, store, out / "logs", token) as svc:
+        sec = Secrets.create(out / "secrets", token=token)
         for trial in trials:
             for controller in ("sdk", "none"):
                 # the uncontrolled plant takes no inputs: its speed cannot change its outcome
+                before = _service_counters(svc.url)
                 row, m = run_one(trial, controller, out=out, scenarios=scen_file,
                                  speed=none_speed if controller == "none" else speed,
                                  secrets_=sec, service_url=svc.url, duration_s=duration_s,
                                  grpc=svc.grpc if grpc else None,
                                  reuse=reuse_none and controller == "none")
+                after = _service_counters(svc.url)
+                if controller != "none":
+                    row["service"] = {k.removeprefix("koopline_").removesuffix("_total"):
+                                      after[k] - before[k] for k in _SERVICE_COUNTERS}
                 if m:
                     row["gateway"] = {k: m.get(f"koopline_gateway_{k}_total", 0.0) for k in (
                         "posts", "failed_posts", "late_drops", "skipped", "reconnects",
@@ -343,7 +371,11 @@ def markdown(payload: dict) -> str:
                      f"{'' if delta is None else f'{delta:+.2f}'} | {r['writes']} | "
                      f"{r['late_writes']} | {r['wrong_writes']} |")
     c, m = payload["config"], payload["machine"]
-    lines += ["", f"Failed posts: {payload['failed_posts']}; late or wrong-product writes "
+    svc = [r["service"] for r in payload["trials"] if r.get("service")]
+    lines += ["", f"Failed posts: {payload['failed_posts']}; service fallbacks (a solve that "
+              f"failed or missed its deadline holds the planning base) "
+              f"{int(sum(s['fallbacks'] for s in svc))}, deadline misses "
+              f"{int(sum(s['deadline_misses'] for s in svc))}; late or wrong-product writes "
               f"(plant-side audit): {payload['late_or_wrong_writes']}; commands the gateway "
               f"dropped as late: {payload['late_drops']}; every SDK trial within 1 µm of the "
               f"HTTP closed loop: {payload['within_1um_of_http']}.",

@@ -59,8 +59,11 @@ __all__ = ["run_benchmark"]
 
 
 def _line_config(lines_fb: list[str], lines_nofb: list[str]) -> dict:
-    on = {"feedback": {"enabled": True}}
-    off = {"feedback": {"enabled": False}}
+    from koopline.demo import r2r_line_config
+
+    line = r2r_line_config()  # the R2R line's actuators (lagging chambers), as koopline demo
+    on = {**line, "feedback": {"enabled": True}}
+    off = {**line, "feedback": {"enabled": False}}
     return {"lines": {**{lid: on for lid in lines_fb}, **{lid: off for lid in lines_nofb}}}
 
 

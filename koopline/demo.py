@@ -15,6 +15,7 @@ talks to the service over its API.
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import secrets
 import subprocess
@@ -41,12 +42,37 @@ def register(sub: argparse._SubParsersAction) -> None:
     d.set_defaults(func=run)
 
 
+def r2r_line_config(chamber_setpoints: bool = False) -> dict:
+    """The line config entry (``koopline serve --line-config``, see service/README.md) of
+    the simulated R2R line: how its actuators follow a command (``lag_s``; the chambers lag
+    τ_c = 30 s, so the feed-forward plans each product with the chamber temperatures it will
+    meet and leaves the chamber set points alone, the tension set points do the work)."""
+    from koopline.simulator.r2r_schema import actuator_lags
+
+    return {"lag_s": actuator_lags(chamber_setpoints)}
+
+
+def write_r2r_line_config(path: Path, lines: dict[str, dict] | None = None) -> Path:
+    """A line config file for the R2R line: `lines` (line id -> extra entries, e.g. feedback)
+    each with :func:`r2r_line_config`, and ``*`` (every other line) with it alone."""
+    entry = r2r_line_config()
+    doc = {"lines": {"*": entry, **{lid: {**entry, **extra} for lid, extra in (lines or {}).items()}}}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(doc, indent=1) + "\n")
+    return path
+
+
 @contextmanager
-def running_service(label: str, version: str, store: Path, log_dir: Path, token: str):
+def running_service(label: str, version: str, store: Path, log_dir: Path, token: str, *,
+                    line_config: Path | None = None, **settings):
     """A `koopline serve` of bundle `version` on free loopback ports taking bearer `token`
-    (and an admin token of its own); stopped on exit."""
+    (and an admin token of its own), with `line_config` (default: the R2R line's, written
+    into `log_dir`) and further ServiceSettings `settings`; stopped on exit."""
+    if line_config is None:
+        line_config = write_r2r_line_config(log_dir / f"lines-{label}.json")
     with ServeProcess({"model_store": store, "model_version": version, "api_tokens": [token],
-                       "admin_token": "admin-" + secrets.token_hex(16), "access_log": False},
+                       "admin_token": "admin-" + secrets.token_hex(16), "access_log": False,
+                       "line_config": line_config, **settings},
                       log_path=log_dir / f"service-{label}.log") as svc:
         ready_s = svc.wait_ready()
         log.info("service %s (%s) ready in %.1f s at %s", label, version, ready_s, svc.url)

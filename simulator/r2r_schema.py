@@ -26,7 +26,7 @@ from koopline.model_store.schema import Input, Quality, QualityTarget, Stage, St
 from koopline.simulator.line import STAGE_INPUTS, STAGE_QUALITIES, STAGE_SETPOINTS
 from koopline.simulator.params import R2RParams
 
-__all__ = ["COMMAND_CHANNEL", "r2r_schema"]
+__all__ = ["COMMAND_CHANNEL", "actuator_lags", "r2r_schema"]
 
 COMMAND_CHANNEL: dict[str, str] = {
     "t2_sp": "t2_sp",
@@ -37,6 +37,18 @@ COMMAND_CHANNEL: dict[str, str] = {
     "Gamma3_sp": "Gamma3_sp",
 }
 """controllable input name -> the set-point channel of :class:`simulator.R2RPlant` it sets"""
+
+
+def actuator_lags(chamber_setpoints: bool = False, params: R2RParams | None = None
+                  ) -> dict[str, float]:
+    """Controllable input of ``r2r_schema(chamber_setpoints)`` -> the time constant [s] with
+    which the plant follows a command on it: the chambers τ_c (a command moves the chamber's
+    set point; its temperature follows in first order), the tension set points 0 (the span's
+    tension loop reaches 90 % of a step in ≈ 0.3 s, within the closed loop's lead).  What a
+    line config declares as ``lag_s`` for this line."""
+    p = params or R2RParams()
+    names = ("Gamma2_sp", "Gamma3_sp") if chamber_setpoints else ("Gamma2", "Gamma3")
+    return {**dict.fromkeys(names, float(p.tau_chamber)), "t2_sp": 0.0, "t3_sp": 0.0}
 
 _ROLLER = {0: "unwind roller 0", 1: "master roller 1", 2: "roller 2", 3: "rewind/pull roller 3"}
 
