@@ -31,8 +31,13 @@ def secrets_(tmp_path_factory) -> Secrets:
 
 @pytest.fixture(scope="module")
 def service(tmp_path_factory):
-    svc = ServeProcess(ROOT / "model_store" / "bundles", ROOT / ".cache" / "solvers",
-                       tmp_path_factory.mktemp("serve-logs"), KOOPLINE_ACCESS_LOG="false")
+    from koopline.demo import write_r2r_line_config
+
+    logs = tmp_path_factory.mktemp("serve-logs")
+    # the R2R line's config, as the benchmark serves it: the lagging chambers not commanded
+    svc = ServeProcess(ROOT / "model_store" / "bundles", ROOT / ".cache" / "solvers", logs,
+                       KOOPLINE_ACCESS_LOG="false",
+                       KOOPLINE_LINE_CONFIG=str(write_r2r_line_config(logs / "lines.json")))
     try:
         svc.wait_ready(timeout=300)
         yield svc

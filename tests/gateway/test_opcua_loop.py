@@ -29,10 +29,11 @@ def _wait(cond, timeout: float, what: str, every: float = 0.3):
 def test_short_trial_through_plc_gateway_and_service(tmp_path, service, secrets_, scenario_file):
     """One trial segment (60 s of plant time, real time): the SDK loop through OPC UA
     removes most of the Γ1 step's deviation, no post fails, no write is late or for the
-    wrong product, and shutdown returns the set points to the recipe.  (How close it comes
+    wrong product, only the tension set points are commanded (the R2R line config: the
+    chambers lag), and shutdown returns the set points to the recipe.  (How close it comes
     to the in-process HTTP loop is the benchmark's figure, bench/results/closed_loop_opcua:
-    the gateway posts each sample as its product passes, the HTTP loop once per 10 s cycle,
-    and the two differ by more than the issue's 1 µm today; the HTTP figure is logged.)"""
+    the gateway posts each sample as its product passes, the HTTP loop once per 10 s cycle;
+    the HTTP figure is logged.)"""
     from servicekit import API_TOKEN
 
     duration = 60.0
@@ -56,6 +57,11 @@ def test_short_trial_through_plc_gateway_and_service(tmp_path, service, secrets_
               "the end of the trial", every=1.0)
         time.sleep(1.0)
         m = gw.metrics()
+        # the chambers were never commanded: their set points still hold the recipe
+        g2, rg2, g3_, rg3 = opcua_read(plc.url, secrets_, [
+            "Stage2.Setpoints.Gamma2", "Stage2.Recipe.Gamma2", "Stage3.Setpoints.Gamma3",
+            "Stage3.Recipe.Gamma3"], tmp_path / "c0")
+        assert (g2, g3_) == (rg2, rg3)
         assert gw.stop() == 0, gw.logs()[-2000:]
         # graceful shutdown: every set point back to the recipe
         tag2, tag3, t2, r2, g3, r3 = opcua_read(plc.url, secrets_, sp, tmp_path / "c")
