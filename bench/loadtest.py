@@ -519,25 +519,9 @@ def _run_grpc_native(cfg: LoadtestConfig, source: ProductSource, prefix: str, ex
     # every request may start a new product: never more products than requests
     n_products = int(math.ceil((cfg.warmup_s + cfg.duration_s) * cfg.rate_rps)) + 1
     plan = _plan_text(cfg, source, prefix, n_products)
-    with tempfile.TemporaryFile("w+") as err:
-        proc = subprocess.Popen([str(exe)], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                stderr=err, text=True)
-        try:
-            try:
-                proc.stdin.write(plan)
-                proc.stdin.flush()
-            except BrokenPipeError:  # it refused the plan: its message says why
-                pass
-            first = proc.stdout.readline().strip()
-            if first != "warm":
-                proc.wait(10)
-                err.seek(0)
-                raise RuntimeError(f"{exe.name} exited with status {proc.returncode}: "
-                                   f"{err.read().strip()[-1000:]}")
-            on_warm()
-            out, _ = proc.communicate("go\n", timeout=cfg.duration_s + 60)
-        finally:
-            _stop(proc, 0)
+    from koopline.bench.loadgen import drive
+
+    out, status = drive(exe, plan, cfg.duration_s + 60, on_warm)
     for line in out.splitlines():
         kind, _, rest = line.partition(" ")
         if kind == "ok":
@@ -553,7 +537,7 @@ def _run_grpc_native(cfg: LoadtestConfig, source: ProductSource, prefix: str, ex
             sent, elapsed, lag = rest.split()
             res.sent, res.duration_s, res.max_lag_ms = int(sent), float(elapsed), float(lag)
     if res.duration_s == 0:
-        raise RuntimeError(f"{exe.name} reported no summary (exit status {proc.returncode})")
+        raise RuntimeError(f"{exe.name} reported no summary (exit status {status})")
     return res
 
 

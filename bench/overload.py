@@ -45,8 +45,6 @@ import asyncio
 import json
 import logging
 import math
-import subprocess
-import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -268,29 +266,12 @@ class NativeRunner:
     def __call__(self, schedule: list[tuple[float, float]], prefix: str) -> Run:
         plan = self.plan(schedule, prefix)
         timeout = sum(secs for _, secs in schedule) + 30 + 60  # the stragglers' 30 s, slack
-        with tempfile.TemporaryFile("w+") as err:
-            proc = subprocess.Popen([str(self.exe)], stdin=subprocess.PIPE,
-                                    stdout=subprocess.PIPE, stderr=err, text=True)
-            try:
-                try:
-                    proc.stdin.write(plan)
-                    proc.stdin.flush()
-                except BrokenPipeError:  # it refused the plan: its message says why
-                    pass
-                if proc.stdout.readline().strip() != "warm":
-                    proc.wait(10)
-                    err.seek(0)
-                    raise RuntimeError(f"{self.exe.name} exited with status {proc.returncode}: "
-                                       f"{err.read().strip()[-1000:]}")
-                out, _ = proc.communicate("go\n", timeout=timeout)
-            finally:
-                if proc.poll() is None:
-                    proc.kill()
-                    proc.wait(5)
+        from koopline.bench.loadgen import drive
+
+        out, status = drive(self.exe, plan, timeout)
         run = parse_posts(self.proto, out)
         if run is None:
-            raise RuntimeError(f"{self.exe.name} reported no summary (exit status "
-                               f"{proc.returncode})")
+            raise RuntimeError(f"{self.exe.name} reported no summary (exit status {status})")
         return run
 
 

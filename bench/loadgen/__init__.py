@@ -31,7 +31,7 @@ from pathlib import Path
 from koopline.model_store.settings import default_tools_dir
 
 __all__ = ["CANNED", "DEBIAN_PACKAGES", "GENERATOR", "HTTP_GENERATOR", "LoadgenUnavailable",
-           "ensure_built", "missing_tools"]
+           "drive", "ensure_built", "missing_tools"]
 
 HERE = Path(__file__).resolve().parent
 GENERATOR = "koopline-grpc-loadgen"
@@ -49,6 +49,38 @@ DEBIAN_PACKAGES = ("libgrpc++-dev protobuf-compiler-grpc libprotobuf-dev protobu
 
 class LoadgenUnavailable(RuntimeError):
     """The native load generator cannot be built here (the message says what is missing)."""
+
+
+def drive(exe: Path, plan: str, timeout_s: float, on_warm=None) -> tuple[str, int | None]:
+    """Run a compiled generator on `plan` (its stdin protocol): wait for its "warm" line, call
+    `on_warm` (e.g. to read the server's metrics), say "go" and return (its stdout, its exit
+    status).  RuntimeError with the generator's own message when it refuses the plan or
+    exits before the warm-up ends; it is killed if it outlives `timeout_s` after "go"."""
+    import subprocess
+    import tempfile
+
+    with tempfile.TemporaryFile("w+") as err:
+        proc = subprocess.Popen([str(exe)], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                stderr=err, text=True)
+        try:
+            try:
+                proc.stdin.write(plan)
+                proc.stdin.flush()
+            except BrokenPipeError:  # it refused the plan: its message says why
+                pass
+            if proc.stdout.readline().strip() != "warm":
+                proc.wait(10)
+                err.seek(0)
+                raise RuntimeError(f"{exe.name} exited with status {proc.returncode}: "
+                                   f"{err.read().strip()[-1000:]}")
+            if on_warm is not None:
+                on_warm()
+            out, _ = proc.communicate("go\n", timeout=timeout_s)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait(5)
+    return out, proc.returncode
 
 
 def _run(cmd: list[str], what: str, cwd: Path | None = None) -> str:
