@@ -9,19 +9,35 @@ only if it can still start in time: the time it already waited plus the recent s
 of a post must fit in its deadline.  A refused post is answered 503 + ``Retry-After`` (HTTP) /
 ``RESOURCE_EXHAUSTED`` (gRPC), counted in ``koopline_refused_total{protocol,reason}``, and
 stores nothing (it never reaches the engine).
+
+Two things make the waits visible in time, so that a refusal comes at once and an admitted
+post still finishes within its deadline:
+
+- **Work ahead.**  A post is refused on arrival when the posts already in flight ahead of it
+  (both protocols: they share one interpreter) would, at the recent service time each, keep
+  it from starting in time (:meth:`AdmissionGate.enter`): it does not wait in line first.
+- **One post per loop turn** (:class:`LoopTurns`).  A post computed inline runs on its event
+  loop without yielding, and the loop reads its sockets only between callbacks: posts that
+  arrive while a batch is computed sit in the kernel's socket buffers, unstamped, until the
+  whole batch is done (measured at twice the saturation rate: accepted HTTP p99 21 ms against
+  a 10 ms deadline, refusals p99 120-420 ms).  Inline posts of one loop therefore take turns,
+  one per loop iteration, so the loop reads (stamps, and refuses where it must) between any
+  two posts.
 """
 
 from __future__ import annotations
 
+import asyncio
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from typing import TypeVar
 
 from koopline.service.errors import ServiceError
 from koopline.service.metrics import ServiceMetrics
 
-__all__ = ["AdmissionGate", "Refused", "parse_deadline_header"]
+__all__ = ["AdmissionGate", "LoopTurns", "Refused", "parse_deadline_header"]
 
 T = TypeVar("T")
 
@@ -82,10 +98,15 @@ class AdmissionGate:
         self.metrics.child(self.metrics.refused, protocol, reason).inc()
         return Refused(code, message, reason)
 
-    def enter(self, protocol: str) -> None:
-        """Count one more post in flight, or raise :class:`Refused` when the bound is hit."""
+    def enter(self, protocol: str, arrival: float | None = None,
+              deadline_s: float | None = None) -> None:
+        """Count one more post in flight, or raise :class:`Refused`: when the bound is hit,
+        or (given its `arrival`, ``time.perf_counter()``) when the posts in flight ahead of
+        it would keep it from starting and finishing within `deadline_s` (None: the
+        default) at the recent service time each."""
         with self._lock:
-            if self._in_flight >= self.max_in_flight:
+            ahead = self._in_flight
+            if ahead >= self.max_in_flight:
                 full = True
             else:
                 full = False
@@ -96,6 +117,18 @@ class AdmissionGate:
                                f"refused at once: {self.max_in_flight} posts are in flight "
                                "(KOOPLINE_MAX_IN_FLIGHT); retry later")
         self.metrics.in_flight.set(n)
+        if arrival is None or ahead == 0:
+            return
+        deadline = self.default_deadline_s if deadline_s is None else deadline_s
+        waited = time.perf_counter() - arrival
+        need = (ahead + 1) * self.service_s
+        if waited + need > deadline:
+            self.leave()
+            raise self._refuse(
+                protocol, "queue", "overloaded",
+                f"refused at once: {ahead} posts ahead would keep this one from finishing "
+                f"within its {deadline * 1e3:.1f} ms deadline (about {self.service_s * 1e3:.1f} "
+                "ms each); retry later")
 
     def leave(self) -> None:
         with self._lock:
@@ -134,3 +167,43 @@ class AdmissionGate:
         finally:
             dt = time.perf_counter() - now
             self.service_s += _EWMA * (dt - self.service_s)
+
+
+class LoopTurns:
+    """Posts computed inline on one event loop take turns, one per loop iteration, first
+    come first served (see the module docstring).  Not thread-safe: one per loop, used from
+    coroutines on it."""
+
+    def __init__(self) -> None:
+        self._waiting: deque[asyncio.Future] = deque()
+        self._held = False
+
+    @property
+    def waiting(self) -> int:
+        return len(self._waiting)
+
+    async def acquire(self) -> None:
+        """Wait for the turn (at once when nobody holds it)."""
+        if not self._held:
+            self._held = True
+            return
+        fut = asyncio.get_running_loop().create_future()
+        self._waiting.append(fut)
+        try:
+            await fut
+        except asyncio.CancelledError:
+            if fut.done() and not fut.cancelled():  # handed the turn as it was cancelled
+                self.release()
+            else:
+                self._waiting.remove(fut)
+            raise
+
+    def release(self) -> None:
+        """Hand the turn to the next waiter: its post runs in the next loop iteration,
+        after the loop has read its sockets."""
+        while self._waiting:
+            fut = self._waiting.popleft()
+            if not fut.done():
+                fut.set_result(None)
+                return
+        self._held = False

@@ -9,10 +9,7 @@ in its worker threads, off the event loop).
 
 from __future__ import annotations
 
-import functools
-import json
 import logging
-import re
 import time
 from contextlib import asynccontextmanager
 from typing import Annotated
@@ -20,7 +17,7 @@ from typing import Annotated
 from fastapi import APIRouter, Depends, FastAPI, Header, Path, Query, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
-from koopline.service.admission import Refused, parse_deadline_header
+from koopline.service.admission import parse_deadline_header
 from koopline.service.contracts import (
     ID_PATTERN,
     ActivationResponse,
@@ -38,6 +35,19 @@ from koopline.service.contracts import (
     SchemaResponse,
 )
 from koopline.service.errors import ServiceError, check_bearer, pydantic_error
+from koopline.service.http_front import (
+    ARRIVAL,
+    DEADLINE_PATTERN,
+    TIMED_OUT,
+    StagePostFront,
+    check_json_content_type,
+    error_headers,
+    internal_error_body,
+    late_refusal,
+    observe_request,
+    refusal_response,
+    run_stage_post,
+)
 from koopline.service.logs import new_request_id, request_id_var
 from koopline.service.metrics import CONTENT_TYPE
 from koopline.service.runtime import ServiceRuntime
@@ -47,21 +57,15 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.requests import ClientDisconnect
 from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
 
-__all__ = ["create_app", "http_protocol"]
+__all__ = ["create_app", "create_asgi", "http_protocol"]
 
 log = logging.getLogger("koopline.service")
-access_log = logging.getLogger("koopline.access")
 
 _ERRORS = {s: {"model": ErrorBody} for s in (401, 403, 404, 409, 413, 422, 503)}
 _RETRY_AFTER = {"Retry-After": {"description": "seconds to wait before retrying (a post "
                                 "refused by admission control)", "schema": {"type": "integer"}}}
 _POST_ERRORS = {**_ERRORS, 415: {"model": ErrorBody},
                 503: {"model": ErrorBody, "headers": _RETRY_AFTER}}
-
-#: scope keys set by :func:`http_protocol`'s protocol
-ARRIVAL = "koopline.arrival"  # time.perf_counter() when the loop read the request's first byte
-TIMED_OUT = "koopline.timed_out"  # the server closed the connection: the body was too slow
-
 
 def http_protocol(header_timeout_s: float, body_timeout_s: float) -> type[HttpToolsProtocol]:
     """uvicorn's httptools protocol with read timeouts and an arrival time stamp.
@@ -135,7 +139,6 @@ class _RequestContext:
         self.app = app
         self.runtime = runtime
         self.limit = runtime.settings.max_body_bytes
-        self.access = runtime.settings.access_log
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":
@@ -149,9 +152,9 @@ class _RequestContext:
             elif k == b"content-length":
                 length = v
         if scope["method"] == "POST" and scope["path"].endswith("/measurements"):
-            refused = self._late(scope)
+            refused = late_refusal(self.runtime, scope)
             if refused is not None:  # before FastAPI: a refusal must cost far less than a post
-                await self._refuse(send, refused, t0, scope)
+                await refusal_response(self.runtime, send, refused, t0)
                 return
         rid = new_request_id(offered)
         token = request_id_var.set(rid)
@@ -193,52 +196,9 @@ class _RequestContext:
                 # nothing to answer; 499 (nginx's "client closed request") or 408 in metrics
                 status_holder[0] = 408 if scope.get(TIMED_OUT) else 499
         finally:
-            dt = time.perf_counter() - t0
-            route = scope.get("route")
-            path = getattr(route, "path", "other")
-            m = self.runtime.metrics
-            m.child(m.http_duration, path, scope["method"], str(status_holder[0])).observe(dt)
-            arrival = scope.get(ARRIVAL)
-            if arrival is not None:
-                m.child(m.http_residence, path).observe(time.perf_counter() - arrival)
-            if self.access:
-                access_log.info("request", extra={
-                    "method": scope["method"], "route": path, "path": scope["path"],
-                    "status": status_holder[0], "duration_ms": round(dt * 1e3, 3)})
+            route = getattr(scope.get("route"), "path", "other")
+            observe_request(self.runtime, scope, route, status_holder[0], t0)
             request_id_var.reset(token)
-
-    def _late(self, scope) -> Refused | None:
-        """The refusal of a post that can no longer start in time, if it cannot (its deadline
-        header is read here; a malformed one is left to the handler's 422)."""
-        arrival = scope.get(ARRIVAL)
-        if arrival is None:
-            return None
-        x_ms = timeout = None
-        for k, v in scope["headers"]:
-            if k == b"x-deadline-ms":
-                x_ms = v.decode("latin-1")
-            elif k == b"request-timeout":
-                timeout = v.decode("latin-1")
-        try:
-            deadline = parse_deadline_header(x_ms, timeout)
-        except ServiceError:
-            return None
-        try:
-            self.runtime.admission.check_start("http", arrival, deadline, observe=False)
-        except Refused as e:
-            return e
-        return None
-
-    async def _refuse(self, send, e: Refused, t0: float, scope) -> None:
-        body = e.body.model_dump_json(exclude_none=True).encode()
-        await send({"type": "http.response.start", "status": 503,
-                    "headers": [(b"content-type", b"application/json"),
-                                (b"content-length", str(len(body)).encode()),
-                                (b"retry-after", str(e.retry_after_s).encode())]})
-        await send({"type": "http.response.body", "body": body})
-        m = self.runtime.metrics
-        m.child(m.http_duration, "/stages/{k}/measurements", "POST", "503").observe(
-            time.perf_counter() - t0)
 
     async def _reject_413(self, send) -> None:
         body = ErrorBody(error="body_too_large",
@@ -307,69 +267,6 @@ def _downstream_keys_are_integers(schema: dict) -> dict:
 _REQUEST_SCHEMA = _downstream_keys_are_integers(MeasurementRequest.model_json_schema())
 
 
-class _Pairs(list):
-    """A JSON object as its (key, value) pairs, duplicates kept (json.loads' pairs hook)."""
-
-
-def _duplicate_key(node, path: str = "") -> str | None:
-    """The dotted path of the first key that occurs twice in one JSON object, if any."""
-    if isinstance(node, _Pairs):
-        seen = set()
-        for key, value in node:
-            where = f"{path}.{key}" if path else key
-            if key in seen:
-                return where
-            seen.add(key)
-            found = _duplicate_key(value, where)
-            if found:
-                return found
-    elif isinstance(node, list):
-        for i, value in enumerate(node):
-            found = _duplicate_key(value, f"{path}.{i}" if path else str(i))
-            if found:
-                return found
-    return None
-
-
-_KEY = re.compile(rb'"\s*:')
-
-
-def _n_keys(body: MeasurementRequest) -> int:
-    """How many object keys the JSON of `body` had, if none was repeated."""
-    n = len(body.model_fields_set) + len(body.measurements) + len(body.quality or ())
-    for values in (body.downstream_nominal or {}).values():
-        n += 1 + len(values)
-    return n
-
-
-def _check_unique_keys(raw: bytes, body: MeasurementRequest) -> None:
-    """422 ``duplicate_key`` for a body with a name twice in one object (JSON parsers
-    disagree on which one wins, and an out-of-range first value must not pass unseen).
-
-    Every key of a JSON text ends with a quote, maybe white space, and a colon; a string
-    value can add such a match but never hide one, so when the matches are no more than the
-    parsed body's keys no key was repeated, and the body is parsed again only otherwise."""
-    if len(_KEY.findall(raw)) <= _n_keys(body):
-        return
-    try:
-        tree = json.loads(raw, object_pairs_hook=_Pairs)
-    except ValueError:  # not JSON: pydantic's parser says where
-        return
-    where = _duplicate_key(tree)
-    if where is not None:
-        raise ServiceError(422, "duplicate_key",
-                           f"{where}: this key occurs twice in the JSON body", field=where)
-
-
-def _check_json_content_type(request: Request) -> None:
-    ctype = request.headers.get("content-type", "")
-    media = ctype.split(";", 1)[0].strip().lower()
-    if media != "application/json":
-        raise ServiceError(415, "unsupported_media_type",
-                           f"Content-Type must be application/json, not {ctype or 'missing'!r}",
-                           field="Content-Type")
-
-
 @measurements.post(
     "/stages/{k}/measurements", operation_id="post_stage_measurements",
     response_model=MeasurementResponse, responses=_POST_ERRORS,
@@ -380,41 +277,24 @@ async def post_stage_measurements(
     k: StageNo, request: Request, rt: Runtime,
     idempotency_key: Annotated[str | None, Header(alias="Idempotency-Key")] = None,
     x_deadline_ms: Annotated[str | None, Header(
-        alias="X-Deadline-Ms", pattern=r"^[0-9]{1,9}(\.[0-9]{1,6})?$",
+        alias="X-Deadline-Ms", pattern=DEADLINE_PATTERN,
         description="milliseconds from the request's arrival by which the answer is still "
         "of use (default: KOOPLINE_DEFAULT_DEADLINE_MS, else the latency budget); a post "
         "that cannot start in time is refused at once (503)")] = None,
     request_timeout: Annotated[str | None, Header(
-        alias="Request-Timeout", pattern=r"^[0-9]{1,9}(\.[0-9]{1,6})?$",
+        alias="Request-Timeout", pattern=DEADLINE_PATTERN,
         description="the same in seconds (the smaller of both applies)")] = None,
 ) -> Response:
     if request.path_params.get("k") != str(k):  # " 1", "01", "+1" are not stage numbers
         raise ServiceError(404, "unknown_stage", f"stage {request.path_params.get('k')!r} "
                            "is not a stage number (a plain integer)", field="k")
-    _check_json_content_type(request)
-    deadline_s = parse_deadline_header(x_deadline_ms, request_timeout)
-    arrival = request.scope.get(ARRIVAL) or time.perf_counter()
-    gate = rt.admission
-    gate.enter("http")
-    try:
-        # the body is parsed and validated in one pass by pydantic's JSON parser, which also
-        # reads the non-standard NaN/Infinity tokens so that they are refused naming the field
-        raw = await request.body()
-        try:
-            body = MeasurementRequest.model_validate_json(raw)
-        except ValidationError as e:
-            raise ServiceError(422, **pydantic_error(e.errors(), where="body")) from None
-        _check_unique_keys(raw, body)
-        run = functools.partial(gate.run, "http", arrival, deadline_s, functools.partial(
-            rt.engine.post, k, body, idempotency_key=idempotency_key, api="http"))
-        if rt.offload:  # the store does blocking network I/O: keep it off the event loop
-            out = await run_in_threadpool(run)
-        else:  # in-process store: the sub-millisecond CPU work is cheaper than a thread hop
-            out = run()
-    finally:
-        gate.leave()
-    headers = {"Idempotent-Replayed": "true"} if out.replayed else None
-    return Response(out.body, media_type="application/json", headers=headers)
+    check_json_content_type(request.headers.get("content-type"))
+    body, replayed = await run_stage_post(
+        rt, k, arrival=request.scope.get(ARRIVAL) or time.perf_counter(),
+        deadline_s=parse_deadline_header(x_deadline_ms, request_timeout),
+        idempotency_key=idempotency_key, read_body=request.body)
+    headers = {"Idempotent-Replayed": "true"} if replayed else None
+    return Response(body, media_type="application/json", headers=headers)
 
 
 products = APIRouter(tags=["products"], dependencies=[ApiToken])
@@ -578,10 +458,7 @@ def create_app(runtime: ServiceRuntime) -> FastAPI:
 
     @app.exception_handler(ServiceError)
     async def _service_error(request: Request, exc: ServiceError):
-        headers = {"WWW-Authenticate": "Bearer"} if exc.status == 401 else None
-        if isinstance(exc, Refused):
-            headers = {"Retry-After": str(exc.retry_after_s)}
-        return _error_response(exc.status, exc.body, headers)
+        return _error_response(exc.status, exc.body, error_headers(exc))
 
     @app.exception_handler(RequestValidationError)
     async def _validation_error(request: Request, exc: RequestValidationError):
@@ -597,9 +474,14 @@ def create_app(runtime: ServiceRuntime) -> FastAPI:
     async def _internal_error(request: Request, exc: Exception):
         log.error("unhandled error on %s %s", request.method, request.url.path,
                   exc_info=(type(exc), exc, exc.__traceback__))
-        return _error_response(500, ErrorBody(
-            error="internal_error", message="internal error (logged with this request's id); "
-            "nothing was stored"))
+        return _error_response(500, internal_error_body())
 
     app.add_middleware(_RequestContext, runtime=runtime)
     return app
+
+
+def create_asgi(runtime: ServiceRuntime):
+    """What uvicorn serves: :func:`create_app`'s app, behind the stage post's front
+    (:mod:`service.http_front`) unless ``KOOPLINE_HTTP_FRONT`` is off."""
+    app = create_app(runtime)
+    return StagePostFront(app, runtime) if runtime.settings.http_front else app

@@ -14,7 +14,7 @@ import time
 from collections.abc import Callable
 
 from koopline.model_store.registry import SHIPPED_ROOT, Registry
-from koopline.service.admission import AdmissionGate
+from koopline.service.admission import AdmissionGate, LoopTurns
 from koopline.service.contracts import (
     ActivationResponse,
     ModelEntry,
@@ -66,6 +66,8 @@ class ServiceRuntime:
                                 breaker_s=settings.state_breaker_s)
         self.store.on_lost = self.metrics.state_lost.inc
         self.admission = AdmissionGate(settings.max_in_flight, settings.deadline_s, self.metrics)
+        # inline posts take turns on each protocol's event loop (admission.py)
+        self.http_turns, self.grpc_turns = LoopTurns(), LoopTurns()
         # a remote store's health and product count are read by a background thread:
         # /readyz, /metrics and gRPC health report its last result and never wait on it
         self._store_up = True

@@ -32,7 +32,7 @@ log = logging.getLogger("koopline.service")
 def serve(settings: ServiceSettings) -> int:
     """Run both servers until a signal stops them; returns the exit status."""
     from koopline.service.grpc_api.server import GrpcServer
-    from koopline.service.http_api import create_app, http_protocol
+    from koopline.service.http_api import create_asgi, http_protocol
 
     configure_logging(settings.log_level)
     sys.setswitchinterval(settings.switch_interval_ms / 1e3)
@@ -49,7 +49,7 @@ def serve(settings: ServiceSettings) -> int:
         raise ValueError(str(e)) from None  # the CLI prints it as one line, exit status 2
     grpc_server = GrpcServer(runtime)
     grpc_port = grpc_server.start()
-    app = create_app(runtime)
+    app = create_asgi(runtime)
     config = uvicorn.Config(app, host=settings.host, port=settings.http_port, loop="uvloop",
                             http=http_protocol(settings.http_header_timeout_s,
                                                settings.http_body_timeout_s),

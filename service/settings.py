@@ -69,6 +69,10 @@ class ServiceSettings(RegistrySettings):
     admin_token: SecretStr | None = Field(
         default=None, description="bearer token for model activation")
     max_body_bytes: int = Field(default=64 * 1024, ge=256, description="request size limit, bytes")
+    http_front: bool = Field(
+        default=True, description="serve well-formed stage posts below FastAPI (service/"
+        "http_front.py: the same answers for about a third less CPU); off: through FastAPI's "
+        "route only")
 
     # --- control -------------------------------------------------------------------------
     latency_budget_ms: float = Field(

@@ -50,13 +50,16 @@ __all__ = [
 ]
 
 #: the memory store's default bound: a full store at the defaults holds ≈ 140 MB of product
-#: state for the R2R line (measured: 30,000 complete products ≈ 90 MB as JSON, and 4,096 in
-#: the line kept as objects ≈ +46 MB), so one serve process stays under the 300 MB footprint
+#: state for the R2R line (measured: 30,000 complete products ≈ 90 MB as JSON; products in the
+#: line kept as objects cost ≈ +11 KB each), so one serve process stays under the 300 MB footprint
 DEFAULT_MAX_PRODUCTS = 30_000
 
 log = logging.getLogger("koopline.service")
-#: products still in the line kept as objects (the rest of the bound as JSON)
-DEFAULT_MAX_OBJECTS = 4096
+#: products still in the line kept as objects (the rest of the bound as JSON).  None by
+#: default: each object is ≈ 32 containers that the cyclic garbage collector scans, and 4,096
+#: of them made gen-2 pauses of 24-57 ms under load (measured at 600-1350 req/s on a 2-core
+#: AMD EPYC host; none with 0), against 16 µs to parse a product's JSON on its next post
+DEFAULT_MAX_OBJECTS = 0
 
 
 class StateStoreError(RuntimeError):
@@ -64,9 +67,11 @@ class StateStoreError(RuntimeError):
 
 
 class ProductState(BaseModel):
-    """One product's state after its last posted stage."""
+    """One product's state after its last posted stage.  Its JSON (the stored form) keeps
+    non-finite numbers as NaN / Infinity tokens, so a damaged latent reads back as damaged
+    (and is replayed from the stored measurements) instead of failing to parse."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, ser_json_inf_nan="constants")
 
     line_id: str
     product_id: str

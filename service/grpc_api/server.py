@@ -113,14 +113,19 @@ class QualityControlServicer(pb2_grpc.QualityControlServicer):
             if remaining is not None:
                 remaining = min(remaining, self.rt.admission.default_deadline_s)
             gate = self.rt.admission
-            gate.enter("grpc")
+            gate.enter("grpc", t0, remaining)
             try:
                 post = functools.partial(
                     gate.run, "grpc", t0, remaining, functools.partial(
                         self.rt.engine.post, k, req, idempotency_key=md.get("idempotency-key"),
                         api="grpc"))
                 if self.workers is None:
-                    out = post()
+                    turns = self.rt.grpc_turns
+                    await turns.acquire()
+                    try:
+                        out = post()
+                    finally:
+                        turns.release()
                 else:  # the worker sees this call's request id (log lines)
                     ctx = contextvars.copy_context()
                     out = await asyncio.get_running_loop().run_in_executor(

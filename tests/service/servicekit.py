@@ -4,6 +4,8 @@ processes on free loopback ports (imported by the tests as ``servicekit``)."""
 from __future__ import annotations
 
 import uuid
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import httpx
@@ -16,7 +18,8 @@ from koopline import serve_process
 from koopline.serve_process import free_port
 
 __all__ = ["ADMIN", "ADMIN_TOKEN", "API_TOKEN", "API_TOKEN_2", "AUTH", "ROOT", "ServeProcess",
-           "free_port", "post", "stage_inputs", "toy_schema", "write_toy_bundle"]
+           "free_port", "in_process_runtime", "post", "stage_inputs", "toy_schema",
+           "write_toy_bundle"]
 
 ROOT = Path(__file__).resolve().parents[2]
 API_TOKEN = "tok-api-0123456789abcdef"
@@ -88,3 +91,24 @@ class ServeProcess(serve_process.ServeProcess):
 def post(svc: ServeProcess, k: int, body: dict, headers: dict | None = None, **kw) -> httpx.Response:
     return httpx.post(f"{svc.url}/stages/{k}/measurements", json=body,
                       headers={**AUTH, **(headers or {})}, timeout=10.0, **kw)
+
+
+@contextmanager
+def in_process_runtime(registry: Path, solver_cache: Path, **settings) -> Iterator:
+    """A ready :class:`ServiceRuntime` in this process over `registry` (`settings`: more
+    ServiceSettings fields), closed afterwards."""
+    import pytest
+    from koopline.service.runtime import ServiceRuntime
+    from koopline.service.settings import ServiceSettings
+
+    mp = pytest.MonkeyPatch()
+    mp.setenv("KOOPLINE_SOLVER_CACHE", str(solver_cache))
+    rt = ServiceRuntime(ServiceSettings(model_store=registry, **settings))
+    try:
+        rt.start()
+        rt._loader.join()
+        assert rt.is_ready(), rt.slot.last_error
+        yield rt
+    finally:
+        rt.close()
+        mp.undo()

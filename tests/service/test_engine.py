@@ -6,23 +6,14 @@ import math
 
 import pytest
 from koopline.service.contracts import MeasurementRequest
-from koopline.service.runtime import ServiceRuntime
-from koopline.service.settings import ServiceSettings
 from koopline.service.state import Commit
-from servicekit import stage_inputs
+from servicekit import in_process_runtime, stage_inputs
 
 
 @pytest.fixture(scope="module")
 def runtime(toy_registry, solver_cache):
-    mp = pytest.MonkeyPatch()
-    mp.setenv("KOOPLINE_SOLVER_CACHE", str(solver_cache))
-    rt = ServiceRuntime(ServiceSettings(auth="off", model_store=toy_registry))
-    rt.start()
-    rt._loader.join()
-    assert rt.is_ready(), rt.slot.last_error
-    yield rt
-    rt.close()
-    mp.undo()
+    with in_process_runtime(toy_registry, solver_cache, auth="off") as rt:
+        yield rt
 
 
 def _post(rt, k: int, pid: str):

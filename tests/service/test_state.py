@@ -3,6 +3,7 @@ Redis store against the real server at 127.0.0.1:6379."""
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 import uuid
@@ -68,12 +69,23 @@ def test_states_are_immutable_and_complete_products_round_trip(make):
 
 
 def test_memory_store_keeps_complete_products_compactly():
-    s = MemoryStateStore(60.0)
+    s = MemoryStateStore(60.0, max_objects=1)
     s.commit(Commit(_state("open", 1), 0, 1, {}))
     s.commit(Commit(_state("done", 1), 0, 1, {}, complete=True))
     assert isinstance(s._products[("L", "open")][1], ProductState)
     assert isinstance(s._products[("L", "done")][1], str)
     assert s.load("L", "done")[0] == _state("done", 1)
+
+
+def test_memory_store_keeps_every_product_as_json_by_default():
+    """No objects for the garbage collector to scan (its pauses grew with them), and a
+    non-finite latent survives the round trip as such."""
+    s = MemoryStateStore(60.0)
+    damaged = _state("open", 1).model_copy(update={"latent": [float("nan"), float("inf"), 1.0]})
+    s.commit(Commit(damaged, 0, 1, {}))
+    assert isinstance(s._products[("L", "open")][1], str)
+    got = s.load("L", "open")[0].latent
+    assert math.isnan(got[0]) and got[1:] == [float("inf"), 1.0]
 
 
 def test_memory_store_keeps_at_most_max_objects_as_objects():
