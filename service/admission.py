@@ -170,9 +170,11 @@ class AdmissionGate:
 
 
 class LoopTurns:
-    """Posts computed inline on one event loop take turns, one per loop iteration, first
-    come first served (see the module docstring).  Not thread-safe: one per loop, used from
-    coroutines on it."""
+    """Posts computed inline on one event loop take turns, at most one per loop iteration,
+    first come first served (see the module docstring).  A finished post keeps the turn
+    until the loop's next iteration, so the loop reads its sockets (stamps arrivals, refuses
+    what must be refused) before the next post is computed.  Not thread-safe: one per loop,
+    used from coroutines on it."""
 
     def __init__(self) -> None:
         self._waiting: deque[asyncio.Future] = deque()
@@ -199,8 +201,10 @@ class LoopTurns:
             raise
 
     def release(self) -> None:
-        """Hand the turn to the next waiter: its post runs in the next loop iteration,
-        after the loop has read its sockets."""
+        """Give the turn up: the next waiter gets it in the loop's next iteration."""
+        asyncio.get_running_loop().call_soon(self._hand_on)
+
+    def _hand_on(self) -> None:
         while self._waiting:
             fut = self._waiting.popleft()
             if not fut.done():

@@ -66,8 +66,8 @@ class ServiceRuntime:
                                 breaker_s=settings.state_breaker_s)
         self.store.on_lost = self.metrics.state_lost.inc
         self.admission = AdmissionGate(settings.max_in_flight, settings.deadline_s, self.metrics)
-        # inline posts take turns on each protocol's event loop (admission.py)
-        self.http_turns, self.grpc_turns = LoopTurns(), LoopTurns()
+        # inline HTTP posts take turns on uvicorn's event loop (admission.py)
+        self.http_turns = LoopTurns()
         # a remote store's health and product count are read by a background thread:
         # /readyz, /metrics and gRPC health report its last result and never wait on it
         self._store_up = True

@@ -120,12 +120,7 @@ class QualityControlServicer(pb2_grpc.QualityControlServicer):
                         self.rt.engine.post, k, req, idempotency_key=md.get("idempotency-key"),
                         api="grpc"))
                 if self.workers is None:
-                    turns = self.rt.grpc_turns
-                    await turns.acquire()
-                    try:
-                        out = post()
-                    finally:
-                        turns.release()
+                    out = post()
                 else:  # the worker sees this call's request id (log lines)
                     ctx = contextvars.copy_context()
                     out = await asyncio.get_running_loop().run_in_executor(

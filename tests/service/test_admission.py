@@ -1,0 +1,87 @@
+"""Admission control in process: the refusal for the work ahead, and loop turns."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+
+import pytest
+from koopline.service.admission import AdmissionGate, LoopTurns, Refused
+from koopline.service.metrics import ServiceMetrics
+
+
+def _gate(service_s: float, max_in_flight: int = 32) -> AdmissionGate:
+    gate = AdmissionGate(max_in_flight, 0.010, ServiceMetrics(process=False))
+    gate.service_s = service_s
+    return gate
+
+
+def test_a_post_is_refused_on_arrival_when_the_work_ahead_would_miss_its_deadline():
+    gate = _gate(0.002)
+    now = time.perf_counter()
+    for _ in range(4):  # 4 in flight: a fifth would start after ≈ 8 ms and end after ≈ 10 ms
+        gate.enter("http", now, None)
+    with pytest.raises(Refused) as e:
+        gate.enter("http", now, None)
+    assert e.value.code == "overloaded" and e.value.reason == "queue"
+    assert "4 posts ahead" in e.value.body.message
+    assert gate.in_flight == 4  # the refused one is not counted
+    gate.enter("http", now, 0.050)  # a longer deadline of its own: admitted
+    assert gate.in_flight == 5
+    gate.enter("grpc")  # no arrival given: only the in-flight bound applies
+    assert gate.in_flight == 6
+
+
+def test_the_first_post_in_flight_is_never_refused_for_the_work_ahead():
+    gate = _gate(1.0)  # a slow spell inflated the running mean
+    gate.enter("http", time.perf_counter(), None)
+    assert gate.in_flight == 1
+
+
+def test_posts_on_one_loop_take_turns_one_per_iteration():
+    """Between two posts the loop runs a full iteration: a callback scheduled by the first
+    post runs before the second post starts (that is where the loop reads its sockets)."""
+    events: list[str] = []
+
+    async def main() -> None:
+        turns = LoopTurns()
+        loop = asyncio.get_running_loop()
+
+        async def post(name: str) -> None:
+            await turns.acquire()
+            try:
+                events.append(f"{name} runs")
+                loop.call_soon(events.append, f"tick after {name}")
+            finally:
+                turns.release()
+
+        await asyncio.gather(post("a"), post("b"), post("c"))
+        assert turns.waiting == 0
+        await asyncio.sleep(0)
+        await asyncio.sleep(0)
+        await turns.acquire()  # free again: at once
+        turns.release()
+
+    asyncio.run(main())
+    assert events[:6] == ["a runs", "tick after a", "b runs", "tick after b", "c runs",
+                          "tick after c"], events
+
+
+def test_a_cancelled_waiter_gives_its_turn_on():
+    async def main() -> list[str]:
+        turns, order = LoopTurns(), []
+        await turns.acquire()
+
+        async def post(name: str) -> None:
+            await turns.acquire()
+            order.append(name)
+            turns.release()
+
+        a, b = asyncio.ensure_future(post("a")), asyncio.ensure_future(post("b"))
+        await asyncio.sleep(0)
+        a.cancel()
+        turns.release()
+        await asyncio.gather(a, b, return_exceptions=True)
+        return order
+
+    assert asyncio.run(main()) == ["b"]
