@@ -14,8 +14,10 @@ Two things make the waits visible in time, so that a refusal comes at once and a
 post still finishes within its deadline:
 
 - **Work ahead.**  A post is refused on arrival when the posts already in flight ahead of it
-  (both protocols: they share one interpreter) would, at the recent service time each, keep
-  it from starting in time (:meth:`AdmissionGate.enter`): it does not wait in line first.
+  (both protocols: they share one interpreter) would keep it from finishing in time, at the
+  recent pace of the line (the larger of a post's computation time and the time between two
+  posts' ends while others waited) (:meth:`AdmissionGate.enter`): it does not wait in line
+  first.
 - **One post per loop turn** (:class:`LoopTurns`).  A post computed inline runs on its event
   loop without yielding, and the loop reads its sockets only between callbacks: posts that
   arrive while a batch is computed sit in the kernel's socket buffers, unstamped, until the
@@ -89,6 +91,10 @@ class AdmissionGate:
         self._lock = threading.Lock()
         self._in_flight = 0
         self.service_s = 0.0  # running mean of an admitted post's duration
+        # running mean of the time between two posts' ends while others wait: what a post
+        # in line really costs (its parsing, answer and the refusals in between included)
+        self.interval_s = 0.0
+        self._last_leave: float | None = None
 
     @property
     def in_flight(self) -> int:
@@ -121,19 +127,26 @@ class AdmissionGate:
             return
         deadline = self.default_deadline_s if deadline_s is None else deadline_s
         waited = time.perf_counter() - arrival
-        need = (ahead + 1) * self.service_s
-        if waited + need > deadline:
-            self.leave()
+        each = max(self.service_s, self.interval_s)
+        if waited + (ahead + 1) * each > deadline:
+            with self._lock:  # not counted, and no completion: the pace is not sampled
+                self._in_flight -= 1
+                n = self._in_flight
+            self.metrics.in_flight.set(n)
             raise self._refuse(
                 protocol, "queue", "overloaded",
                 f"refused at once: {ahead} posts ahead would keep this one from finishing "
-                f"within its {deadline * 1e3:.1f} ms deadline (about {self.service_s * 1e3:.1f} "
-                "ms each); retry later")
+                f"within its {deadline * 1e3:.1f} ms deadline (about {each * 1e3:.1f} ms "
+                "each); retry later")
 
     def leave(self) -> None:
+        now = time.perf_counter()
         with self._lock:
             self._in_flight -= 1
             n = self._in_flight
+            if self._last_leave is not None:  # this post waited behind the last: the pace
+                self.interval_s += _EWMA * (now - self._last_leave - self.interval_s)
+            self._last_leave = now if n > 0 else None
         self.metrics.in_flight.set(n)
 
     def check_start(self, protocol: str, arrival: float, deadline_s: float | None, *,

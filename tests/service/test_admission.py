@@ -85,3 +85,30 @@ def test_a_cancelled_waiter_gives_its_turn_on():
         return order
 
     assert asyncio.run(main()) == ["b"]
+
+
+def test_the_pace_of_the_line_counts_where_posts_cost_more_than_their_computation():
+    """Posts computed in 0.1 ms but ending 3 ms apart while others wait (parsing, answers,
+    refusals in between): the wait ahead is judged by the 3 ms."""
+    gate = _gate(0.0001)
+    gate.interval_s = 0.003
+    for _ in range(3):
+        gate.enter("http", time.perf_counter(), None)
+    with pytest.raises(Refused) as e:  # 3 ahead at 3 ms each: would end after ≈ 12 ms
+        gate.enter("http", time.perf_counter(), None)
+    assert e.value.reason == "queue" and "about 3.0 ms each" in e.value.body.message
+
+
+def test_the_pace_is_sampled_only_while_posts_wait():
+    gate = _gate(0.0001)
+    gate.enter("http", time.perf_counter(), None)
+    gate.enter("http", time.perf_counter(), None)
+    gate.leave()  # one still in flight: starts the clock
+    time.sleep(0.02)
+    gate.leave()  # 20 ms later, a backlog still there when the first ended: sampled
+    assert gate.interval_s == pytest.approx(0.05 * 0.02, rel=0.5)
+    before = gate.interval_s
+    gate.enter("http", time.perf_counter(), None)
+    time.sleep(0.02)
+    gate.leave()  # alone: an idle gap is not the pace
+    assert gate.interval_s == before
