@@ -632,7 +632,7 @@ def wakeup_text(w: dict) -> str:
 def run_floor(cfg: LoadtestConfig) -> dict:
     """The gRPC latency floor on this machine: the compiled generator's load (rate, duration,
     the served bundle's product sequences) against two servers that answer every post at
-    once with a fixed answer: grpcio's Python thread-pool server (what the service's gRPC
+    once with a fixed answer: grpcio's Python asyncio server (what the service's gRPC
     server costs before any work) and a C++ gRPC server (transport and machine alone).
     Writes ``cfg.out`` (JSON and .md) when set; returns the document."""
     from koopline.bench.loadgen import CANNED, LoadgenUnavailable, ensure_built
@@ -696,7 +696,7 @@ def _floor_markdown(doc: dict) -> str:
             f"a fixed answer; {m['cores']} cores ({m['cpu_model']}), {doc['timestamp']}.", "",
             "| server | rate (req/s) | duration (s) | p50 (ms) | p99 (ms) | max (ms) | errors |",
             "|---|---|---|---|---|---|---|"]
-    labels = {"python": "grpcio thread-pool server (Python), canned answer",
+    labels = {"python": "grpcio asyncio server (Python), canned answer",
               "cxx": "gRPC C++ server, canned answer"}
     for name in FLOOR_SERVERS:
         r = doc[f"{name}_canned"]

@@ -1,22 +1,18 @@
 """The gRPC server: ``koopline.v1.QualityControl`` + ``grpc.health.v1`` + reflection.
 
-grpcio's thread-pool server over the same :class:`~service.runtime.ServiceRuntime` (and so
-the same engine, store and model) as the HTTP API.  Its polling thread takes calls from the
-gRPC core as they arrive; there :class:`ArrivalAdmission` stamps each stage post and admits
-it or refuses it at once (``RESOURCE_EXHAUSTED``, the work ahead or the in-flight bound: see
-:mod:`service.admission`), before it queues for a worker.  Admitted posts are computed one at
-a time when the state store is in-process (CPU work under one interpreter lock: more at once
-only contend) and up to ``grpc_workers`` at a time when the store does network I/O (Redis).
-The asyncio server this replaced had no such refusal: past saturation its calls waited in the
-core, unseen, until the core cancelled them (``CANCELLED``, counted nowhere).  Measured on a
-2-core AMD EPYC host with a canned answer and the same load: 0.52 ms of CPU per call against
-0.71 ms for ``grpc.aio``.  Health reports NOT_SERVING until the model is warm and again while
-draining.
+A ``grpc.aio`` server on an asyncio loop of its own thread, over the same
+:class:`~service.runtime.ServiceRuntime` (and so the same engine, store and model) as the
+HTTP API.  As on the HTTP side, a stage post runs inline on the loop when the state store is
+in-process (sub-millisecond CPU work: cheaper than a hop to a worker thread; measured: p99
+3.1-3.9 ms end to end with the thread-pool server) and on ``grpc_workers`` worker threads
+when the store does network I/O (Redis).  Health reports NOT_SERVING until the model is warm
+and again while draining.
 """
 
 from __future__ import annotations
 
-import contextlib
+import asyncio
+import contextvars
 import functools
 import logging
 import threading
@@ -34,7 +30,7 @@ from koopline.service.logs import new_request_id, request_id_var
 from koopline.service.runtime import ServiceRuntime
 from pydantic import ValidationError
 
-__all__ = ["SERVICE_NAME", "ArrivalAdmission", "GrpcServer", "request_from_proto", "response_to_proto"]
+__all__ = ["SERVICE_NAME", "GrpcServer", "request_from_proto", "response_to_proto"]
 
 log = logging.getLogger("koopline.service")
 access_log = logging.getLogger("koopline.access")
@@ -87,56 +83,50 @@ def response_to_proto(r: MeasurementResponse):
         warnings=r.warnings)
 
 
-POST_METHOD = f"/{SERVICE_NAME}/PostMeasurements"
-
-
 class QualityControlServicer(pb2_grpc.QualityControlServicer):
-    """``PostMeasurements`` over the runtime.  `serial`: held while a post is computed (a
-    lock where posts are CPU work under one interpreter lock; no-op where they do I/O)."""
-
-    def __init__(self, runtime: ServiceRuntime, serial=None) -> None:
+    def __init__(self, runtime: ServiceRuntime, workers: futures.Executor | None) -> None:
         self.rt = runtime
-        self.serial = serial if serial is not None else contextlib.nullcontext()
+        self.workers = workers  # None: run the post inline on the loop
 
     def _authorise(self, md: dict) -> None:
         if self.rt.settings.auth != "off":
             check_bearer(md.get("authorization"), self.rt.api_tokens, field="authorization")
 
-    def PostMeasurements(self, request, context):  # noqa: N802 - gRPC method name
-        return self.post(request, context, time.perf_counter())
-
-    def post(self, request, context, arrival: float, *, entered: bool = False,
-             refused: Refused | None = None):
-        """The call, arrived at `arrival` (``time.perf_counter()``); `entered`: admitted by
-        :class:`ArrivalAdmission` (counted in flight), or `refused` by it."""
-        t0 = arrival
+    async def PostMeasurements(self, request, context):  # noqa: N802 - gRPC method name
+        t0 = time.perf_counter()
         md = {k: v for k, v in (context.invocation_metadata() or ()) if isinstance(v, str)}
         token = request_id_var.set(new_request_id(md.get("x-request-id")))
         code = grpc.StatusCode.OK
-        gate = self.rt.admission
         try:
-            if refused is not None:
-                raise refused
             self._authorise(md)
             k, body = request_from_proto(request)
             try:
                 req = MeasurementRequest.model_validate(body)
             except ValidationError as e:
                 raise ServiceError(422, **pydantic_error(e.errors())) from None
-            # the deadline: the default from arrival, or the client's gRPC deadline when
-            # that is sooner (the core counts it from the call's receipt).  Not later: client
-            # stacks set gRPC deadlines of seconds for transport reasons, not because so late
-            # an answer would still be of use (HTTP's X-Deadline-Ms is an explicit choice)
+            # the deadline: the default from handler entry, or the client's gRPC deadline
+            # when that is sooner (the core counts it from the call's receipt, so it also
+            # covers the wait in the core's queue).  Not later: client stacks set gRPC
+            # deadlines of seconds for transport reasons, not because so late an answer
+            # would still be of use (HTTP's X-Deadline-Ms is an explicit choice and wins)
             remaining = context.time_remaining()
             if remaining is not None:
-                remaining = min(remaining, gate.default_deadline_s)
-            if not entered:
-                gate.enter("grpc", t0, remaining)
-                entered = True
-            with self.serial:
-                out = gate.run("grpc", t0, remaining, functools.partial(
-                    self.rt.engine.post, k, req, idempotency_key=md.get("idempotency-key"),
-                    api="grpc"))
+                remaining = min(remaining, self.rt.admission.default_deadline_s)
+            gate = self.rt.admission
+            gate.enter("grpc", t0, remaining)
+            try:
+                post = functools.partial(
+                    gate.run, "grpc", t0, remaining, functools.partial(
+                        self.rt.engine.post, k, req, idempotency_key=md.get("idempotency-key"),
+                        api="grpc"))
+                if self.workers is None:
+                    out = post()
+                else:  # the worker sees this call's request id (log lines)
+                    ctx = contextvars.copy_context()
+                    out = await asyncio.get_running_loop().run_in_executor(
+                        self.workers, ctx.run, post)
+            finally:
+                gate.leave()
             if out.replayed:
                 context.set_trailing_metadata((("idempotent-replayed", "true"),))
             return response_to_proto(out.response)
@@ -151,17 +141,15 @@ class QualityControlServicer(pb2_grpc.QualityControlServicer):
             if e.body.expected_stage is not None:
                 trailing.append(("koopline-expected-stage", str(e.body.expected_stage)))
             context.set_trailing_metadata(tuple(trailing))
-            context.abort(code, e.body.message)
+            await context.abort(code, e.body.message)
         except Exception:
             if code is not grpc.StatusCode.OK:  # context.abort above raised: pass it on
                 raise
             code = grpc.StatusCode.INTERNAL
             log.exception("unhandled error in PostMeasurements")
-            context.abort(code, "internal error (logged with this call's request id); "
+            await context.abort(code, "internal error (logged with this call's request id); "
                                 "nothing was stored")
         finally:
-            if entered:
-                gate.leave()
             dt = time.perf_counter() - t0
             m = self.rt.metrics
             m.child(m.grpc_duration, "PostMeasurements", code.name).observe(dt)
@@ -172,89 +160,110 @@ class QualityControlServicer(pb2_grpc.QualityControlServicer):
             request_id_var.reset(token)
 
 
-class ArrivalAdmission(grpc.ServerInterceptor):
-    """Stage posts stamped and admitted on grpcio's polling thread, as the calls arrive
-    (before they queue for a worker): refused at once when the work ahead would miss the
-    deadline or the in-flight bound is hit.  A refused call is answered by a worker that no
-    admitted post can occupy (the pool has spare workers), so it does not wait behind posts."""
-
-    def __init__(self, servicer: QualityControlServicer) -> None:
-        self.servicer = servicer
-
-    def intercept_service(self, continuation, handler_call_details):
-        handler = continuation(handler_call_details)
-        if handler is None or handler_call_details.method != POST_METHOD:
-            return handler
-        arrival = time.perf_counter()
-        try:
-            self.servicer.rt.admission.enter("grpc", arrival, None)
-            kw = {"entered": True}
-        except Refused as e:
-            kw = {"refused": e}
-        return grpc.unary_unary_rpc_method_handler(
-            lambda request, context: self.servicer.post(request, context, arrival, **kw),
-            request_deserializer=handler.request_deserializer,
-            response_serializer=handler.response_serializer)
-
-
 class GrpcServer:
-    """The gRPC server of one process (grpcio's thread-pool server).
+    """The gRPC server of one process, on its own thread and asyncio loop.
 
     :meth:`start` binds the port (raising OSError when it cannot) and serves, reporting
     health NOT_SERVING until the runtime is ready; :meth:`stop` finishes in-flight calls
-    within a grace period.
+    within a grace period and joins the thread.
     """
 
     def __init__(self, runtime: ServiceRuntime) -> None:
         self.rt = runtime
         self.port: int | None = None
-        self._server: grpc.Server | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._server: grpc.aio.Server | None = None
+        self._thread: threading.Thread | None = None
+        self._started = threading.Event()
+        self._error: BaseException | None = None
+        self._workers = (futures.ThreadPoolExecutor(runtime.settings.grpc_workers,
+                                                    thread_name_prefix="koopline-grpc")
+                         if runtime.offload else None)
 
     def start(self) -> int:
         """Bind and serve; returns the bound port."""
-        s = self.rt.settings
-        # posts that do I/O (Redis) run side by side on grpc_workers; CPU-bound ones one at
-        # a time.  Either way the pool has room for every admitted post plus spare workers
-        # for refusals and health checks
-        concurrent = s.grpc_workers if self.rt.offload else 1
-        servicer = QualityControlServicer(
-            self.rt, None if self.rt.offload else threading.Lock())
-        server = grpc.server(
-            futures.ThreadPoolExecutor(max(concurrent, s.max_in_flight) + 4,
-                                       thread_name_prefix="koopline-grpc"),
-            interceptors=[ArrivalAdmission(servicer)],
-            options=[("grpc.max_receive_message_length", s.max_body_bytes),
-                     ("grpc.so_reuseport", 1 if s.reuse_port else 0),
-                     ("grpc.server.max_pending_requests", max(1, s.grpc_max_pending // 2)),
-                     ("grpc.server.max_pending_requests_hard_limit", s.grpc_max_pending)])
-        pb2_grpc.add_QualityControlServicer_to_server(servicer, server)
-        health_servicer = health.HealthServicer()
-        health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
+        self._thread = threading.Thread(target=self._run, name="koopline-grpc-loop", daemon=True)
+        self._thread.start()
+        self._started.wait()
+        if self._error is not None:
+            self._thread.join()
+            raise self._error
+        assert self.port is not None
+        return self.port
 
-        def on_readiness(ready: bool) -> None:  # called from any thread; thread-safe
+    def stop(self, grace: float = 5.0) -> None:
+        """Stop accepting calls, let in-flight ones finish for up to ``grace`` s, then stop."""
+        if self._loop is None or self._server is None or self._thread is None:
+            return
+        fut = asyncio.run_coroutine_threadsafe(self._server.stop(grace), self._loop)
+        try:
+            fut.result(grace + 5.0)
+        except (futures.TimeoutError, RuntimeError):
+            log.warning("gRPC server did not stop within %.0f s", grace + 5.0)
+        self._loop.call_soon_threadsafe(self._loop.stop)
+        self._thread.join(5.0)
+        if self._workers is not None:
+            self._workers.shutdown(wait=False, cancel_futures=True)
+
+    def _run(self) -> None:
+        loop = asyncio.new_event_loop()
+        asyncio.set_event_loop(loop)
+        try:
+            loop.run_until_complete(self._serve())
+        except BaseException as e:  # noqa: BLE001 - handed to start()'s caller
+            self._error = e
+            self._started.set()
+            loop.close()
+            return
+        self._loop = loop
+        self._started.set()
+        try:
+            loop.run_forever()
+        finally:
+            loop.close()
+
+    async def _serve(self) -> None:
+        s = self.rt.settings
+        # calls wait in the gRPC core's queue until this loop picks them up, unseen by the
+        # admission gate: the core cancels calls beyond grpc_max_pending at once
+        server = grpc.aio.server(options=[
+            ("grpc.max_receive_message_length", s.max_body_bytes), ("grpc.so_reuseport", 1 if s.reuse_port else 0),
+            ("grpc.server.max_pending_requests", max(1, s.grpc_max_pending // 2)),
+            ("grpc.server.max_pending_requests_hard_limit", s.grpc_max_pending)])
+        pb2_grpc.add_QualityControlServicer_to_server(
+            QualityControlServicer(self.rt, self._workers), server)
+        health_servicer = health.aio.HealthServicer()
+        health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
+        loop = asyncio.get_running_loop()
+
+        async def set_health(ready: bool) -> None:
             st = health_pb2.HealthCheckResponse.SERVING if ready else \
                 health_pb2.HealthCheckResponse.NOT_SERVING
-            health_servicer.set("", st)
-            health_servicer.set(SERVICE_NAME, st)
+            await health_servicer.set("", st)
+            await health_servicer.set(SERVICE_NAME, st)
 
-        self.rt.on_readiness(on_readiness)  # now, before the port opens: never a stale SERVING
+        await set_health(self.rt.is_ready())  # before the port opens: never a stale SERVING
+
+        def on_readiness(ready: bool) -> None:  # called from any thread
+            if loop.is_closed():
+                return
+            fut = asyncio.run_coroutine_threadsafe(set_health(ready), loop)
+            if threading.current_thread() is not self._thread:
+                try:
+                    fut.result(5.0)  # the change is visible when the caller goes on
+                except (futures.TimeoutError, RuntimeError):
+                    log.warning("gRPC health not updated to %s", "SERVING" if ready else "NOT_SERVING")
+
+        self.rt.on_readiness(on_readiness)
         reflection.enable_server_reflection(
             (SERVICE_NAME, health_pb2.DESCRIPTOR.services_by_name["Health"].full_name,
              reflection.SERVICE_NAME), server)
         host = s.host if ":" not in s.host else f"[{s.host}]"
         try:
             port = server.add_insecure_port(f"{host}:{s.grpc_port}")
-        except RuntimeError as e:
+        except RuntimeError as e:  # grpc.aio raises where the sync server returned 0
             raise OSError(f"cannot bind the gRPC port {s.host}:{s.grpc_port}: {e}") from None
         if port == 0:
             raise OSError(f"cannot bind the gRPC port {s.host}:{s.grpc_port}")
-        server.start()
+        await server.start()
         self._server, self.port = server, port
-        return port
-
-    def stop(self, grace: float = 5.0) -> None:
-        """Stop accepting calls, let in-flight ones finish for up to ``grace`` s, then stop."""
-        if self._server is None:
-            return
-        if not self._server.stop(grace).wait(grace + 5.0):
-            log.warning("gRPC server did not stop within %.0f s", grace + 5.0)
