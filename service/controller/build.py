@@ -30,10 +30,13 @@ CFLAGS = ("-O3", "-funroll-loops", "-fPIC", "-shared")
 # compiler may target that level ("abm" is how Linux names LZCNT)
 _X86_64_V3 = frozenset({"avx", "avx2", "bmi1", "bmi2", "f16c", "fma", "movbe", "xsave", "abm"})
 
-# CasADi emits its dense product with the reduction index innermost, striding through the
-# column-major matrix; for the matrix-matrix products of the structured Hessian the
-# column-outer order (contiguous, vectorisable inner loop) is ≈ 2-3× faster.  Same sums,
-# same results up to rounding; applied only where the known text is found.
+# CasADi emits its dense product z += x y with the reduction index k innermost, striding
+# through the column-major x.  Rewritten for the large constant matrices of the condensed
+# form: eight columns of x at a time (outermost), each added into every column of z with a
+# contiguous, vectorisable inner loop, so x is read once and z loaded and stored once per
+# eight products (≈ 8× faster for a 576 × 64 matrix times 3 columns).  Every z[j, i] still
+# sums x[j, k] y[k, i] one product at a time in the order k = 0, 1, ..., so the results are
+# those of CasADi's loop; applied only where the known text is found.
 _MTIMES_DENSE_OLD = """  } else {
     for (i=0; i<ncol_y; ++i) {
       for (j=0; j<nrow_x; ++j) {
@@ -44,10 +47,25 @@ _MTIMES_DENSE_OLD = """  } else {
     }
   }"""
 _MTIMES_DENSE_NEW = """  } else {
-    for (i=0; i<ncol_y; ++i) {
-      for (k=0; k<ncol_x; ++k) {
+    for (k=0; k+8<=ncol_x; k+=8) {
+      const casadi_real *x0 = x + k*nrow_x, *x1 = x0 + nrow_x, *x2 = x1 + nrow_x,
+                        *x3 = x2 + nrow_x, *x4 = x3 + nrow_x, *x5 = x4 + nrow_x,
+                        *x6 = x5 + nrow_x, *x7 = x6 + nrow_x;
+      for (i=0; i<ncol_y; ++i) {
+        const casadi_real* yi = y + k + i*ncol_x;
+        casadi_real y0 = yi[0], y1 = yi[1], y2 = yi[2], y3 = yi[3], y4 = yi[4], y5 = yi[5],
+                    y6 = yi[6], y7 = yi[7];
+        casadi_real* zi = z + i*nrow_x;
+        for (j=0; j<nrow_x; ++j) {
+          zi[j] = (((((((zi[j] + x0[j]*y0) + x1[j]*y1) + x2[j]*y2) + x3[j]*y3) + x4[j]*y4)
+                   + x5[j]*y5) + x6[j]*y6) + x7[j]*y7;
+        }
+      }
+    }
+    for (; k<ncol_x; ++k) {
+      const casadi_real* xk = x + k*nrow_x;
+      for (i=0; i<ncol_y; ++i) {
         casadi_real yk = y[k + i*ncol_x];
-        const casadi_real* xk = x + k*nrow_x;
         casadi_real* zi = z + i*nrow_x;
         for (j=0; j<nrow_x; ++j) zi[j] += xk[j] * yk;
       }

@@ -72,8 +72,9 @@ class ControllerConfig(BaseModel):
     hessian: Literal["gauss_newton", "exact"] = Field(
         default="gauss_newton",
         description="fast path Hessian: gauss_newton (2JᵀWJ of the least-squares residuals: "
-        "first derivatives only, positive semi-definite) or exact (structured second-order "
-        "forward mode); objective and gradient are exact either way")
+        "first derivatives only, positive semi-definite) or exact (Gauss-Newton plus the "
+        "curvature of the mean path by one reverse sweep); objective and gradient are exact "
+        "either way")
     fast_starts: int = Field(
         default=1, ge=1, description="fast path: starts (ΔX=0, then deterministic box points); best kept"
     )

@@ -407,6 +407,9 @@ class FeedforwardController:
                 raise ValueError(f"nominal: stage {ls!r} is not downstream of stage {pr.k}")
         out = {}
         for ls in pr.stages:
+            if ls not in nominal and self._nominal is not None:  # all from the operating point
+                out[ls] = self._nominal[ls - 1].copy()
+                continue
             try:
                 given = self.schema.values(ls, nominal.get(ls, {}), exact=False)
             except ValueRejected as e:

@@ -8,6 +8,12 @@
  * gradient shrinks less than 1/SWITCH-fold, the loop switches to `fghx` (the exact Hessian)
  * for good.
  *
+ * The Newton step on the free variables is newton.py's, −V diag(1/max(|λ|, floor)) Vᵀ g with
+ * floor = 1e-10 max(1, max |λ|), which is −H⁻¹g wherever every λ > floor.  Where a Cholesky
+ * factorisation of H − shift·I succeeds, shift = 1e-10 max(1, ‖H‖∞) ≥ floor, that holds, and
+ * the step is solved by Cholesky (two factorisations: ≈ 40× cheaper than the Jacobi sweeps at
+ * n = 18); otherwise (an indefinite or nearly singular H) by the eigen-decomposition.
+ *
  * Status: 0 optimal, 1 deadline, 2 failed.  `reason` (0..6) says which stopping rule fired;
  * newton.py's messages list the same rules.
  */
@@ -119,6 +125,59 @@ static void jacobi_eig(int m, double* A, double* w, double* V) {
   for (i = 0; i < m; ++i) w[i] = A[i * m + i];
 }
 
+/* Cholesky factorisation in place: the lower triangle of A (m×m, row-major) becomes L with
+ * A = L Lᵀ; returns 0 where A is not (numerically) positive definite. */
+static int cholesky(int m, double* A) {
+  int i, j, k;
+  for (j = 0; j < m; ++j) {
+    double s = A[j * m + j];
+    for (k = 0; k < j; ++k) s -= A[j * m + k] * A[j * m + k];
+    if (!(s > 0)) return 0;
+    s = sqrt(s);
+    A[j * m + j] = s;
+    for (i = j + 1; i < m; ++i) {
+      double t = A[i * m + j];
+      for (k = 0; k < j; ++k) t -= A[i * m + k] * A[j * m + k];
+      A[i * m + j] = t / s;
+    }
+  }
+  return 1;
+}
+
+/* Solve L Lᵀ x = b (L from cholesky) in place of b. */
+static void cholesky_solve(int m, const double* L, double* b) {
+  int i, k;
+  for (i = 0; i < m; ++i) {
+    double t = b[i];
+    for (k = 0; k < i; ++k) t -= L[i * m + k] * b[k];
+    b[i] = t / L[i * m + i];
+  }
+  for (i = m - 1; i >= 0; --i) {
+    double t = b[i];
+    for (k = i + 1; k < m; ++k) t -= L[k * m + i] * b[k];
+    b[i] = t / L[i * m + i];
+  }
+}
+
+/* H⁻¹g on the free block A (m×m, row-major, destroyed) where every eigenvalue of A is
+ * certainly above newton.py's floor (see the header): into c; returns 0 otherwise. */
+static int definite_solve(int m, double* A, const double* gF, double* c) {
+  double shift = 0, B[FF_MAXN * FF_MAXN];
+  int i, j;
+  for (i = 0; i < m; ++i) {
+    double r = 0;
+    for (j = 0; j < m; ++j) r += fabs(A[i * m + j]);
+    if (r > shift) shift = r;
+  }
+  shift = 1e-10 * (shift > 1 ? shift : 1);
+  memcpy(B, A, sizeof(double) * m * m);
+  for (i = 0; i < m; ++i) B[i * m + i] -= shift;
+  if (!cholesky(m, B) || !cholesky(m, A)) return 0;
+  memcpy(c, gF, sizeof(double) * m);
+  cholesky_solve(m, A, c);
+  return 1;
+}
+
 static int all_finite(int n, const double* v) {
   int i;
   for (i = 0; i < n; ++i)
@@ -136,6 +195,7 @@ int ff_newton(ff_fn fgh, ff_int* iw_fgh, double* w_fgh, ff_fn fval, ff_int* iw_f
   int active_prev[FF_MAXN];
   double f, fn = 0, g[FF_MAXN], H[FF_MAXN * FF_MAXN], gn[FF_MAXN], Hn[FF_MAXN * FF_MAXN];
   double d[FF_MAXN], zn[FF_MAXN], A[FF_MAXN * FF_MAXN], V[FF_MAXN * FF_MAXN], w[FF_MAXN], c[FF_MAXN];
+  double gF[FF_MAXN];
   int active[FF_MAXN], fr[FF_MAXN];
   int i, j, it, m;
   *iter_out = 0;
@@ -180,23 +240,33 @@ int ff_newton(ff_fn fgh, ff_int* iw_fgh, double* w_fgh, ff_fn fval, ff_int* iw_f
       for (i = 0; i < m; ++i)
         for (j = 0; j < m; ++j) A[i * m + j] = H[fr[i] * n + fr[j]];
       if (!all_finite(m * m, A)) { *iter_out = it; *reason = 5; return 2; }
-      jacobi_eig(m, A, w, V);
-      for (i = 0; i < m; ++i) if (fabs(w[i]) > wmax) wmax = fabs(w[i]);
-      floor = 1e-10 * (wmax > 1 ? wmax : 1);
-      for (i = 0; i < m; ++i) {
-        if (!(w[i] > floor)) convex = 0;
-        w[i] = fabs(w[i]) > floor ? fabs(w[i]) : floor;
-      }
-      for (j = 0; j < m; ++j) { /* c = Vᵀ g_F / |λ| */
-        double s = 0;
-        for (i = 0; i < m; ++i) s += V[i * m + j] * g[fr[i]];
-        c[j] = s / w[j];
-      }
-      for (i = 0; i < m; ++i) {
-        double s = 0;
-        for (j = 0; j < m; ++j) s += V[i * m + j] * c[j];
-        d[fr[i]] = -s;
-        dec += -0.5 * g[fr[i]] * d[fr[i]];
+      for (i = 0; i < m; ++i) gF[i] = g[fr[i]];
+      if (definite_solve(m, A, gF, c)) { /* convex: d_F = −H_F⁻¹ g_F */
+        for (i = 0; i < m; ++i) {
+          d[fr[i]] = -c[i];
+          dec += 0.5 * gF[i] * c[i];
+        }
+      } else {
+        for (i = 0; i < m; ++i)
+          for (j = 0; j < m; ++j) A[i * m + j] = H[fr[i] * n + fr[j]];
+        jacobi_eig(m, A, w, V);
+        for (i = 0; i < m; ++i) if (fabs(w[i]) > wmax) wmax = fabs(w[i]);
+        floor = 1e-10 * (wmax > 1 ? wmax : 1);
+        for (i = 0; i < m; ++i) {
+          if (!(w[i] > floor)) convex = 0;
+          w[i] = fabs(w[i]) > floor ? fabs(w[i]) : floor;
+        }
+        for (j = 0; j < m; ++j) { /* c = Vᵀ g_F / |λ| */
+          double s = 0;
+          for (i = 0; i < m; ++i) s += V[i * m + j] * gF[i];
+          c[j] = s / w[j];
+        }
+        for (i = 0; i < m; ++i) {
+          double s = 0;
+          for (j = 0; j < m; ++j) s += V[i * m + j] * c[j];
+          d[fr[i]] = -s;
+          dec += -0.5 * g[fr[i]] * d[fr[i]];
+        }
       }
       if (convex && at_bound && dec <= DECREMENT * fabs(f) + 1e-24) { *reason = 1; return 0; }
     }

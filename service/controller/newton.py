@@ -7,6 +7,10 @@ the projection arc until the Armijo condition holds.  Near a non-degenerate solu
 identifies the active set and converges quadratically, which is what makes objective gaps of
 1e-12 relative reachable in a handful of iterations.
 
+newton.c is the same algorithm in C; where the free block is certainly positive definite
+(a Cholesky factorisation of H − 1e-10 max(1, ‖H‖∞)·I succeeds) it solves the same Newton
+step by Cholesky rather than by an eigen-decomposition.
+
 With ``fgh_exact`` given, ``fgh``'s Hessian is an approximation (Gauss-Newton): it is used
 while the projected gradient shrinks at least ``1/_SWITCH``-fold per iteration (GN converges
 that fast where the deviations left at the optimum are small), then the exact Hessian for

@@ -19,7 +19,7 @@ from koopline.model_store.mean_path import MeanPath
 from .build import CompiledFunction
 from .newton import NewtonOutcome, projected_newton
 from .problem import FeedforwardProblem
-from .second_order import structured_functions
+from .second_order import CondensedProblem, prepared_size
 
 __all__ = ["FastEvaluator", "IpoptSolver", "MeanPathEvaluator", "SolveOutcome", "fast_functions",
            "fast_library_functions", "fast_solve", "mean_path_functions"]
@@ -36,16 +36,19 @@ class SolveOutcome:
 
 def fast_functions(problem: FeedforwardProblem, prefix: str,
                    hessian: str | None = "gauss_newton") -> list[ca.Function]:
-    """The fast path's functions: ``<prefix>_fgh`` (structured forward mode; ``hessian``:
-    ``gauss_newton`` or ``exact``), ``<prefix>_f``, ``<prefix>_dev`` and, with Gauss-Newton,
-    ``<prefix>_fghx`` (the exact Hessian, for problems where GN converges slowly).
-    ``hessian=None``: ``<prefix>_f`` and ``<prefix>_dev`` only (deviations for IPOPT, stages
-    with nothing to decide)."""
+    """The fast path's functions, in condensed form (:mod:`.second_order`):
+    ``<prefix>_prep(p) -> q`` (the prepared parameters, once per solve), then of (z, q)
+    ``<prefix>_fgh`` (``hessian``: ``gauss_newton`` or ``exact``), ``<prefix>_f``,
+    ``<prefix>_dev`` and, with Gauss-Newton, ``<prefix>_fghx`` (the exact Hessian, for
+    problems where GN converges slowly).  ``hessian=None``: ``prep``, ``f`` and ``dev``
+    only (deviations for IPOPT, stages with nothing to decide)."""
+    cp = CondensedProblem(problem)
+    fns = [cp.prep(f"{prefix}_prep"), *cp.value_functions(prefix)]
     if hessian is None:
-        return problem.value_functions(prefix)
-    fns = structured_functions(problem, prefix, hessian) + problem.value_functions(prefix)
+        return fns
+    fns.insert(1, cp.fgh(f"{prefix}_fgh", hessian))
     if hessian == "gauss_newton":
-        fns += structured_functions(problem, prefix, "exact", name=f"{prefix}_fghx")
+        fns.append(cp.fgh(f"{prefix}_fghx", "exact"))
     return fns
 
 
@@ -116,7 +119,9 @@ class _CasadiFunction:
 class FastEvaluator:
     """Objective, gradient, Hessian and deviations of one problem for one thread, by role:
     ``fgh`` (f, ∇f, H: Gauss-Newton or exact, as built), ``f``, ``dev`` and, with
-    Gauss-Newton, ``fghx`` (the exact Hessian).
+    Gauss-Newton, ``fghx`` (the exact Hessian).  Every method takes the problem's
+    parameter vector p; the prepared parameters (``prep``, :mod:`.second_order`) of the
+    last p are kept, so a solve prepares them once.
 
     Backed by a compiled library (ctypes, no CasADi objects at call time) or, when no
     compiler was available, by the uncompiled CasADi functions; ``hessian=None`` builds
@@ -126,14 +131,16 @@ class FastEvaluator:
     def __init__(self, problem: FeedforwardProblem, prefix: str, *, library: Path | None,
                  hessian: str | None = "gauss_newton") -> None:
         self.problem, self.prefix = problem, prefix
-        nz, npar, nq = problem.n_z, problem.n_p, problem.n_q
+        self._p = self._q = None
+        nz, npar, nq, nqp = problem.n_z, problem.n_p, problem.n_q, prepared_size(problem)
         if library is not None:
             lib = ctypes.CDLL(str(library))
             outputs = {"fgh": [1, nz, nz * nz], "f": [1], "dev": [nq], "fghx": [1, nz, nz * nz]}
             if not hasattr(lib, f"{prefix}_fghx"):  # the only optional one (exact Hessian built)
                 del outputs["fghx"]
-            self._fns = {role: CompiledFunction(lib, f"{prefix}_{role}", [nz, npar], out)
+            self._fns = {role: CompiledFunction(lib, f"{prefix}_{role}", [nz, nqp], out)
                          for role, out in outputs.items()}
+            self._fns["prep"] = CompiledFunction(lib, f"{prefix}_prep", [npar], [nqp])
         else:
             self._fns = {fn.name().removeprefix(f"{prefix}_"): _CasadiFunction(fn)
                          for fn in fast_functions(problem, prefix, hessian)}
@@ -152,6 +159,7 @@ class FastEvaluator:
     def clone(self) -> FastEvaluator:
         new = object.__new__(FastEvaluator)
         new.problem, new.prefix = self.problem, self.prefix
+        new._p = new._q = None
         new._fns = {role: fn.clone() for role, fn in self._fns.items()}
         new.native = self.native
         return new
@@ -160,7 +168,15 @@ class FastEvaluator:
         """newton.c's limits: ≤ 32 decisions, ≤ 256 argument slots of the generated code."""
         return (self.compiled and "fgh" in self._fns and self.problem.n_z <= 32
                 and max(max(fn.n_arg, fn.n_res) for role, fn in self._fns.items()
-                        if role != "dev") <= 256)
+                        if role not in ("dev", "prep")) <= 256)
+
+    def prepared(self, p: np.ndarray) -> np.ndarray:
+        """The prepared parameters of `p` (computed once per distinct p)."""
+        p = np.asarray(p, float)
+        if self._q is None or not np.array_equal(p, self._p):
+            self._q = self._fns["prep"](p)[0].copy()
+            self._p = p.copy()
+        return self._q
 
     def newton_native(self, p: np.ndarray, z0: np.ndarray, lo: np.ndarray, hi: np.ndarray, *,
                       tol: float, max_iter: int, budget_s: float) -> NewtonOutcome:
@@ -169,14 +185,14 @@ class FastEvaluator:
         fgh, iw1, w1 = self._fns["fgh"].pointers
         fv, iw2, w2 = self._fns["f"].pointers
         fx, iw3, w3 = self._fns["fghx"].pointers if "fghx" in self._fns else (None, None, None)
-        p = np.ascontiguousarray(p, float)
+        q = self.prepared(p)
         lo = np.ascontiguousarray(lo, float)
         hi = np.ascontiguousarray(hi, float)
         z = np.array(z0, float)
         f = ctypes.c_double()
         it = ctypes.c_int()
         why = ctypes.c_int()
-        rc = fn(fgh, iw1, w1, fv, iw2, w2, fx, iw3, w3, p.ctypes.data, len(z), lo.ctypes.data,
+        rc = fn(fgh, iw1, w1, fv, iw2, w2, fx, iw3, w3, q.ctypes.data, len(z), lo.ctypes.data,
                 hi.ctypes.data, z.ctypes.data, tol, max_iter,
                 budget_s if np.isfinite(budget_s) else -1.0,
                 ctypes.byref(f), ctypes.byref(it), ctypes.byref(why))
@@ -192,14 +208,14 @@ class FastEvaluator:
 
     def _eval_fgh(self, role: str, z: np.ndarray, p: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
         nz = self.problem.n_z
-        f, g, H = self._fns[role](z, p)
+        f, g, H = self._fns[role](z, self.prepared(p))
         return float(f[0]), g.copy(), H.reshape(nz, nz, order="F").copy()
 
     def f(self, z: np.ndarray, p: np.ndarray) -> float:
-        return float(self._fns["f"](z, p)[0][0])
+        return float(self._fns["f"](z, self.prepared(p))[0][0])
 
     def dev(self, z: np.ndarray, p: np.ndarray) -> np.ndarray:
-        return self._fns["dev"](z, p)[0].copy()
+        return self._fns["dev"](z, self.prepared(p))[0].copy()
 
 
 _NATIVE_REASONS = {
