@@ -218,6 +218,8 @@ def run_scaling(*, stages=DEFAULT_STAGES, latents=DEFAULT_LATENTS, n: int = 1000
 
 
 def markdown(doc: dict) -> str:
+    """The result document as Markdown (an optional ``baseline``: other code's solve times
+    measured in the same session, for comparison)."""
     m = doc["machine"]
     lines = ["# Scaling", "",
              f"Fast-path solve time on synthetic R2R-like lines (random mean paths, hidden 64), "
@@ -227,6 +229,10 @@ def markdown(doc: dict) -> str:
     for c in doc["cases"]:
         lines.append(f"| {c['stages']} | {c['latent']} | {c['n']} | {c['p50_ms']} | "
                      f"{c['p99_ms']} | {c['max_ms']} | {c['build_s']} |")
+    lines += [*([""] if doc.get("baseline") else []),
+              *[f"Same host and session, {b['code']} ({b['when']} this run): {b['stages']} x "
+                f"{b['latent']} p50 {b['p50_ms']} / p99 {b['p99_ms']} / max {b['max_ms']} ms "
+                f"({b['n']} solves)." for b in doc.get("baseline", [])]]
     lines += ["", f"Memory per stored product ({doc['line']}, {doc['products']} products, "
               f"{doc['includes']}): {doc['bytes_per_product']} B complete, "
               f"{doc['bytes_per_product_in_line']} B still in the line.", "",
