@@ -153,7 +153,7 @@ class LoadtestReport:
         doc.update({
             "rss_mb": self.rss_mb, "ready_s": self.ready_s, "model_version": self.model_version,
             "idle_wakeup": self.idle_wakeup,
-            "targets": {"rate_rps": 300, "duration_s": 60, "http_p99_ms": 5.0,
+            "targets": {"rate_rps": 300, "duration_s": 60, "http_p99_ms": 3.0,
                         "grpc_p99_ms": 3.0, "errors": 0, "rss_mb": 300, "ready_s": 10.0},
             "machine": machine_info(),
             "timestamp": timestamp(),
@@ -200,7 +200,7 @@ class LoadtestReport:
                 "", f"RSS of the serve process after the load: {self.rss_mb} MB; start-up to "
                 f"ready with a cached compiled solver: {self.ready_s} s.", "",
                 *([wakeup_text(self.idle_wakeup) + ".", ""] if self.idle_wakeup else []),
-                "Targets: ≥ 300 req/s for ≥ 60 s, p99 ≤ 5 ms (HTTP) and ≤ 3 ms (gRPC), 0 errors, "
+                "Targets: ≥ 300 req/s for ≥ 60 s, p99 ≤ 3 ms (HTTP and gRPC), 0 errors, "
                 "RSS ≤ 300 MB, ready ≤ 10 s.  Shared 2-core machines are noisy: rerun on a quiet "
                 "one before quoting.", ""]
         return "\n".join(out)

@@ -307,6 +307,18 @@ def parse_posts(proto: str, text: str) -> Run | None:
     return run if summary else None
 
 
+def make_runner(cfg: OverloadConfig, proto: str, exe: Path | None, source) -> Runner:
+    """The protocol's :data:`Runner`: its compiled generator `exe` (from
+    :func:`_native_program`), or the Python client where that is None."""
+    if exe is not None:
+        return NativeRunner(cfg, proto, exe, source)
+    return _python_runner(_http_runner(cfg) if proto == "http" else _grpc_runner(cfg), source)
+
+
+def client_name(exe: Path | None) -> str:
+    return "python" if exe is None else "native"
+
+
 def _native_program(proto: str, choice: str, tools_dir: Path | None) -> Path | None:
     """The protocol's compiled generator, or None for the Python client (``auto``: where the
     compiled one cannot be built, with a warning saying why)."""
@@ -370,6 +382,36 @@ def saturation(cfg: OverloadConfig, runner: Runner, prefix: str) -> tuple[float,
     return round(good, 1), probes
 
 
+#: "back to normal latency": judged on windows of posts, not on single posts
+RECOVERY_WINDOW_S = 1.0
+RECOVERY_STEP_S = 0.1
+
+
+def recovery_time(after: list, t_end: float, after_s: float, normal_ms: float | None,
+                  window_s: float = RECOVERY_WINDOW_S, step_s: float = RECOVERY_STEP_S) -> float:
+    """Seconds from the overload's end until latency is back to normal and stays so: the
+    earliest start from which every full window of `window_s` (stepping by `step_s`) has
+    every post accepted and its p99 within `normal_ms` (twice the baseline p99).  Windows,
+    not single posts: at the baseline itself 1 % of posts exceed its p99, and a few exceed
+    twice it, so the last slow post of a normal load is no sign that it has not recovered
+    (that figure is kept as ``last_slow_post_s``).  `after`: the posts due after the overload,
+    in order of due time."""
+    if not after:
+        return 0.0
+    last_bad = None
+    n = int(round((after_s - window_s) / step_s))
+    for i in range(max(n, 0) + 1):
+        lo, hi = t_end + i * step_s, t_end + i * step_s + window_s
+        w = [p for p in after if lo <= p.t_due < hi]
+        if not w:
+            continue
+        lat = [p.latency_ms for p in w]
+        if any(p.outcome != "accepted" for p in w) or (
+                normal_ms is not None and float(np.percentile(lat, 99)) > normal_ms):
+            last_bad = i
+    return 0.0 if last_bad is None else round((last_bad + 1) * step_s, 3)
+
+
 def overload_run(cfg: OverloadConfig, runner: Runner, prefix: str, sat_rps: float,
                  client: str = "python") -> dict:
     over = 2 * sat_rps
@@ -384,7 +426,7 @@ def overload_run(cfg: OverloadConfig, runner: Runner, prefix: str, sat_rps: floa
     normal_ms = None if base_p99 is None else max(2 * base_p99, base_p99 + 1.0)
     bad_after = [p for p in after if p.outcome != "accepted" or
                  (normal_ms is not None and p.latency_ms > normal_ms)]
-    recovery = round(max(0.0, bad_after[-1].t_due - t_end), 3) if bad_after else 0.0
+    recovery = recovery_time(after, t_end, cfg.after_s, normal_ms)
     acc = [p.latency_ms for p in in_over if p.outcome == "accepted"]
     ref = [p.latency_ms for p in in_over if p.outcome == "refused"]
     errors = [p for p in in_over if p.outcome == "error"]
@@ -407,6 +449,9 @@ def overload_run(cfg: OverloadConfig, runner: Runner, prefix: str, sat_rps: floa
         "normal": {"rate_rps": cfg.normal_rps, "baseline_accepted_p99_ms": base_p99,
                    "normal_latency_ms": None if normal_ms is None else round(normal_ms, 3),
                    "after_posts": len(after), "after_not_normal": len(bad_after),
+                   "last_slow_post_s": round(max(0.0, bad_after[-1].t_due - t_end), 3)
+                   if bad_after else None,
+                   "recovery_window_s": RECOVERY_WINDOW_S,
                    "after_errors": sum(p.outcome != "accepted" for p in after)},
         "max_schedule_lag_ms": round(run.max_lag_ms, 3),
         "client": client,
@@ -438,7 +483,7 @@ def run_overload(cfg: OverloadConfig) -> dict:
     # the compiled generators are built (or found missing) before anything starts
     programs = {proto: _native_program(proto, cfg.client, cfg.tools_dir)
                 for proto in cfg.protocols}
-    clients = {proto: "python" if exe is None else "native" for proto, exe in programs.items()}
+    clients = {proto: client_name(exe) for proto, exe in programs.items()}
     lt = LoadtestConfig(url=cfg.url, grpc=cfg.grpc, token=cfg.token, seed=cfg.seed,
                         line_id=cfg.line_id)
     spawned = None
@@ -454,12 +499,7 @@ def run_overload(cfg: OverloadConfig) -> dict:
         run_id = f"ov{int(time.time())}"
         sat, over, probes = {}, {}, {}
         for proto in cfg.protocols:
-            exe = programs[proto]
-            if exe is not None:
-                runner: Runner = NativeRunner(cfg, proto, exe, source)
-            else:
-                runner = _python_runner(_http_runner(cfg) if proto == "http"
-                                        else _grpc_runner(cfg), source)
+            runner = make_runner(cfg, proto, programs[proto], source)
             log.info("overload %s: %s client", proto, clients[proto])
             if cfg.warmup_s > 0:
                 runner([(cfg.normal_rps, cfg.warmup_s)], f"{run_id}-{proto}-w")
@@ -527,7 +567,9 @@ def markdown(doc: dict) -> str:
               "accepted p99 ≤ 10 ms; then twice that rate for the overload.  Latency from each "
               "post's scheduled send time, end to end.  Clients: "
               f"{used or 'not recorded'} (on the same cores as the server; a Python client's "
-              "own CPU competes with it).",
+              "own CPU competes with it).  Recovery: from the overload's end until every 1 s "
+              "window of posts (stepping 0.1 s) has all posts accepted and its p99 within twice "
+              "the baseline p99 (the last single post that slow is `last_slow_post_s`).",
               f"Targets: {json.dumps(doc['targets'])}.  Rerun on a quiet machine before "
               "quoting.", ""]
     return "\n".join(lines)

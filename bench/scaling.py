@@ -9,8 +9,9 @@ line, and what one stored product costs the service.
   the whole ``solve`` call.
 - Bytes per product: the real stage-post path (``ControlEngine`` over the in-process store)
   posts ``products`` products of the 3-stage line through every stage, and the traced Python
-  allocation that the store still holds afterwards is divided by their number (complete
-  products are kept as JSON); the same for products still in the line (kept as objects).
+  allocation that the store still holds afterwards is divided by their number; the same for
+  products still in the line (after stage 1).  Both as the service keeps them by default: as
+  JSON (``KOOPLINE_STATE_MAX_OBJECTS=0``).
 
 Times depend on the machine and its load: run on a quiet one; the file records both.
 """
@@ -74,8 +75,8 @@ def solve_times(n_stages: int, latent: int, n: int, *, cache_dir: Path | None = 
 
 def bytes_per_product(products: int = 2000, *, cache_dir: Path | None = None) -> dict:
     """Traced bytes the in-process store holds per product posted through the real engine:
-    complete products (all stages, kept as JSON) and products still in the line (after stage
-    1, kept as objects)."""
+    complete products (all stages) and products still in the line (after stage 1), each kept
+    as JSON as by default."""
     from koopline.bench.synthetic import nominal_inputs, r2r_like_schema, synthetic_mean_path
     from koopline.model_store.bundle import write_bundle
     from koopline.model_store.registry import Registry
@@ -101,8 +102,7 @@ def bytes_per_product(products: int = 2000, *, cache_dir: Path | None = None) ->
         slot.activate("scaling")
         out = {}
         for label, stages in (("complete", 3), ("in_line", 1)):
-            store = MemoryStateStore(3600.0, max_products=products + 1,
-                                     max_objects=products + 1)
+            store = MemoryStateStore(3600.0, max_products=products + 1)  # as served: JSON
             engine = ControlEngine(slot, store, ServiceMetrics(process=False))
             reqs = []
             for j in range(products):
@@ -125,7 +125,7 @@ def bytes_per_product(products: int = 2000, *, cache_dir: Path | None = None) ->
     return {"bytes_per_product": out["complete"], "bytes_per_product_in_line": out["in_line"],
             "products": products, "line": "r2r-synthetic (3 stages, latent 40)",
             "includes": "product state and its idempotency records (one per stage), as the "
-                        "memory store keeps them"}
+                        "memory store keeps them by default (JSON)"}
 
 
 def _all_ready(url: str, spawned: list, timeout: float = 900.0) -> None:
@@ -154,9 +154,17 @@ def service_throughput(url: str, grpc: str, token: str | None, *, processes=(1, 
     import uuid
 
     from koopline.bench.loadtest import LoadtestConfig, ProductSource, _get, _spawn
-    from koopline.bench.overload import OverloadConfig, _grpc_runner, _http_runner, saturation
+    from koopline.bench.overload import (
+        OverloadConfig,
+        _native_program,
+        client_name,
+        make_runner,
+        saturation,
+    )
     from koopline.service.contracts import SchemaResponse
 
+    cfg = OverloadConfig(url=url, grpc=grpc, token=token, probe_s=probe_s, start_rps=start_rps)
+    programs = {proto: _native_program(proto, cfg.client, cfg.tools_dir) for proto in protocols}
     out = []
     for n in processes:
         ns = f"scaling-{uuid.uuid4().hex[:8]}"
@@ -168,13 +176,12 @@ def service_throughput(url: str, grpc: str, token: str | None, *, processes=(1, 
             _all_ready(url, spawned)
             schema = SchemaResponse.model_validate_json(_get(f"{url}/schema", token).text)
             source = ProductSource(schema, lt)
-            cfg = OverloadConfig(url=url, grpc=grpc, token=token, probe_s=probe_s,
-                                 start_rps=start_rps)
             row: dict = {"processes": n, "state": "redis"}
             for proto in protocols:
-                runner = _http_runner(cfg) if proto == "http" else _grpc_runner(cfg)
-                sat, probes = saturation(cfg, runner, source, f"{ns}-{proto}")
+                runner = make_runner(cfg, proto, programs[proto], source)
+                sat, probes = saturation(cfg, runner, f"{ns}-{proto}")
                 row[f"{proto}_saturation_rps"] = sat
+                row[f"{proto}_client"] = client_name(programs[proto])
                 row[f"{proto}_probes"] = probes
             out.append(row)
         finally:

@@ -16,8 +16,9 @@ post still finishes within its deadline:
 - **Work ahead.**  A post is refused on arrival when the posts already in flight ahead of it
   (both protocols: they share one interpreter) would keep it from finishing in time, at the
   recent pace of the line (the larger of a post's computation time and the time between two
-  posts' ends while others waited) (:meth:`AdmissionGate.enter`): it does not wait in line
-  first.
+  posts' ends while others waited), counting one more turn for the time it sat unread in
+  its socket while the loop computed a post (:meth:`AdmissionGate.enter`): it does not wait
+  in line first.
 - **One post per loop turn** (:class:`LoopTurns`).  A post computed inline runs on its event
   loop without yielding, and the loop reads its sockets only between callbacks: posts that
   arrive while a batch is computed sit in the kernel's socket buffers, unstamped, until the
@@ -127,8 +128,10 @@ class AdmissionGate:
             return
         deadline = self.default_deadline_s if deadline_s is None else deadline_s
         waited = time.perf_counter() - arrival
+        # the posts ahead, this one, and one more: the turn in which this request sat unread
+        # in its socket while the loop computed a post (what the client waited before `arrival`)
         each = max(self.service_s, self.interval_s)
-        if waited + (ahead + 1) * each > deadline:
+        if waited + (ahead + 2) * each > deadline:
             with self._lock:  # not counted, and no completion: the pace is not sampled
                 self._in_flight -= 1
                 n = self._in_flight

@@ -17,19 +17,19 @@ def _gate(service_s: float, max_in_flight: int = 32) -> AdmissionGate:
 
 
 def test_a_post_is_refused_on_arrival_when_the_work_ahead_would_miss_its_deadline():
-    gate = _gate(0.002)
+    gate = _gate(0.0026)
     now = time.perf_counter()
-    for _ in range(4):  # 4 in flight: a fifth would start after ≈ 8 ms and end after ≈ 10 ms
+    for _ in range(2):  # the second: 1 ahead, itself, the turn it sat unread: 7.8 ms
         gate.enter("http", now, None)
-    with pytest.raises(Refused) as e:
+    with pytest.raises(Refused) as e:  # 2 ahead: 10.4 ms
         gate.enter("http", now, None)
     assert e.value.code == "overloaded" and e.value.reason == "queue"
-    assert "4 posts ahead" in e.value.body.message
-    assert gate.in_flight == 4  # the refused one is not counted
+    assert "2 posts ahead" in e.value.body.message
+    assert gate.in_flight == 2  # the refused one is not counted
     gate.enter("http", now, 0.050)  # a longer deadline of its own: admitted
-    assert gate.in_flight == 5
+    assert gate.in_flight == 3
     gate.enter("grpc")  # no arrival given: only the in-flight bound applies
-    assert gate.in_flight == 6
+    assert gate.in_flight == 4
 
 
 def test_the_first_post_in_flight_is_never_refused_for_the_work_ahead():
@@ -92,9 +92,9 @@ def test_the_pace_of_the_line_counts_where_posts_cost_more_than_their_computatio
     refusals in between): the wait ahead is judged by the 3 ms."""
     gate = _gate(0.0001)
     gate.interval_s = 0.003
-    for _ in range(3):
+    for _ in range(2):
         gate.enter("http", time.perf_counter(), None)
-    with pytest.raises(Refused) as e:  # 3 ahead at 3 ms each: would end after ≈ 12 ms
+    with pytest.raises(Refused) as e:  # 2 ahead at 3 ms each (+ itself, + a turn): ≈ 12 ms
         gate.enter("http", time.perf_counter(), None)
     assert e.value.reason == "queue" and "about 3.0 ms each" in e.value.body.message
 

@@ -282,3 +282,27 @@ def test_overload_benchmark_classifies_every_post(toy_registry, solver_cache, tm
     assert md.startswith("# Overload")
     name = "the compiled generator" if client == "native" else "the Python asyncio client"
     assert f"Clients: http: {name}; grpc: {name}" in md
+
+
+def test_recovery_is_judged_on_windows_of_posts_not_on_single_posts():
+    """The normal tail (a post now and then slower than twice the baseline p99) is no lack
+    of recovery; a slow or refused spell after the overload is, for as long as it lasts."""
+    from koopline.bench.overload import Post, recovery_time
+
+    def posts(slow=(), refused=()):
+        out = []
+        for i in range(3000):  # 300 req/s for 10 s after an overload that ended at t = 5
+            t = 5.0 + i / 300
+            lat = 40.0 if any(a <= t - 5.0 < b for a, b in slow) else 1.0 + (i % 7) * 0.1
+            out.append(Post(t, lat, "refused" if any(a <= t - 5.0 < b for a, b in refused)
+                            else "accepted"))
+        return out
+
+    steady = posts()
+    steady[1500] = Post(steady[1500].t_due, 9.0, "accepted")  # one slow post at 5 s
+    assert recovery_time(steady, 5.0, 10.0, normal_ms=3.4) == 0.0
+    assert recovery_time(posts(slow=[(0.0, 0.5)]), 5.0, 10.0, normal_ms=3.4) == \
+        pytest.approx(0.5, abs=0.11)
+    assert recovery_time(posts(refused=[(2.0, 2.2)]), 5.0, 10.0, normal_ms=3.4) == \
+        pytest.approx(2.2, abs=0.11)
+    assert recovery_time([], 5.0, 10.0, normal_ms=3.4) == 0.0
