@@ -389,27 +389,29 @@ RECOVERY_STEP_S = 0.1
 
 def recovery_time(after: list, t_end: float, after_s: float, normal_ms: float | None,
                   window_s: float = RECOVERY_WINDOW_S, step_s: float = RECOVERY_STEP_S) -> float:
-    """Seconds from the overload's end until latency is back to normal and stays so: the
-    earliest start from which every full window of `window_s` (stepping by `step_s`) has
-    every post accepted and its p99 within `normal_ms` (twice the baseline p99).  Windows,
-    not single posts: at the baseline itself 1 % of posts exceed its p99, and a few exceed
-    twice it, so the last slow post of a normal load is no sign that it has not recovered
-    (that figure is kept as ``last_slow_post_s``).  `after`: the posts due after the overload,
-    in order of due time."""
-    if not after:
-        return 0.0
-    last_bad = None
-    n = int(round((after_s - window_s) / step_s))
-    for i in range(max(n, 0) + 1):
-        lo, hi = t_end + i * step_s, t_end + i * step_s + window_s
-        w = [p for p in after if lo <= p.t_due < hi]
+    """Seconds from the overload's end until latency is back to normal: the due time of the
+    last post not accepted, or slower than `normal_ms` (twice the baseline p99), that lies in
+    a window of `window_s` (windows start every `step_s`) which is itself not normal (a post
+    not accepted, or its p99 above `normal_ms`).  Windows, not single posts: at the baseline
+    itself 1 % of posts exceed its p99 and a few exceed twice it, so the last slow post of a
+    normal load is no sign that it has not recovered (that figure is kept as
+    ``last_slow_post_s``).  `after`: the posts due after the overload, in order of due time."""
+    def offending(p) -> bool:
+        return p.outcome != "accepted" or (normal_ms is not None and p.latency_ms > normal_ms)
+
+    last = None
+    n = max(int(round((after_s - window_s) / step_s)), 0)
+    for i in range(n + 1):
+        lo = t_end + i * step_s
+        w = [p for p in after if lo <= p.t_due < lo + window_s]
         if not w:
             continue
         lat = [p.latency_ms for p in w]
         if any(p.outcome != "accepted" for p in w) or (
                 normal_ms is not None and float(np.percentile(lat, 99)) > normal_ms):
-            last_bad = i
-    return 0.0 if last_bad is None else round((last_bad + 1) * step_s, 3)
+            worst = max(p.t_due for p in w if offending(p))
+            last = worst if last is None else max(last, worst)
+    return 0.0 if last is None else round(max(0.0, last - t_end), 3)
 
 
 def overload_run(cfg: OverloadConfig, runner: Runner, prefix: str, sat_rps: float,
