@@ -387,6 +387,11 @@ RECOVERY_WINDOW_S = 1.0
 RECOVERY_STEP_S = 0.1
 
 
+def _offending(p: Post, normal_ms: float | None) -> bool:
+    """Not accepted, or slower than the normal latency."""
+    return p.outcome != "accepted" or (normal_ms is not None and p.latency_ms > normal_ms)
+
+
 def recovery_time(after: list, t_end: float, after_s: float, normal_ms: float | None,
                   window_s: float = RECOVERY_WINDOW_S, step_s: float = RECOVERY_STEP_S) -> float:
     """Seconds from the overload's end until latency is back to normal: the due time of the
@@ -396,9 +401,6 @@ def recovery_time(after: list, t_end: float, after_s: float, normal_ms: float | 
     itself 1 % of posts exceed its p99 and a few exceed twice it, so the last slow post of a
     normal load is no sign that it has not recovered (that figure is kept as
     ``last_slow_post_s``).  `after`: the posts due after the overload, in order of due time."""
-    def offending(p) -> bool:
-        return p.outcome != "accepted" or (normal_ms is not None and p.latency_ms > normal_ms)
-
     last = None
     n = max(int(round((after_s - window_s) / step_s)), 0)
     for i in range(n + 1):
@@ -409,7 +411,7 @@ def recovery_time(after: list, t_end: float, after_s: float, normal_ms: float | 
         lat = [p.latency_ms for p in w]
         if any(p.outcome != "accepted" for p in w) or (
                 normal_ms is not None and float(np.percentile(lat, 99)) > normal_ms):
-            worst = max(p.t_due for p in w if offending(p))
+            worst = max(p.t_due for p in w if _offending(p, normal_ms))
             last = worst if last is None else max(last, worst)
     return 0.0 if last is None else round(max(0.0, last - t_end), 3)
 
@@ -426,8 +428,7 @@ def overload_run(cfg: OverloadConfig, runner: Runner, prefix: str, sat_rps: floa
     after = sorted((p for p in run.posts if p.t_due >= t_end), key=lambda p: p.t_due)
     base_p99 = _p99(base)
     normal_ms = None if base_p99 is None else max(2 * base_p99, base_p99 + 1.0)
-    bad_after = [p for p in after if p.outcome != "accepted" or
-                 (normal_ms is not None and p.latency_ms > normal_ms)]
+    bad_after = [p for p in after if _offending(p, normal_ms)]
     recovery = recovery_time(after, t_end, cfg.after_s, normal_ms)
     acc = [p.latency_ms for p in in_over if p.outcome == "accepted"]
     ref = [p.latency_ms for p in in_over if p.outcome == "refused"]

@@ -132,24 +132,23 @@ class AdmissionGate:
         # in its socket while the loop computed a post (what the client waited before `arrival`)
         each = max(self.service_s, self.interval_s)
         if waited + (ahead + 2) * each > deadline:
-            with self._lock:  # not counted, and no completion: the pace is not sampled
-                self._in_flight -= 1
-                n = self._in_flight
-            self.metrics.in_flight.set(n)
+            self.leave(finished=False)
             raise self._refuse(
                 protocol, "queue", "overloaded",
                 f"refused at once: {ahead} posts ahead would keep this one from finishing "
                 f"within its {deadline * 1e3:.1f} ms deadline (about {each * 1e3:.1f} ms "
                 "each); retry later")
 
-    def leave(self) -> None:
+    def leave(self, *, finished: bool = True) -> None:
+        """One post fewer in flight; `finished`: it was computed (its end paces the line)."""
         now = time.perf_counter()
         with self._lock:
             self._in_flight -= 1
             n = self._in_flight
-            if self._last_leave is not None:  # this post waited behind the last: the pace
-                self.interval_s += _EWMA * (now - self._last_leave - self.interval_s)
-            self._last_leave = now if n > 0 else None
+            if finished:
+                if self._last_leave is not None:  # it waited behind the last: the pace
+                    self.interval_s += _EWMA * (now - self._last_leave - self.interval_s)
+                self._last_leave = now if n > 0 else None
         self.metrics.in_flight.set(n)
 
     def check_start(self, protocol: str, arrival: float, deadline_s: float | None, *,

@@ -39,6 +39,7 @@ from koopline.service.http_front import (
     ARRIVAL,
     DEADLINE_PATTERN,
     TIMED_OUT,
+    BodyTooLarge,
     StagePostFront,
     check_json_content_type,
     error_headers,
@@ -46,6 +47,7 @@ from koopline.service.http_front import (
     late_refusal,
     observe_request,
     refusal_response,
+    reject_body_too_large,
     run_stage_post,
 )
 from koopline.service.logs import new_request_id, request_id_var
@@ -175,7 +177,7 @@ class _RequestContext:
                 except ValueError:
                     too_big = True
             if too_big:
-                await self._reject_413(send_with_id)
+                await reject_body_too_large(send_with_id, self.limit)
                 return
             received = 0
 
@@ -185,13 +187,13 @@ class _RequestContext:
                 if message["type"] == "http.request":
                     received += len(message.get("body", b""))
                     if received > self.limit:
-                        raise _BodyTooLarge
+                        raise BodyTooLarge
                 return message
 
             try:
                 await self.app(scope, limited_receive, send_with_id)
-            except _BodyTooLarge:
-                await self._reject_413(send_with_id)
+            except BodyTooLarge:
+                await reject_body_too_large(send_with_id, self.limit)
             except ClientDisconnect:  # the client went away mid-body (or was too slow):
                 # nothing to answer; 499 (nginx's "client closed request") or 408 in metrics
                 status_holder[0] = 408 if scope.get(TIMED_OUT) else 499
@@ -199,20 +201,6 @@ class _RequestContext:
             route = getattr(scope.get("route"), "path", "other")
             observe_request(self.runtime, scope, route, status_holder[0], t0)
             request_id_var.reset(token)
-
-    async def _reject_413(self, send) -> None:
-        body = ErrorBody(error="body_too_large",
-                         message=f"request body exceeds {self.limit} bytes").model_dump_json(
-            exclude_none=True).encode()
-        await send({"type": "http.response.start", "status": 413,
-                    "headers": [(b"content-type", b"application/json"),
-                                (b"content-length", str(len(body)).encode()),
-                                (b"connection", b"close")]})
-        await send({"type": "http.response.body", "body": body})
-
-
-class _BodyTooLarge(Exception):
-    pass
 
 
 # --------------------------------------------------------------------------------------

@@ -34,9 +34,9 @@ from koopline.service.runtime import ServiceRuntime
 from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 
-__all__ = ["ARRIVAL", "ROUTE", "TIMED_OUT", "StagePostFront", "check_json_content_type",
+__all__ = ["ARRIVAL", "ROUTE", "TIMED_OUT", "BodyTooLarge", "StagePostFront", "check_json_content_type",
            "error_headers", "internal_error_body", "late_refusal", "observe_request",
-           "refusal_response", "run_stage_post"]
+           "refusal_response", "reject_body_too_large", "run_stage_post"]
 
 log = logging.getLogger("koopline.service")
 access_log = logging.getLogger("koopline.access")
@@ -230,8 +230,15 @@ class _Disconnected(Exception):
     pass
 
 
-class _TooLarge(Exception):
-    pass
+class BodyTooLarge(Exception):
+    """The body grew past the limit while it was read."""
+
+
+async def reject_body_too_large(send, limit: int, *extra: tuple[bytes, bytes]) -> None:
+    """413 ``body_too_large``, closing the connection."""
+    await send_json(send, 413, ErrorBody(
+        error="body_too_large", message=f"request body exceeds {limit} bytes"
+    ).model_dump_json(exclude_none=True).encode(), {"Connection": "close"}, *extra)
 
 
 # --------------------------------------------------------------------------------------
@@ -245,9 +252,6 @@ class StagePostFront:
         self.app = app
         self.runtime = runtime
         self.limit = runtime.settings.max_body_bytes
-
-    def __getattr__(self, name: str):  # the FastAPI app's attributes (state, openapi, ...)
-        return getattr(self.app, name)
 
     async def __call__(self, scope, receive, send):
         if scope["type"] == "http" and scope["method"] == "POST":
@@ -314,7 +318,7 @@ class StagePostFront:
                 chunk = message.get("body", b"")
                 n += len(chunk)
                 if n > limit:
-                    raise _TooLarge
+                    raise BodyTooLarge
                 chunks.append(chunk)
                 if not message.get("more_body", False):
                     return b"".join(chunks)
@@ -332,11 +336,9 @@ class StagePostFront:
             status = e.status
             await send_json(send_once, status, e.body.model_dump_json(exclude_none=True).encode(),
                             error_headers(e), rid_header)
-        except _TooLarge:
+        except BodyTooLarge:
             status = 413
-            await send_json(send_once, 413, ErrorBody(
-                error="body_too_large", message=f"request body exceeds {limit} bytes"
-            ).model_dump_json(exclude_none=True).encode(), {"Connection": "close"}, rid_header)
+            await reject_body_too_large(send_once, limit, rid_header)
         except _Disconnected:  # the client went away mid-body (or was too slow): nothing to
             # answer; 499 (nginx's "client closed request") or 408 in metrics
             status = 408 if scope.get(TIMED_OUT) else 499

@@ -68,28 +68,29 @@ def test_registry_versions_are_files_created_once(tmp_path):
     assert not errs and sorted(out) == list(range(1, 9))
 
 
-def test_line_config_file_errors_name_the_problem(tmp_path):
+@pytest.mark.parametrize("text, error, checked", [
+    ('{"lines": {"a": {"fallback": "panic"}}}', r"lines.a.fallback", False),
+    ('{"lines": {"a": {"operating_point": {"zz": 1.0}}}}',
+     r"lines.a.operating_point.zz: no such input", True),
+    ('{"lines": {"a": {"operating_point": {"u2": 11.0}}}}',
+     r"operating_point.u2: 11.0 u is outside the physical", True),
+    ('{"lines": {"a": {"max_step": {"b2": 1.0}}}}', r"max_step.b2: not a controllable input", True),
+    ('{"lines": {"a": {"lag_s": {"b2": 30.0}}}}', r"lag_s.b2: not a controllable input", True),
+    ('{"lines": {"a": {"lag_s": {"u2": -1.0}}}}', r"lag_s.u2 must be a finite number", True),
+])
+def test_line_config_file_errors_name_the_problem(tmp_path, text, error, checked):
     p = tmp_path / "lines.json"
-    p.write_text('{"lines": {"a": {"fallback": "panic"}}}')
-    with pytest.raises(ValueError, match=r"lines.a.fallback"):
-        LineConfigFile.load(p)
-    p.write_text('{"lines": {"a": {"operating_point": {"zz": 1.0}}}}')
-    with pytest.raises(ValueError, match=r"lines.a.operating_point.zz: no such input"):
-        LineConfigFile.load(p).check(toy_schema())
-    p.write_text('{"lines": {"a": {"operating_point": {"u2": 11.0}}}}')
-    with pytest.raises(ValueError, match=r"operating_point.u2: 11.0 u is outside the physical"):
-        LineConfigFile.load(p).check(toy_schema())
-    p.write_text('{"lines": {"a": {"max_step": {"b2": 1.0}}}}')
-    with pytest.raises(ValueError, match=r"max_step.b2: not a controllable input"):
-        LineConfigFile.load(p).check(toy_schema())
+    p.write_text(text)
+    with pytest.raises(ValueError, match=error):
+        cfg = LineConfigFile.load(p)
+        if checked:
+            cfg.check(toy_schema())
+
+
+def test_a_line_config_default_entry_applies_to_every_line(tmp_path):
+    p = tmp_path / "lines.json"
     p.write_text('{"lines": {"*": {"fallback": "recipe"}}}')
     assert LineConfigFile.load(p).line("any").fallback == "recipe"
-    p.write_text('{"lines": {"a": {"lag_s": {"b2": 30.0}}}}')
-    with pytest.raises(ValueError, match=r"lag_s.b2: not a controllable input"):
-        LineConfigFile.load(p).check(toy_schema())
-    p.write_text('{"lines": {"a": {"lag_s": {"u2": -1.0}}}}')
-    with pytest.raises(ValueError, match=r"lag_s.u2 must be a finite number"):
-        LineConfigFile.load(p).check(toy_schema())
 
 
 def _two_lever_model():
