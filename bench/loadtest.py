@@ -37,7 +37,7 @@ from pathlib import Path
 from urllib.parse import urlsplit
 
 import numpy as np
-from koopline.model_store.provenance import machine_info, timestamp
+from koopline.model_store.provenance import host_text, machine_info, timestamp
 from koopline.service.contracts import SchemaResponse
 
 __all__ = ["FLOOR_SERVERS", "LoadtestConfig", "LoadtestReport", "ProtocolResult", "idle_wakeup_probe",
@@ -185,7 +185,7 @@ class LoadtestReport:
         m = doc["machine"]
         out = ["# Service latency and footprint", "",
                f"`koopline loadtest` against `koopline serve` over loopback, model "
-               f"`{self.model_version}`, {m['cores']} cores ({m['cpu_model']}), {doc['timestamp']}.",
+               f"`{self.model_version}`, {host_text(m)}, {doc['timestamp']}.",
                "", "| protocol | client | rate (req/s) | duration (s) | p50 (ms) | p99 (ms) | "
                "max (ms) | errors | solve p99 (ms) | server p99 (ms, bucket ≤) |",
                "|---|---|---|---|---|---|---|---|---|---|"]
@@ -693,7 +693,7 @@ def _floor_markdown(doc: dict) -> str:
     rows = ["# gRPC latency floor", "",
             f"The compiled generator's load ({doc['target_rate_rps']} req/s, the product "
             f"sequences of `{doc['model_version']}`) against servers that answer at once with "
-            f"a fixed answer; {m['cores']} cores ({m['cpu_model']}), {doc['timestamp']}.", "",
+            f"a fixed answer; {host_text(m)}, {doc['timestamp']}.", "",
             "| server | rate (req/s) | duration (s) | p50 (ms) | p99 (ms) | max (ms) | errors |",
             "|---|---|---|---|---|---|---|"]
     labels = {"python": "grpcio asyncio server (Python), canned answer",

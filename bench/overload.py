@@ -550,10 +550,12 @@ def _refused_metrics(url: str) -> dict[str, float]:
 
 
 def markdown(doc: dict) -> str:
+    from koopline.model_store.provenance import host_text
+
     m = doc["machine"]
     lines = ["# Overload", "",
              f"`koopline loadtest --overload` against `koopline serve` over loopback, model "
-             f"`{doc['model_version']}`, {m['cores']} cores ({m['cpu_model']}), "
+             f"`{doc['model_version']}`, {host_text(m)}, "
              f"{doc['timestamp']}.", "",
              "| protocol | saturation (req/s) | offered (req/s) | accepted | refused | other "
              "errors | accepted p99 (ms) | refused p99 (ms) | recovery (s) | client |",

@@ -227,10 +227,12 @@ def run_scaling(*, stages=DEFAULT_STAGES, latents=DEFAULT_LATENTS, n: int = 1000
 def markdown(doc: dict) -> str:
     """The result document as Markdown (an optional ``baseline``: other code's solve times
     measured in the same session, for comparison)."""
+    from koopline.model_store.provenance import host_text
+
     m = doc["machine"]
     lines = ["# Scaling", "",
              f"Fast-path solve time on synthetic R2R-like lines (random mean paths, hidden 64), "
-             f"{m['cores']} cores ({m['cpu_model']}), {doc['timestamp']}.", "",
+             f"{host_text(m)}, {doc['timestamp']}.", "",
              "| stages | latent | solves | p50 (ms) | p99 (ms) | max (ms) | build (s) |",
              "|---|---|---|---|---|---|---|"]
     for c in doc["cases"]:
