@@ -3,7 +3,8 @@ twice that rate for 30 s, then normal load, against a real `koopline serve`.
 
 - Saturation search: open-loop product sequences (as `koopline loadtest`) at rising rates
   (x ``step`` from ``start_rps``) for ``probe_s`` seconds each, then a bisection between the
-  last rate that held and the first that did not; a rate holds when ≥ 99.9 % of the posts
+  last rate that held and the first that did not (when ``start_rps`` itself does not hold,
+  first down by ``step`` until a rate holds); a rate holds when ≥ 99.9 % of the posts
   are accepted (200) and the accepted ones' p99 is ≤ 10 ms.  The saturation rate is the
   highest rate that held.
 - Overload: one continuous run of ``baseline_s`` at the normal rate, ``overload_s`` at twice
@@ -349,6 +350,10 @@ def _holds(run: Run) -> tuple[bool, float, float | None]:
     return frac >= ACCEPT_FRACTION and p99 is not None and p99 <= ACCEPTED_P99_MS, frac, p99
 
 
+#: the saturation search goes no lower than this (req/s): below it the service is broken
+MIN_SEARCH_RPS = 20.0
+
+
 def saturation(cfg: OverloadConfig, runner: Runner, prefix: str) -> tuple[float, list[dict]]:
     """The highest rate that held (see the module docstring) and every probe's figures."""
     probes = []
@@ -372,6 +377,13 @@ def saturation(cfg: OverloadConfig, runner: Runner, prefix: str) -> tuple[float,
         else:
             bad = rate
             break
+    # the first rate did not hold: down by the same step until one does (or to a floor)
+    while good == 0.0 and bad is not None and bad / cfg.step >= MIN_SEARCH_RPS:
+        rate = bad / cfg.step
+        if probe(rate):
+            good = rate
+        else:
+            bad = rate
     if bad is not None and good > 0:
         for _ in range(cfg.bisect):
             mid = (good + bad) / 2

@@ -26,11 +26,20 @@ post still finishes within its deadline:
   a 10 ms deadline, refusals p99 120-420 ms).  Inline posts of one loop therefore take turns,
   one per loop iteration, so the loop reads (stamps, and refuses where it must) between any
   two posts.
+
+Where posts run on worker threads instead (the state store does network I/O, ``offload``),
+the posts ahead overlap: each spends part of its time waiting on the network with the GIL
+released, so neither its duration nor the time between two ends says how fast the line
+moves.  The pace there is the process's user CPU time per finished post (one interpreter:
+the GIL serialises the computing part; the kernel's share of the network I/O is not), over
+windows of a quarter second, and a post is refused when the posts ahead at that pace plus
+its own duration would not fit its deadline.
 """
 
 from __future__ import annotations
 
 import asyncio
+import resource
 import threading
 import time
 from collections import deque
@@ -48,6 +57,16 @@ T = TypeVar("T")
 RETRY_AFTER_S = 1
 #: weight of the latest post in the running mean of the service time
 _EWMA = 0.05
+#: offload: the process CPU per finished post is measured over windows this long (s) and of
+#: at least this many posts, and each window weighs this much in the running mean
+_CPU_WINDOW_S = 0.25
+_CPU_WINDOW_POSTS = 5
+_CPU_EWMA = 0.3
+
+
+def _user_cpu() -> float:
+    """The process's user CPU time (s), all threads."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_utime
 
 
 class Refused(ServiceError):
@@ -85,8 +104,10 @@ class AdmissionGate:
     """The process's bound on posts in flight, and the start-in-time check (thread-safe)."""
 
     def __init__(self, max_in_flight: int, default_deadline_s: float,
-                 metrics: ServiceMetrics) -> None:
+                 metrics: ServiceMetrics, *, concurrent: bool = False) -> None:
+        """`concurrent`: posts run on worker threads and overlap (see the module docstring)."""
         self.max_in_flight = int(max_in_flight)
+        self.concurrent = bool(concurrent)
         self.default_deadline_s = float(default_deadline_s)
         self.metrics = metrics
         self._lock = threading.Lock()
@@ -96,6 +117,11 @@ class AdmissionGate:
         # in line really costs (its parsing, answer and the refusals in between included)
         self.interval_s = 0.0
         self._last_leave: float | None = None
+        # concurrent: running mean of the process CPU time per finished post, and the
+        # start of the window it is being measured over (wall, process CPU, posts finished)
+        self.cpu_per_post_s = 0.0
+        self._finished = 0
+        self._window = (time.perf_counter(), _user_cpu(), 0)
 
     @property
     def in_flight(self) -> int:
@@ -130,8 +156,13 @@ class AdmissionGate:
         waited = time.perf_counter() - arrival
         # the posts ahead, this one, and one more: the turn in which this request sat unread
         # in its socket while the loop computed a post (what the client waited before `arrival`)
-        each = max(self.service_s, self.interval_s)
-        if waited + (ahead + 2) * each > deadline:
+        if self.concurrent:  # the posts ahead overlap: they move at the line's CPU pace
+            each = self.cpu_per_post_s or self.service_s
+            need = waited + ahead * each + self.service_s
+        else:
+            each = max(self.service_s, self.interval_s)
+            need = waited + (ahead + 2) * each
+        if need > deadline:
             self.leave(finished=False)
             raise self._refuse(
                 protocol, "queue", "overloaded",
@@ -149,7 +180,22 @@ class AdmissionGate:
                 if self._last_leave is not None:  # it waited behind the last: the pace
                     self.interval_s += _EWMA * (now - self._last_leave - self.interval_s)
                 self._last_leave = now if n > 0 else None
+                self._finished += 1
+                if self.concurrent:
+                    self._measure_pace(now)
         self.metrics.in_flight.set(n)
+
+    def _measure_pace(self, now: float) -> None:
+        """Close the CPU-per-post window when it is long enough (under the lock)."""
+        wall0, cpu0, done0 = self._window
+        posts = self._finished - done0
+        if now - wall0 < _CPU_WINDOW_S or posts < _CPU_WINDOW_POSTS:
+            return
+        cpu = _user_cpu()
+        per = (cpu - cpu0) / posts
+        self.cpu_per_post_s = (per if self.cpu_per_post_s == 0.0
+                               else self.cpu_per_post_s + _CPU_EWMA * (per - self.cpu_per_post_s))
+        self._window = (now, cpu, self._finished)
 
     def check_start(self, protocol: str, arrival: float, deadline_s: float | None, *,
                     observe: bool = True) -> float:

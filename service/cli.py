@@ -8,6 +8,7 @@ import argparse
 def register(sub: argparse._SubParsersAction) -> None:
     """Add this area's sub-commands to the top-level parser."""
     _register_serve(sub)
+    _register_grpc_front(sub)
 
 
 # --- koopline serve ---------------------------------------------------------------------
@@ -17,7 +18,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 _SERVE_FLAGS = (
     "host", "http_port", "grpc_port", "model_store", "model_version", "state_backend",
     "redis_url", "latency_budget_ms", "auth", "log_level", "controller_config", "drain_s",
-    "line_config", "line_dir", "advisory_lines", "solver_cache",
+    "line_config", "line_dir", "advisory_lines", "solver_cache", "grpc_front",
 )
 
 
@@ -31,6 +32,9 @@ def _register_serve(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--host", help="bind address (default 127.0.0.1)")
     p.add_argument("--http-port", type=int, help="HTTP port (default 8000)")
     p.add_argument("--grpc-port", type=int, help="gRPC port (default 50051)")
+    p.add_argument("--grpc-front", choices=["auto", "native", "python"],
+                   help="gRPC server: native, the compiled front (`koopline grpc-front "
+                   "build`); python, grpcio's asyncio server; auto (default): native where built")
     p.add_argument("--model-store", help="the user's bundle registry directory (default: "
                    "user_data_dir('koopline')/models; the shipped bundles are the fallback)")
     p.add_argument("--solver-cache", help="compiled-controller cache (default: "
@@ -68,3 +72,34 @@ def _serve(args: argparse.Namespace) -> int:
     from koopline.service.server import serve
 
     return serve(_settings_from(args))
+
+
+# --- koopline grpc-front ----------------------------------------------------------------
+
+def _register_grpc_front(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "grpc-front", help="build or locate the compiled gRPC front of `koopline serve`",
+        description="The compiled gRPC front (koopline-grpc-front, gRPC's C++ library) that "
+        "`koopline serve` uses for gRPC where it is built (KOOPLINE_GRPC_FRONT=auto): it "
+        "refuses calls it cannot serve in time at C++ cost instead of leaving them in the "
+        "gRPC core's queue.  Needs Debian's libgrpc++-dev, protobuf-compiler-grpc, "
+        "libprotobuf-dev, protobuf-compiler, pkg-config and g++.")
+    p.add_argument("action", choices=["build", "status"],
+                   help="build: compile it where it is not yet (about 20 s); status: where it "
+                   "is, or why it cannot be used")
+    p.set_defaults(func=_grpc_front)
+
+
+def _grpc_front(args: argparse.Namespace) -> int:
+    from koopline.service.grpc_api.native import NativeBuildError, build_front, built_front
+
+    tools_dir = args.settings.tools_dir
+    if args.action == "status":
+        exe, why = built_front(tools_dir)
+        print(f"grpc-front: {exe}" if exe is not None else f"grpc-front: not available: {why}")
+        return 0 if exe is not None else 1
+    try:
+        print(f"grpc-front: {build_front(tools_dir)}")
+    except NativeBuildError as e:
+        raise ValueError(f"the compiled gRPC front cannot be built: {e}") from None
+    return 0

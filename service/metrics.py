@@ -101,6 +101,9 @@ class ServiceMetrics:
         self.state_lost = Counter(
             "koopline_state_lost_total", "Times the state store was found to have lost its "
             "contents (a new store epoch: e.g. Redis restarted without persistence)", registry=r)
+        self.grpc_front_restarts = Counter(
+            "koopline_grpc_front_restarts_total", "Times the compiled gRPC front "
+            "(KOOPLINE_GRPC_FRONT) stopped unexpectedly and was started again", registry=r)
         self.envelope_clips = Counter(
             "koopline_envelope_clips_total", "Values outside the envelope (measurements, "
             "downstream_nominal, the line's latest readings) recorded and clipped for planning",

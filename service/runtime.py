@@ -65,7 +65,11 @@ class ServiceRuntime:
                                 timeout_s=settings.redis_timeout_s,
                                 breaker_s=settings.state_breaker_s)
         self.store.on_lost = self.metrics.state_lost.inc
-        self.admission = AdmissionGate(settings.max_in_flight, settings.deadline_s, self.metrics)
+        # stage posts run on worker threads where the store does network I/O
+        self.offload = settings.offload == "always" or (
+            settings.offload == "auto" and settings.state_backend != "memory")
+        self.admission = AdmissionGate(settings.max_in_flight, settings.deadline_s, self.metrics,
+                                       concurrent=self.offload)
         # inline HTTP posts take turns on uvicorn's event loop (admission.py)
         self.http_turns = LoopTurns()
         # a remote store's health and product count are read by a background thread:
@@ -93,8 +97,6 @@ class ServiceRuntime:
         self.engine = ControlEngine(self.slot, self.store, self.metrics,
                                     line_control=self.line_control,
                                     lines=settings.lines, advisory_lines=settings.advisory_lines)
-        self.offload = settings.offload == "always" or (
-            settings.offload == "auto" and settings.state_backend != "memory")
         self.draining = False
         self.started_at = time.monotonic()
         self.ready_at: float | None = None

@@ -31,7 +31,6 @@ log = logging.getLogger("koopline.service")
 
 def serve(settings: ServiceSettings) -> int:
     """Run both servers until a signal stops them; returns the exit status."""
-    from koopline.service.grpc_api.server import GrpcServer
     from koopline.service.http_api import create_asgi, http_protocol
 
     configure_logging(settings.log_level)
@@ -47,7 +46,7 @@ def serve(settings: ServiceSettings) -> int:
         log.error("cannot start: %s", e)
         stop_logging()
         raise ValueError(str(e)) from None  # the CLI prints it as one line, exit status 2
-    grpc_server = GrpcServer(runtime)
+    grpc_server = _grpc_server(runtime)
     grpc_port = grpc_server.start()
     app = create_asgi(runtime)
     config = uvicorn.Config(app, host=settings.host, port=settings.http_port, loop="uvloop",
@@ -69,6 +68,26 @@ def serve(settings: ServiceSettings) -> int:
         log.info("stopped")
         stop_logging()
     return 0
+
+
+def _grpc_server(runtime: ServiceRuntime):
+    """The gRPC server ``KOOPLINE_GRPC_FRONT`` asks for: the compiled front where it is
+    built (auto) or required (native: ValueError naming why it cannot be had), else grpcio's
+    asyncio server."""
+    from koopline.service.grpc_api.native import NativeGrpcServer, built_front
+    from koopline.service.grpc_api.server import GrpcServer
+
+    choice = runtime.settings.grpc_front
+    if choice != "python":
+        exe, why = built_front(runtime.settings.tools_dir)
+        if exe is not None:
+            log.info("gRPC through the compiled front", extra={"grpc_front": str(exe)})
+            return NativeGrpcServer(runtime, exe)
+        if choice == "native":
+            raise ValueError(f"KOOPLINE_GRPC_FRONT=native: the compiled gRPC front cannot be "
+                             f"had: {why}")
+        log.info("gRPC through grpcio's asyncio server (the compiled front: %s)", why)
+    return GrpcServer(runtime)
 
 
 def _shared_socket(host: str, port: int) -> socket.socket:

@@ -10,7 +10,7 @@ import logging
 from pathlib import Path
 from typing import Annotated, Literal
 
-from koopline.model_store.settings import RegistrySettings, comma_list
+from koopline.model_store.settings import RegistrySettings, comma_list, default_tools_dir
 from koopline.service.state import DEFAULT_MAX_OBJECTS, DEFAULT_MAX_PRODUCTS, redact_url
 from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import NoDecode, SettingsConfigDict
@@ -53,6 +53,12 @@ class ServiceSettings(RegistrySettings):
         default="auto", description="run stage posts (HTTP and gRPC) in worker threads: "
         "'auto' = when the state store does network I/O (Redis); inline on the servers' "
         "event loops otherwise")
+    grpc_front: Literal["auto", "native", "python"] = Field(
+        default="auto", description="the gRPC server: native, the compiled front "
+        "(koopline-grpc-front, `koopline grpc-front build`; refuses calls it cannot serve in "
+        "time at C++ cost), python, grpcio's asyncio server; auto: native where it is built")
+    tools_dir: Path = Field(default_factory=default_tools_dir, description="where the "
+                            "compiled gRPC front is built (as the CLI's compiled load tools)")
     grpc_workers: int = Field(default=4, ge=1, le=256,
                               description="gRPC worker threads for offloaded stage posts")
     switch_interval_ms: float = Field(

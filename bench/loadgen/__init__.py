@@ -29,6 +29,12 @@ import uuid
 from pathlib import Path
 
 from koopline.model_store.settings import default_tools_dir
+from koopline.service.grpc_api.native import (
+    DEBIAN_PACKAGES,
+    NativeBuildError,
+    build_programs,
+    grpc_build_tools,
+)
 
 __all__ = ["CANNED", "DEBIAN_PACKAGES", "GENERATOR", "HTTP_GENERATOR", "LoadgenUnavailable",
            "drive", "ensure_built", "missing_tools"]
@@ -41,13 +47,9 @@ _SOURCES = {GENERATOR: HERE / "grpc_loadgen.cc", CANNED: HERE / "canned_server.c
 _HTTP_SOURCES = {HTTP_GENERATOR: HERE / "http_loadgen.cc"}
 #: headers every program's hash covers
 _HEADERS = (HERE / "plan.h",)
-PROTO = HERE.parents[1] / "service" / "grpc_api" / "koopline.proto"
-#: what the build needs, as Debian packages
-DEBIAN_PACKAGES = ("libgrpc++-dev protobuf-compiler-grpc libprotobuf-dev protobuf-compiler "
-                   "pkg-config g++")
 
 
-class LoadgenUnavailable(RuntimeError):
+class LoadgenUnavailable(NativeBuildError):
     """The native load generator cannot be built here (the message says what is missing)."""
 
 
@@ -93,26 +95,11 @@ def _run(cmd: list[str], what: str, cwd: Path | None = None) -> str:
     return r.stdout
 
 
-def _tools() -> tuple[str, str, str, str]:
-    protoc, plugin, pkg, cxx = (shutil.which(t) for t in
-                                ("protoc", "grpc_cpp_plugin", "pkg-config",
-                                 os.environ.get("CXX", "g++")))
-    missing = [n for n, t in (("protoc", protoc), ("grpc_cpp_plugin", plugin),
-                              ("pkg-config", pkg), ("a C++ compiler", cxx)) if t is None]
-    if missing:
-        raise LoadgenUnavailable(f"{', '.join(missing)} not found; install {DEBIAN_PACKAGES} "
-                                 "(make loadgen)")
-    if subprocess.run([pkg, "--exists", "grpc++", "protobuf"]).returncode != 0:
-        raise LoadgenUnavailable(f"pkg-config knows no grpc++/protobuf; install "
-                                 f"{DEBIAN_PACKAGES} (make loadgen)")
-    return protoc, plugin, pkg, cxx
-
-
 def missing_tools() -> str | None:
     """Why the programs cannot be built here, or None when the tools are all there."""
     try:
-        _tools()
-    except LoadgenUnavailable as e:
+        grpc_build_tools("make loadgen")
+    except NativeBuildError as e:
         return str(e)
     return None
 
@@ -168,27 +155,10 @@ def _built_http(tools_dir: Path) -> Path:
 @functools.cache
 def _built(tools_dir: Path) -> Path:
     """The build directory holding every program, built now where it is not yet."""
-    protoc, plugin, pkg, cxx = _tools()
-    versions = _run([protoc, "--version"], "protoc --version") + _run(
-        [pkg, "--modversion", "grpc++", "protobuf"], "pkg-config --modversion") + _run(
-        [cxx, "--version"], f"{cxx} --version").splitlines()[0]
-    h = _sources_hash(_SOURCES.values(), PROTO.read_text() + versions)
-    directory = tools_dir / "loadgen" / h[:20]
-    if all((directory / exe).is_file() for exe in _SOURCES):
-        return directory
-    work = directory / f"tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
-    work.mkdir(parents=True)
     try:
-        _run([protoc, f"-I{PROTO.parent}", f"--cpp_out={work}", f"--grpc_out={work}",
-              f"--plugin=protoc-gen-grpc={plugin}", str(PROTO)], "protoc (C++ code)")
-        flags = _run([pkg, "--cflags", "--libs", "grpc++", "protobuf"], "pkg-config").split()
-        for exe, src in _SOURCES.items():
-            _run([cxx, "-std=c++17", "-O2", f"-I{work}", f"-I{HERE}", str(src),
-                  str(work / "koopline.pb.cc"),
-                  str(work / "koopline.grpc.pb.cc"), "-o", str(work / exe), *flags,
-                  "-lpthread"], f"compiling {src.name}")
-        for exe in _SOURCES:
-            os.replace(work / exe, directory / exe)
-    finally:
-        shutil.rmtree(work, ignore_errors=True)
+        directory = build_programs(_SOURCES, tools_dir / "loadgen", headers=_HEADERS,
+                                   hint="make loadgen")
+    except NativeBuildError as e:
+        raise LoadgenUnavailable(str(e)) from None
+    assert directory is not None
     return directory

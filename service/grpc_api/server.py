@@ -30,7 +30,7 @@ from koopline.service.logs import new_request_id, request_id_var
 from koopline.service.runtime import ServiceRuntime
 from pydantic import ValidationError
 
-__all__ = ["SERVICE_NAME", "GrpcServer", "request_from_proto", "response_to_proto"]
+__all__ = ["SERVICE_NAME", "GrpcServer", "PostCalls", "request_from_proto", "response_to_proto"]
 
 log = logging.getLogger("koopline.service")
 access_log = logging.getLogger("koopline.access")
@@ -83,14 +83,75 @@ def response_to_proto(r: MeasurementResponse):
         warnings=r.warnings)
 
 
+class PostCalls:
+    """What every gRPC stage post goes through, whichever server carries it (grpc.aio here,
+    the compiled front in :mod:`.native`): authorisation, decoding and validation, the
+    deadline, admission, the engine's post, and the status and trailing metadata of an error.
+    """
+
+    def __init__(self, runtime: ServiceRuntime) -> None:
+        self.rt = runtime
+
+    def admit(self, md: dict, request, arrival: float,
+              client_remaining_s: float | None) -> tuple[int, MeasurementRequest, float | None]:
+        """Authorise, decode and validate the call and pass the admission gate (one more post
+        in flight: the caller calls ``rt.admission.leave()`` after :meth:`post`); returns the
+        stage, the request and the post's deadline.  Raises :class:`ServiceError`."""
+        if self.rt.settings.auth != "off":
+            check_bearer(md.get("authorization"), self.rt.api_tokens, field="authorization")
+        k, body = request_from_proto(request)
+        try:
+            req = MeasurementRequest.model_validate(body)
+        except ValidationError as e:
+            raise ServiceError(422, **pydantic_error(e.errors())) from None
+        # the deadline: the default from arrival, or the client's gRPC deadline when that is
+        # sooner (the core counts it from the call's receipt).  Not later: client stacks set
+        # gRPC deadlines of seconds for transport reasons, not because so late an answer
+        # would still be of use (HTTP's X-Deadline-Ms is an explicit choice and wins)
+        remaining = client_remaining_s
+        if remaining is not None:
+            remaining = min(remaining, self.rt.admission.default_deadline_s)
+        self.rt.admission.enter("grpc", arrival, remaining)
+        return k, req, remaining
+
+    def post(self, md: dict, k: int, req: MeasurementRequest, arrival: float,
+             remaining: float | None):
+        """The engine's post, if it can still start in time (raises :class:`Refused` else)."""
+        return self.rt.admission.run("grpc", arrival, remaining, functools.partial(
+            self.rt.engine.post, k, req, idempotency_key=md.get("idempotency-key"), api="grpc"))
+
+    @staticmethod
+    def error_status(e: ServiceError) -> tuple[grpc.StatusCode, tuple[tuple[str, str], ...]]:
+        """The status code and trailing metadata of a refused or failed post."""
+        code = (grpc.StatusCode.RESOURCE_EXHAUSTED if isinstance(e, Refused)
+                else _STATUS.get(e.status, grpc.StatusCode.UNKNOWN))
+        trailing = [("koopline-error", e.code)]
+        if isinstance(e, Refused):
+            trailing.append(("retry-after", str(e.retry_after_s)))
+        if e.body.field:
+            trailing.append(("koopline-field", e.body.field))
+        if e.body.expected_stage is not None:
+            trailing.append(("koopline-expected-stage", str(e.body.expected_stage)))
+        return code, tuple(trailing)
+
+    def observe(self, code: grpc.StatusCode, arrival: float) -> None:
+        dt = time.perf_counter() - arrival
+        m = self.rt.metrics
+        m.child(m.grpc_duration, "PostMeasurements", code.name).observe(dt)
+        if self.rt.settings.access_log:
+            access_log.info("rpc", extra={"method": "PostMeasurements", "code": code.name,
+                                          "duration_ms": round(dt * 1e3, 3)})
+
+
+#: the message of an unexpected failure (logged with the call's request id)
+INTERNAL_MESSAGE = "internal error (logged with this call's request id); nothing was stored"
+
+
 class QualityControlServicer(pb2_grpc.QualityControlServicer):
     def __init__(self, runtime: ServiceRuntime, workers: futures.Executor | None) -> None:
         self.rt = runtime
+        self.calls = PostCalls(runtime)
         self.workers = workers  # None: run the post inline on the loop
-
-    def _authorise(self, md: dict) -> None:
-        if self.rt.settings.auth != "off":
-            check_bearer(md.get("authorization"), self.rt.api_tokens, field="authorization")
 
     async def PostMeasurements(self, request, context):  # noqa: N802 - gRPC method name
         t0 = time.perf_counter()
@@ -98,27 +159,9 @@ class QualityControlServicer(pb2_grpc.QualityControlServicer):
         token = request_id_var.set(new_request_id(md.get("x-request-id")))
         code = grpc.StatusCode.OK
         try:
-            self._authorise(md)
-            k, body = request_from_proto(request)
+            k, req, remaining = self.calls.admit(md, request, t0, context.time_remaining())
             try:
-                req = MeasurementRequest.model_validate(body)
-            except ValidationError as e:
-                raise ServiceError(422, **pydantic_error(e.errors())) from None
-            # the deadline: the default from handler entry, or the client's gRPC deadline
-            # when that is sooner (the core counts it from the call's receipt, so it also
-            # covers the wait in the core's queue).  Not later: client stacks set gRPC
-            # deadlines of seconds for transport reasons, not because so late an answer
-            # would still be of use (HTTP's X-Deadline-Ms is an explicit choice and wins)
-            remaining = context.time_remaining()
-            if remaining is not None:
-                remaining = min(remaining, self.rt.admission.default_deadline_s)
-            gate = self.rt.admission
-            gate.enter("grpc", t0, remaining)
-            try:
-                post = functools.partial(
-                    gate.run, "grpc", t0, remaining, functools.partial(
-                        self.rt.engine.post, k, req, idempotency_key=md.get("idempotency-key"),
-                        api="grpc"))
+                post = functools.partial(self.calls.post, md, k, req, t0, remaining)
                 if self.workers is None:
                     out = post()
                 else:  # the worker sees this call's request id (log lines)
@@ -126,37 +169,22 @@ class QualityControlServicer(pb2_grpc.QualityControlServicer):
                     out = await asyncio.get_running_loop().run_in_executor(
                         self.workers, ctx.run, post)
             finally:
-                gate.leave()
+                self.rt.admission.leave()
             if out.replayed:
                 context.set_trailing_metadata((("idempotent-replayed", "true"),))
             return response_to_proto(out.response)
         except ServiceError as e:
-            code = (grpc.StatusCode.RESOURCE_EXHAUSTED if isinstance(e, Refused)
-                    else _STATUS.get(e.status, grpc.StatusCode.UNKNOWN))
-            trailing = [("koopline-error", e.code)]
-            if isinstance(e, Refused):
-                trailing.append(("retry-after", str(e.retry_after_s)))
-            if e.body.field:
-                trailing.append(("koopline-field", e.body.field))
-            if e.body.expected_stage is not None:
-                trailing.append(("koopline-expected-stage", str(e.body.expected_stage)))
-            context.set_trailing_metadata(tuple(trailing))
+            code, trailing = self.calls.error_status(e)
+            context.set_trailing_metadata(trailing)
             await context.abort(code, e.body.message)
         except Exception:
             if code is not grpc.StatusCode.OK:  # context.abort above raised: pass it on
                 raise
             code = grpc.StatusCode.INTERNAL
             log.exception("unhandled error in PostMeasurements")
-            await context.abort(code, "internal error (logged with this call's request id); "
-                                "nothing was stored")
+            await context.abort(code, INTERNAL_MESSAGE)
         finally:
-            dt = time.perf_counter() - t0
-            m = self.rt.metrics
-            m.child(m.grpc_duration, "PostMeasurements", code.name).observe(dt)
-            if self.rt.settings.access_log:
-                access_log.info(
-                    "rpc", extra={"method": "PostMeasurements", "code": code.name,
-                                  "duration_ms": round(dt * 1e3, 3)})
+            self.calls.observe(code, t0)
             request_id_var.reset(token)
 
 

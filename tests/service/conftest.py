@@ -58,3 +58,34 @@ def service(toy_registry, solver_cache, tmp_path_factory):
         yield p
     finally:
         p.stop()
+
+
+@pytest.fixture(scope="session")
+def native_front() -> Path:
+    """The compiled gRPC front (built by `make test`, which requires it where Debian's gRPC
+    C++ packages are or can be installed: KLTEST_REQUIRE_LOADGEN=1); skipped elsewhere."""
+    import os
+
+    from koopline.model_store.settings import KooplineSettings
+    from koopline.service.grpc_api.native import NativeBuildError, build_front
+
+    try:
+        return build_front(KooplineSettings().tools_dir)
+    except NativeBuildError as e:
+        if os.environ.get("KLTEST_REQUIRE_LOADGEN"):
+            raise
+        pytest.skip(f"the compiled gRPC front cannot be built here: {e}")
+
+
+@pytest.fixture(scope="module", params=["native", "python"])
+def grpc_service(request, toy_registry, solver_cache, tmp_path_factory):
+    """One ready serve process (memory state) per gRPC front, shared by a test module."""
+    if request.param == "native":
+        request.getfixturevalue("native_front")
+    p = ServeProcess(toy_registry, solver_cache, tmp_path_factory.mktemp("logs"),
+                     KOOPLINE_LINES="default,line-b", KOOPLINE_GRPC_FRONT=request.param)
+    try:
+        p.wait_ready()
+        yield p
+    finally:
+        p.stop()

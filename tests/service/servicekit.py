@@ -3,6 +3,7 @@ processes on free loopback ports (imported by the tests as ``servicekit``)."""
 
 from __future__ import annotations
 
+import time
 import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -112,3 +113,24 @@ def in_process_runtime(registry: Path, solver_cache: Path, **settings) -> Iterat
     finally:
         rt.close()
         mp.undo()
+
+
+def until(pred, timeout: float = 10.0):
+    """`pred()`'s first true value, polled every 50 ms; AssertionError after `timeout` s."""
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        v = pred()
+        if v:
+            return v
+        time.sleep(0.05)
+    raise AssertionError(f"not within {timeout} s")
+
+
+def metric(svc: ServeProcess, name: str, **labels) -> float:
+    """The sum of `name`'s samples in the service's /metrics whose labels include `labels`."""
+    total = 0.0
+    for line in httpx.get(f"{svc.url}/metrics", timeout=10).text.splitlines():
+        head, _, value = line.rpartition(" ")
+        if head.split("{", 1)[0] == name and all(f'{k}="{v}"' in head for k, v in labels.items()):
+            total += float(value)
+    return total

@@ -6,7 +6,7 @@ import asyncio
 import time
 
 import pytest
-from koopline.service.admission import AdmissionGate, LoopTurns, Refused
+from koopline.service.admission import AdmissionGate, LoopTurns, Refused, _user_cpu
 from koopline.service.metrics import ServiceMetrics
 
 
@@ -30,6 +30,44 @@ def test_a_post_is_refused_on_arrival_when_the_work_ahead_would_miss_its_deadlin
     assert gate.in_flight == 3
     gate.enter("grpc")  # no arrival given: only the in-flight bound applies
     assert gate.in_flight == 4
+
+
+def test_overlapping_posts_are_judged_at_the_process_cpu_pace_not_their_duration():
+    """Worker threads (offload): posts of 4 ms each (mostly network waits) at a CPU pace of
+    1 ms: with 3 ahead 3 x 1 + 4 = 7 ms fits 10 ms, where the serial rule (5 x 4 ms) would
+    refuse; at a CPU pace of 2.5 ms a post with 4 ahead (4 x 2.5 + 4 ms) is refused."""
+    gate = AdmissionGate(32, 0.010, ServiceMetrics(process=False), concurrent=True)
+    gate.service_s, gate.cpu_per_post_s = 0.004, 0.001
+    now = time.perf_counter()
+    for _ in range(4):
+        gate.enter("http", now, None)
+    assert gate.in_flight == 4
+    gate.cpu_per_post_s = 0.0025
+    with pytest.raises(Refused, match="4 posts ahead"):
+        gate.enter("http", now, None)
+    serial = _gate(0.004)  # 1 ahead: 3 x 4 = 12 ms > 10: the serial rule refuses the second
+    serial.enter("http", now, None)
+    with pytest.raises(Refused):
+        serial.enter("http", now, None)
+
+
+def test_the_process_cpu_pace_is_measured_over_windows_of_finished_posts():
+    """Each window of >= 0.25 s and >= 5 finished posts closes with the process CPU time per
+    post; a busy loop of known CPU per post gives that figure."""
+    gate = AdmissionGate(32, 0.010, ServiceMetrics(process=False), concurrent=True)
+    assert gate.cpu_per_post_s == 0.0
+    t_end = time.perf_counter() + 0.6
+    while time.perf_counter() < t_end:
+        gate.enter("http")
+        t = _user_cpu()
+        while _user_cpu() - t < 0.002:  # 2 ms of user CPU per post
+            pass
+        gate.leave()
+    assert 0.0018 <= gate.cpu_per_post_s <= 0.004, gate.cpu_per_post_s
+    serial = _gate(0.001)
+    serial.enter("http")
+    serial.leave()
+    assert serial.cpu_per_post_s == 0.0  # measured only where posts overlap
 
 
 def test_the_first_post_in_flight_is_never_refused_for_the_work_ahead():

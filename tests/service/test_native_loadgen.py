@@ -439,3 +439,24 @@ def test_the_saturation_search_drives_its_runner_with_one_phase_per_probe():
                                      [(350.0, 0.5)]]
     assert len({p for _, p in calls}) == 5
     assert sat == 300.0 and [p["holds"] for p in probes] == [True, True, False, True, False]
+
+
+def test_the_saturation_search_goes_down_when_the_first_rate_does_not_hold():
+    """A service that holds only 60 req/s, searched from 200: down by the step until a rate
+    holds, then the bisection; one that holds nothing stops at the floor and says 0."""
+    from koopline.bench.overload import MIN_SEARCH_RPS, Post, Run, saturation
+
+    def runner_up_to(limit):
+        def runner(schedule, prefix):
+            (rate, secs), = schedule
+            n = int(rate * secs)
+            lat = 1.0 if rate <= limit else 50.0
+            return Run([Post(i / rate, lat, "accepted") for i in range(n)], sent=n)
+        return runner
+
+    cfg = OverloadConfig(start_rps=200, step=2, bisect=1, probe_s=0.5)
+    sat, probes = saturation(cfg, runner_up_to(60), "s")
+    assert [p["offered_rps"] for p in probes] == [200.0, 100.0, 50.0, 75.0]
+    assert sat == 50.0
+    sat, probes = saturation(cfg, runner_up_to(0), "s")
+    assert sat == 0.0 and min(p["offered_rps"] for p in probes) >= MIN_SEARCH_RPS

@@ -21,26 +21,12 @@ import httpx
 import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from koopline.service.grpc_api.codegen import stubs
-from servicekit import API_TOKEN, AUTH, free_port, post, stage_inputs
+from servicekit import API_TOKEN, AUTH, free_port, metric, post, stage_inputs, until
 
 pytestmark = [pytest.mark.e2e, pytest.mark.slow]
 
 pb2, pb2_grpc = stubs()
 MD = (("authorization", f"Bearer {API_TOKEN}"),)
-
-
-def _metric(svc, name: str, **labels) -> float:
-    text = httpx.get(f"{svc.url}/metrics", timeout=10).text
-    total = 0.0
-    for line in text.splitlines():
-        if not line.startswith(name):
-            continue
-        head, _, value = line.rpartition(" ")
-        if head.split("{", 1)[0] != name:
-            continue
-        if all(f'{k}="{v}"' in head for k, v in labels.items()):
-            total += float(value)
-    return total
 
 
 def _product(svc, pid: str) -> httpx.Response:
@@ -92,7 +78,7 @@ def test_a_post_that_cannot_start_before_its_deadline_is_refused_at_once(spawn):
     err = json.loads(answer.partition(b"\r\n\r\n")[2])
     assert err["error"] == "deadline_exceeded" and "50.0 ms" in err["message"]
     assert _product(svc, "late-1").status_code == 404  # nothing stored
-    assert _metric(svc, "koopline_refused_total", protocol="http", reason="deadline") == 1
+    assert metric(svc, "koopline_refused_total", protocol="http", reason="deadline") == 1
     # the same post in time is accepted; a malformed deadline is a 422 naming the header
     ok = post(svc, 1, {"product_id": "late-1", "measurements": stage_inputs(1)},
               {"X-Deadline-Ms": "5000"})
@@ -133,7 +119,7 @@ def test_posts_beyond_the_in_flight_bound_are_refused_and_store_nothing(spawn):
     assert refused and codes.count(grpc.StatusCode.OK) >= 1, codes
     for i in refused:
         assert _product(svc, f"burst-g-{i}").status_code == 404
-    assert _metric(svc, "koopline_refused_total", protocol="grpc",
+    assert metric(svc, "koopline_refused_total", protocol="grpc",
                    reason="in_flight") == len(refused)
 
     def one(i: int) -> httpx.Response:
@@ -147,7 +133,7 @@ def test_posts_beyond_the_in_flight_bound_are_refused_and_store_nothing(spawn):
         if r.status_code == 503:
             assert r.json()["error"] == "overloaded" and r.headers["retry-after"] == "1"
             assert _product(svc, f"burst-h-{i}").status_code == 404
-    assert _metric(svc, "koopline_refused_total", protocol="http",
+    assert metric(svc, "koopline_refused_total", protocol="http",
                    reason="in_flight") == statuses.count(503)
 
 
@@ -207,16 +193,6 @@ def _health(svc) -> int:
             health_pb2.HealthCheckRequest(service="koopline.v1.QualityControl"), timeout=5).status
 
 
-def _until(pred, timeout: float = 10.0):
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < timeout:
-        v = pred()
-        if v:
-            return v
-        time.sleep(0.05)
-    raise AssertionError(f"not within {timeout} s")
-
-
 def _timed(fn):
     t0 = time.monotonic()
     out = fn()
@@ -240,18 +216,18 @@ def test_a_stalled_redis_costs_no_long_wait_and_turns_health_not_serving(spawn, 
             assert dt < 1.8, dt
         ready, dt = _timed(lambda: httpx.get(f"{svc.url}/readyz", timeout=10))
         assert dt < 1.8, dt
-        _until(lambda: httpx.get(f"{svc.url}/readyz", timeout=10).status_code == 503)
+        until(lambda: httpx.get(f"{svc.url}/readyz", timeout=10).status_code == 503)
         doc = httpx.get(f"{svc.url}/readyz", timeout=10).json()
         assert doc["state"]["up"] is False and "state store" in doc["reason"]
         m, dt = _timed(lambda: httpx.get(f"{svc.url}/metrics", timeout=10))
         assert m.status_code == 200 and dt < 1.8, dt
         assert "koopline_state_store_up 0.0" in m.text
-        _until(lambda: _health(svc) == health_pb2.HealthCheckResponse.NOT_SERVING)
+        until(lambda: _health(svc) == health_pb2.HealthCheckResponse.NOT_SERVING)
     finally:
         redis_server.proc.send_signal(signal.SIGCONT)
-    _until(lambda: httpx.get(f"{svc.url}/readyz", timeout=10).status_code == 200)
-    _until(lambda: _health(svc) == health_pb2.HealthCheckResponse.SERVING)
-    r = _until(lambda: (lambda r: r if r.status_code == 200 else None)(
+    until(lambda: httpx.get(f"{svc.url}/readyz", timeout=10).status_code == 200)
+    until(lambda: _health(svc) == health_pb2.HealthCheckResponse.SERVING)
+    r = until(lambda: (lambda r: r if r.status_code == 200 else None)(
         post(svc, 2, {"product_id": "stall-1", "measurements": stage_inputs(2)})))
     assert set(r.json()["commands"]) == {"3"}
 
@@ -266,7 +242,7 @@ def test_a_redis_restart_is_detected_and_products_in_the_line_get_state_lost(
     assert httpx.get(f"{svc.url}/readyz", timeout=10).json()["state"]["state_lost"] == 0
     redis_server.stop()
     redis_server.start()  # same port, empty
-    doc = _until(lambda: (lambda d: d if d["ready"] and d["state"]["state_lost"] == 1 else None)(
+    doc = until(lambda: (lambda d: d if d["ready"] and d["state"]["state_lost"] == 1 else None)(
         httpx.get(f"{svc.url}/readyz", timeout=10).json()), timeout=15)
     assert doc["state"]["state_lost_s_ago"] >= 0
     r = post(svc, 2, {"product_id": "lost-1", "measurements": stage_inputs(2)})
@@ -277,8 +253,8 @@ def test_a_redis_restart_is_detected_and_products_in_the_line_get_state_lost(
                 ).status_code == 200
     assert post(svc, 2, {"product_id": "lost-new", "measurements": stage_inputs(2)}
                 ).status_code == 200
-    assert _metric(svc, "koopline_state_lost_total") == 1
-    assert _metric(svc, "koopline_measurements_total", outcome="state_lost") == 1
+    assert metric(svc, "koopline_state_lost_total") == 1
+    assert metric(svc, "koopline_measurements_total", outcome="state_lost") == 1
     errors = [r for r in svc.log_records() if r.get("level") == "ERROR"]
     assert any("lost its contents" in r["msg"] for r in errors), errors
 
@@ -292,10 +268,10 @@ def test_a_redis_restart_is_detected_by_a_post_before_the_background_check(
                 ).status_code == 200
     redis_server.stop()
     redis_server.start()
-    r = _until(lambda: (lambda r: r if r.status_code != 503 else None)(
+    r = until(lambda: (lambda r: r if r.status_code != 503 else None)(
         post(svc, 2, {"product_id": "lost-2", "measurements": stage_inputs(2)})))
     assert r.status_code == 409 and r.json()["error"] == "state_lost", r.text
-    assert _metric(svc, "koopline_state_lost_total") == 1
+    assert metric(svc, "koopline_state_lost_total") == 1
 
 
 # --------------------------------------------------------------------------------------
@@ -398,11 +374,11 @@ def test_client_disconnects_and_slow_clients(spawn):
             assert time.monotonic() - t0 < 5.0
     time.sleep(0.3)
     route = "/stages/{k}/measurements"
-    assert _metric(svc, "koopline_http_request_duration_seconds_count", route=route,
+    assert metric(svc, "koopline_http_request_duration_seconds_count", route=route,
                    status="500") == 0
-    assert _metric(svc, "koopline_http_request_duration_seconds_count", route=route,
+    assert metric(svc, "koopline_http_request_duration_seconds_count", route=route,
                    status="499") == 1
-    assert _metric(svc, "koopline_http_request_duration_seconds_count", route=route,
+    assert metric(svc, "koopline_http_request_duration_seconds_count", route=route,
                    status="408") == 1
     assert not [r for r in svc.log_records() if r.get("level") == "ERROR"]
     assert _product(svc, "gone-1").status_code == 404
@@ -453,7 +429,7 @@ def test_concurrent_refusals_leave_the_service_serving(spawn):
     for k in (1, 2, 3):
         r = post(svc, k, {"product_id": pid, "measurements": stage_inputs(k)})
         assert r.status_code == 200, r.text
-    assert _metric(svc, "koopline_posts_in_flight") == 0
+    assert metric(svc, "koopline_posts_in_flight") == 0
 
 
 # --------------------------------------------------------------------------------------
@@ -466,7 +442,7 @@ def test_two_serve_processes_share_one_port_and_the_products(spawn, redis_server
     a = spawn(**env)
     a.wait_ready(300)
     b = spawn(**env, KOOPLINE_HTTP_PORT=str(a.http_port), KOOPLINE_GRPC_PORT=str(a.grpc_port))
-    _until(lambda: any(r.get("msg") == "ready" for r in b.log_records()), timeout=300)
+    until(lambda: any(r.get("msg") == "ready" for r in b.log_records()), timeout=300)
     for i in range(40):  # a fresh connection each: the kernel spreads them over both
         pid = f"shared-{i}"
         for k in (1, 2):
@@ -479,5 +455,7 @@ def test_two_serve_processes_share_one_port_and_the_products(spawn, redis_server
         return sum(1 for r in svc.log_records()
                    if r.get("msg") == "request" and r.get("route") == "/stages/{k}/measurements")
 
+    # the access log is written by a queue listener thread: the last line may trail the answer
+    until(lambda: posts(a) + posts(b) >= 80, timeout=10)
     assert posts(a) > 0 and posts(b) > 0, (posts(a), posts(b))
     assert posts(a) + posts(b) == 80

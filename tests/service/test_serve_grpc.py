@@ -1,4 +1,5 @@
-"""gRPC of a real `koopline serve` process: parity with HTTP, error codes, health, reflection."""
+"""gRPC of a real `koopline serve` process, through each gRPC front (the compiled one and
+grpcio's asyncio server): parity with HTTP, error codes, health, reflection."""
 
 from __future__ import annotations
 
@@ -13,6 +14,11 @@ pytestmark = [pytest.mark.e2e]
 
 pb2, pb2_grpc = stubs()
 MD = (("authorization", f"Bearer {API_TOKEN}"),)
+
+
+@pytest.fixture(scope="module")
+def service(grpc_service):
+    return grpc_service
 
 
 @pytest.fixture(scope="module")

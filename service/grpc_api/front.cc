@@ -1,0 +1,373 @@
+// koopline-grpc-front: the gRPC side of `koopline serve`, compiled (KOOPLINE_GRPC_FRONT).
+//
+// grpcio's Python server costs about 0.7 ms of interpreter time per call before the service
+// does any work, and it leaves the calls it has not picked up yet in the gRPC core's queue,
+// where nobody can see how long they have waited (past saturation the core cancels them).
+// This program serves koopline.v1.QualityControl, grpc.health.v1 and reflection with gRPC's
+// C++ callback API, stamps every call as it arrives, and hands it to the serve process over
+// one Unix stream socket (the serve process listens; this program connects), where the
+// admission gate, the engine and the metrics are the same as for every other post.  It knows
+// nothing of the model, the state or the line: it moves bytes and statuses.
+//
+// Usage: koopline-grpc-front --listen HOST:PORT --backend PATH --max-message BYTES
+//                            [--reuse-port 0|1]
+// Once the port is bound it sends a BOUND frame with the port; it exits when the backend
+// socket closes, when told to stop, and with its parent (PR_SET_PDEATHSIG).
+//
+// Frames, both ways: u32 length (little endian) of what follows, u8 kind, the payload.
+//   front -> serve   1 CALL   u64 id, i64 arrival_ns and i64 deadline_ns (CLOCK_MONOTONIC,
+//                             deadline 0: none), u16 n, n x (u16 len, key, u32 len, value)
+//                             of the call's text metadata (authorization, idempotency-key,
+//                             x-request-id), then the MeasurementRequest's bytes
+//                    6 BOUND  u32 port
+//   serve -> front   2 OK     u64 id, u8 flags (1: replayed), the MeasurementResponse's bytes
+//                    3 ERROR  u64 id, u8 status code, u32 len, message, u16 n, n x (u16 len,
+//                             key, u32 len, value) trailing metadata
+//                    4 HEALTH u8 serving (0 or 1)
+//                    5 STOP   u32 grace_ms: stop taking calls, finish those in flight, exit
+
+#include <grpcpp/ext/proto_server_reflection_plugin.h>
+#include <grpcpp/grpcpp.h>
+#include <grpcpp/health_check_service_interface.h>
+#include <sys/prctl.h>
+#include <sys/socket.h>
+#include <sys/un.h>
+#include <unistd.h>
+
+#include <atomic>
+#include <chrono>
+#include <csignal>
+#include <cstdint>
+#include <cstring>
+#include <iostream>
+#include <mutex>
+#include <string>
+#include <thread>
+#include <unordered_map>
+#include <utility>
+#include <vector>
+
+#include "koopline.grpc.pb.h"
+
+namespace {
+
+constexpr uint8_t kCall = 1, kOk = 2, kError = 3, kHealth = 4, kStop = 5, kBound = 6;
+const char* kForwarded[] = {"authorization", "idempotency-key", "x-request-id"};
+const char* kServiceName = "koopline.v1.QualityControl";
+
+int64_t mono_ns() {
+  timespec ts{};
+  clock_gettime(CLOCK_MONOTONIC, &ts);
+  return static_cast<int64_t>(ts.tv_sec) * 1000000000LL + ts.tv_nsec;
+}
+
+template <typename T>
+void put(std::string& b, T v) {
+  b.append(reinterpret_cast<const char*>(&v), sizeof v);  // x86-64 and arm64: little endian
+}
+
+void put_str16(std::string& b, const std::string& s) {
+  put<uint16_t>(b, static_cast<uint16_t>(s.size()));
+  b += s;
+}
+
+void put_str32(std::string& b, const std::string& s) {
+  put<uint32_t>(b, static_cast<uint32_t>(s.size()));
+  b += s;
+}
+
+struct Reader {  // bounds-checked reads of one frame's payload
+  const char* p;
+  const char* end;
+  bool ok = true;
+  template <typename T>
+  T get() {
+    T v{};
+    if (end - p < static_cast<long>(sizeof v)) {
+      ok = false;
+      return v;
+    }
+    std::memcpy(&v, p, sizeof v);
+    p += sizeof v;
+    return v;
+  }
+  std::string str(size_t n) {
+    if (static_cast<size_t>(end - p) < n) {
+      ok = false;
+      return {};
+    }
+    std::string s(p, n);
+    p += n;
+    return s;
+  }
+};
+
+class Backend {
+ public:
+  explicit Backend(int fd) : fd_(fd) {}
+
+  bool send(uint8_t kind, const std::string& payload) {
+    std::string frame;
+    frame.reserve(5 + payload.size());
+    put<uint32_t>(frame, static_cast<uint32_t>(1 + payload.size()));
+    frame.push_back(static_cast<char>(kind));
+    frame += payload;
+    std::lock_guard<std::mutex> g(write_mu_);
+    const char* p = frame.data();
+    size_t left = frame.size();
+    while (left > 0) {
+      ssize_t n = ::send(fd_, p, left, MSG_NOSIGNAL);
+      if (n < 0 && errno == EINTR) continue;
+      if (n <= 0) return false;
+      p += n;
+      left -= static_cast<size_t>(n);
+    }
+    return true;
+  }
+
+  // one frame: false at end of stream or on a malformed length
+  bool recv(uint8_t* kind, std::string* payload) {
+    uint32_t len = 0;
+    if (!read_all(reinterpret_cast<char*>(&len), sizeof len) || len == 0 || len > (64u << 20))
+      return false;
+    std::string buf(len, '\0');
+    if (!read_all(buf.data(), len)) return false;
+    *kind = static_cast<uint8_t>(buf[0]);
+    payload->assign(buf, 1, std::string::npos);
+    return true;
+  }
+
+ private:
+  bool read_all(char* p, size_t n) {
+    while (n > 0) {
+      ssize_t r = ::read(fd_, p, n);
+      if (r < 0 && errno == EINTR) continue;
+      if (r <= 0) return false;
+      p += r;
+      n -= static_cast<size_t>(r);
+    }
+    return true;
+  }
+  int fd_;
+  std::mutex write_mu_;
+};
+
+struct Pending {
+  grpc::CallbackServerContext* ctx;
+  koopline::v1::MeasurementResponse* resp;
+  grpc::ServerUnaryReactor* reactor;
+};
+
+class Front final : public koopline::v1::QualityControl::CallbackService {
+ public:
+  explicit Front(Backend* backend) : backend_(backend) {}
+
+  grpc::ServerUnaryReactor* PostMeasurements(grpc::CallbackServerContext* ctx,
+                                             const koopline::v1::MeasurementRequest* req,
+                                             koopline::v1::MeasurementResponse* resp) override {
+    const int64_t arrival = mono_ns();
+    auto* reactor = ctx->DefaultReactor();
+    int64_t deadline = 0;
+    const auto dl = ctx->deadline();
+    if (dl != std::chrono::system_clock::time_point::max()) {
+      const auto left = std::chrono::duration_cast<std::chrono::nanoseconds>(
+          dl - std::chrono::system_clock::now()).count();
+      deadline = arrival + left;
+    }
+    std::string payload;
+    const uint64_t id = next_id_.fetch_add(1);
+    put<uint64_t>(payload, id);
+    put<int64_t>(payload, arrival);
+    put<int64_t>(payload, deadline);
+    std::vector<std::pair<std::string, std::string>> md;
+    for (const char* key : kForwarded) {
+      auto range = ctx->client_metadata().equal_range(key);
+      for (auto it = range.first; it != range.second; ++it)
+        md.emplace_back(key, std::string(it->second.data(), it->second.size()));
+    }
+    put<uint16_t>(payload, static_cast<uint16_t>(md.size()));
+    for (const auto& [k, v] : md) {
+      put_str16(payload, k);
+      put_str32(payload, v);
+    }
+    if (!req->AppendToString(&payload)) {
+      reactor->Finish(grpc::Status(grpc::StatusCode::INTERNAL, "cannot re-encode the request"));
+      return reactor;
+    }
+    {
+      std::lock_guard<std::mutex> g(mu_);
+      if (gone_) {
+        reactor->Finish(grpc::Status(grpc::StatusCode::UNAVAILABLE,
+                                     "the service process is not answering; retry later"));
+        return reactor;
+      }
+      pending_.emplace(id, Pending{ctx, resp, reactor});
+    }
+    if (!backend_->send(kCall, payload)) fail_all();
+    return reactor;
+  }
+
+  // the serve process's answer to call `id`
+  void answer(Reader& r, bool ok) {
+    const uint64_t id = r.get<uint64_t>();
+    Pending p{};
+    {
+      std::lock_guard<std::mutex> g(mu_);
+      auto it = pending_.find(id);
+      if (it == pending_.end()) return;
+      p = it->second;
+      pending_.erase(it);
+    }
+    if (ok) {
+      const uint8_t flags = r.get<uint8_t>();
+      if (!r.ok || !p.resp->ParseFromArray(r.p, static_cast<int>(r.end - r.p))) {
+        p.reactor->Finish(grpc::Status(grpc::StatusCode::INTERNAL, "malformed answer"));
+        return;
+      }
+      if (flags & 1) p.ctx->AddTrailingMetadata("idempotent-replayed", "true");
+      p.reactor->Finish(grpc::Status::OK);
+      return;
+    }
+    const auto code = static_cast<grpc::StatusCode>(r.get<uint8_t>());
+    const std::string message = r.str(r.get<uint32_t>());
+    const uint16_t n = r.get<uint16_t>();
+    for (uint16_t i = 0; i < n && r.ok; ++i) {
+      std::string k = r.str(r.get<uint16_t>());
+      std::string v = r.str(r.get<uint32_t>());
+      if (r.ok) p.ctx->AddTrailingMetadata(k, v);
+    }
+    if (!r.ok) {
+      p.reactor->Finish(grpc::Status(grpc::StatusCode::INTERNAL, "malformed answer"));
+      return;
+    }
+    p.reactor->Finish(grpc::Status(code, message));
+  }
+
+  // the backend is gone: every call waiting for it, and every later one, is UNAVAILABLE
+  void fail_all() {
+    std::unordered_map<uint64_t, Pending> pending;
+    {
+      std::lock_guard<std::mutex> g(mu_);
+      gone_ = true;
+      pending.swap(pending_);
+    }
+    for (auto& [id, p] : pending)
+      p.reactor->Finish(grpc::Status(grpc::StatusCode::UNAVAILABLE,
+                                     "the service process is not answering; retry later"));
+  }
+
+ private:
+  Backend* backend_;
+  std::atomic<uint64_t> next_id_{1};
+  std::mutex mu_;
+  bool gone_ = false;
+  std::unordered_map<uint64_t, Pending> pending_;
+};
+
+int connect_unix(const std::string& path) {
+  int fd = socket(AF_UNIX, SOCK_STREAM | SOCK_CLOEXEC, 0);
+  if (fd < 0) return -1;
+  sockaddr_un addr{};
+  addr.sun_family = AF_UNIX;
+  if (path.size() >= sizeof addr.sun_path) {
+    close(fd);
+    errno = ENAMETOOLONG;
+    return -1;
+  }
+  std::memcpy(addr.sun_path, path.c_str(), path.size() + 1);
+  if (connect(fd, reinterpret_cast<sockaddr*>(&addr), sizeof addr) != 0) {
+    close(fd);
+    return -1;
+  }
+  return fd;
+}
+
+int usage(const std::string& why) {
+  std::cerr << "koopline-grpc-front: " << why
+            << "\nusage: koopline-grpc-front --listen HOST:PORT --backend PATH "
+               "--max-message BYTES [--reuse-port 0|1]" << std::endl;
+  return 2;
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  prctl(PR_SET_PDEATHSIG, SIGTERM);  // never outlive the serve process
+  std::string listen, backend_path;
+  long max_message = -1;
+  int reuse_port = 0;
+  for (int i = 1; i < argc; ++i) {
+    const std::string a = argv[i];
+    if (i + 1 >= argc) return usage("missing a value after " + a);
+    const std::string v = argv[++i];
+    try {
+      if (a == "--listen") listen = v;
+      else if (a == "--backend") backend_path = v;
+      else if (a == "--max-message") max_message = std::stol(v);
+      else if (a == "--reuse-port") reuse_port = std::stoi(v);
+      else return usage("unknown option " + a);
+    } catch (const std::exception&) {
+      return usage("not a number for " + a + ": " + v);
+    }
+  }
+  if (listen.empty() || backend_path.empty() || max_message <= 0 || max_message > INT32_MAX)
+    return usage("--listen, --backend and a positive --max-message are required");
+
+  const int fd = connect_unix(backend_path);
+  if (fd < 0) {
+    std::cerr << "koopline-grpc-front: cannot connect to " << backend_path << ": "
+              << std::strerror(errno) << std::endl;
+    return 3;
+  }
+  Backend backend(fd);
+  Front front(&backend);
+  grpc::EnableDefaultHealthCheckService(true);
+  grpc::reflection::InitProtoReflectionServerBuilderPlugin();
+  grpc::ServerBuilder builder;
+  int port = 0;
+  builder.AddChannelArgument(GRPC_ARG_ALLOW_REUSEPORT, reuse_port ? 1 : 0);
+  builder.SetMaxReceiveMessageSize(static_cast<int>(max_message));
+  builder.AddListeningPort(listen, grpc::InsecureServerCredentials(), &port);
+  builder.RegisterService(&front);
+  std::unique_ptr<grpc::Server> server = builder.BuildAndStart();
+  if (!server || port == 0) {
+    std::cerr << "koopline-grpc-front: cannot bind the gRPC port " << listen << std::endl;
+    return 4;
+  }
+  auto* health = server->GetHealthCheckService();
+  health->SetServingStatus(false);  // NOT_SERVING until the serve process says it is ready
+  {
+    std::string p;
+    put<uint32_t>(p, static_cast<uint32_t>(port));
+    if (!backend.send(kBound, p)) return 5;
+  }
+
+  std::atomic<uint32_t> grace_ms{0};
+  std::atomic<bool> stop{false};
+  std::thread reader([&] {
+    uint8_t kind = 0;
+    std::string payload;
+    while (backend.recv(&kind, &payload)) {
+      Reader r{payload.data(), payload.data() + payload.size()};
+      if (kind == kOk || kind == kError) {
+        front.answer(r, kind == kOk);
+      } else if (kind == kHealth) {
+        const bool serving = r.get<uint8_t>() != 0;
+        health->SetServingStatus(serving);
+        health->SetServingStatus(kServiceName, serving);
+      } else if (kind == kStop) {  // go on reading: the calls in flight get their answers
+        grace_ms = r.get<uint32_t>();
+        stop = true;
+      }
+    }
+    front.fail_all();  // the serve process is gone (or the socket was shut down below)
+    stop = true;
+  });
+  while (!stop) std::this_thread::sleep_for(std::chrono::milliseconds(20));
+  health->SetServingStatus(false);
+  server->Shutdown(std::chrono::system_clock::now() + std::chrono::milliseconds(grace_ms.load()));
+  front.fail_all();
+  ::shutdown(fd, SHUT_RDWR);
+  reader.join();
+  return 0;
+}

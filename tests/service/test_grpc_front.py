@@ -1,0 +1,147 @@
+"""The compiled gRPC front (``KOOPLINE_GRPC_FRONT=native``) against real serve processes:
+refusals instead of the core's cancellations under a burst, the front's lifecycle (started
+again when it dies, gone with its serve process), and a clear error where it is required but
+cannot be had."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import grpc
+import pytest
+from koopline.service.grpc_api.codegen import stubs
+from servicekit import API_TOKEN, metric, stage_inputs, until
+
+pytestmark = [pytest.mark.e2e]
+
+pb2, pb2_grpc = stubs()
+MD = (("authorization", f"Bearer {API_TOKEN}"),)
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            out += [int(c) for c in (task / "children").read_text().split()]
+        except OSError:
+            pass
+    return out
+
+
+def _front_pid(svc) -> int:
+    for c in _children(svc.pid):
+        try:
+            if b"koopline-grpc-front" in Path(f"/proc/{c}/cmdline").read_bytes():
+                return c
+        except OSError:
+            continue
+    raise AssertionError(f"no koopline-grpc-front child of {svc.pid}")
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+
+
+
+
+def _call(svc, pid: str, timeout: float = 10):
+    with grpc.insecure_channel(svc.grpc) as ch:
+        return pb2_grpc.QualityControlStub(ch).PostMeasurements(
+            pb2.MeasurementRequest(stage=1, product_id=pid, measurements=stage_inputs(1)),
+            metadata=MD, timeout=timeout)
+
+
+def test_a_burst_beyond_what_fits_the_deadline_is_refused_not_cancelled(spawn, native_front):
+    """300 calls at once with the real 10 ms deadline: grpcio's server leaves most in the
+    core's queue (beyond KOOPLINE_GRPC_MAX_PENDING it cancels them); through the front every
+    call is answered, OK or RESOURCE_EXHAUSTED with the service's code, and every refusal is
+    counted."""
+    svc = spawn(KOOPLINE_GRPC_FRONT="native", KOOPLINE_DEFAULT_DEADLINE_MS="10",
+                KOOPLINE_GRPC_MAX_PENDING="32")
+    svc.wait_ready()
+    with grpc.insecure_channel(svc.grpc) as ch:
+        stub = pb2_grpc.QualityControlStub(ch)
+        futs = [stub.PostMeasurements.future(pb2.MeasurementRequest(
+            stage=1, product_id=f"burst-{i}", measurements=stage_inputs(1)), metadata=MD,
+            timeout=30) for i in range(300)]
+        codes, refusals = [], []
+        for f in futs:
+            try:
+                f.result()
+                codes.append(grpc.StatusCode.OK)
+            except grpc.RpcError as e:
+                codes.append(e.code())
+                if e.code() == grpc.StatusCode.RESOURCE_EXHAUSTED:
+                    refusals.append(dict(e.trailing_metadata() or ()))
+    assert set(codes) <= {grpc.StatusCode.OK, grpc.StatusCode.RESOURCE_EXHAUSTED}, set(codes)
+    assert refusals and codes.count(grpc.StatusCode.OK) >= 1, codes
+    assert all(t["koopline-error"] in ("overloaded", "deadline_exceeded")
+               and t["retry-after"] == "1" for t in refusals), refusals[:3]
+    assert metric(svc, "koopline_refused_total", protocol="grpc") == len(refusals)
+    assert metric(svc, "koopline_posts_in_flight") == 0
+    # a refused product stored nothing: its stage 1 goes through now
+    i = codes.index(grpc.StatusCode.RESOURCE_EXHAUSTED)
+    assert _call(svc, f"burst-{i}").stage == 1
+
+
+def test_a_front_that_dies_is_started_again_on_its_port(spawn, native_front):
+    svc = spawn(KOOPLINE_GRPC_FRONT="native")
+    svc.wait_ready()
+    assert _call(svc, "before").stage == 1
+    first = _front_pid(svc)
+    os.kill(first, signal.SIGKILL)
+    until(lambda: metric(svc, "koopline_grpc_front_restarts_total") == 1)
+    second = until(lambda: next((c for c in _children(svc.pid) if c != first and b"grpc-front"
+                                  in Path(f"/proc/{c}/cmdline").read_bytes()), None))
+
+    def answers() -> bool:
+        try:
+            return _call(svc, f"after-{time.monotonic_ns()}", timeout=2).stage == 1
+        except grpc.RpcError:
+            return False
+
+    until(answers, timeout=15)
+    assert any(r.get("level") == "ERROR" and "gRPC front stopped" in r.get("msg", "")
+               for r in svc.log_records())
+    assert second != first and _alive(second)
+
+
+def test_the_front_does_not_outlive_its_serve_process(spawn, native_front):
+    svc = spawn(KOOPLINE_GRPC_FRONT="native")
+    svc.wait_ready()
+    front = _front_pid(svc)
+    svc.proc.send_signal(signal.SIGKILL)
+    svc.proc.wait(10)
+    until(lambda: not _alive(front), timeout=10)
+
+
+def test_a_required_front_that_cannot_be_had_stops_the_start_with_the_reason(tmp_path,
+                                                                            toy_registry):
+    env = {**os.environ, "KOOPLINE_GRPC_FRONT": "native", "KOOPLINE_MODEL_STORE": str(toy_registry),
+           "KOOPLINE_TOOLS_DIR": str(tmp_path / "no-tools"), "KOOPLINE_API_TOKENS": API_TOKEN}
+    r = subprocess.run([sys.executable, "-m", "koopline", "serve", "--http-port", "0",
+                        "--grpc-port", "0"], env=env, capture_output=True, text=True,
+                       timeout=120, cwd=ROOT)
+    assert r.returncode == 2, r.stderr[-2000:]
+    assert "KOOPLINE_GRPC_FRONT=native: the compiled gRPC front cannot be had: not built" \
+        in r.stderr, r.stderr[-2000:]
+
+
+def test_a_bad_grpc_front_setting_is_refused_by_name(tmp_path, toy_registry):
+    env = {**os.environ, "KOOPLINE_GRPC_FRONT": "cpp", "KOOPLINE_MODEL_STORE": str(toy_registry),
+           "KOOPLINE_API_TOKENS": API_TOKEN}
+    r = subprocess.run([sys.executable, "-m", "koopline", "serve"], env=env,
+                       capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert r.returncode == 2 and "grpc_front" in r.stderr, r.stderr[-2000:]
