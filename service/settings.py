@@ -131,9 +131,9 @@ class ServiceSettings(RegistrySettings):
         "request names none (HTTP X-Deadline-Ms / Request-Timeout, the gRPC deadline); "
         "default: the latency budget.  A post that cannot start in time is refused at once")
     grpc_max_pending: int = Field(
-        default=32, ge=1, description="gRPC calls the gRPC core holds before the server picks "
-        "them up; beyond, the core cancels a call at once (the wait there is invisible to the "
-        "service)")
+        default=32, ge=1, description="grpcio's server (grpc_front python) only: gRPC calls "
+        "the gRPC core holds before the server picks them up; beyond, the core cancels a call "
+        "at once (the wait there is invisible to the service)")
     redis_timeout_ms: float | None = Field(
         default=None, gt=0, description="Redis connect and socket timeout, ms (default: the "
         "latency budget)")
