@@ -39,6 +39,7 @@ from concurrent import futures
 from pathlib import Path
 
 import grpc
+import uvloop
 from koopline.service.errors import ServiceError
 from koopline.service.grpc_api.codegen import stubs
 from koopline.service.grpc_api.server import INTERNAL_MESSAGE, PostCalls, response_to_proto
@@ -263,7 +264,7 @@ class NativeGrpcServer:
         error: list[BaseException] = []
 
         def run() -> None:
-            loop = asyncio.new_event_loop()
+            loop = uvloop.new_event_loop()  # as uvicorn's: cheaper per callback and read
             asyncio.set_event_loop(loop)
             self._loop = loop
             try:
