@@ -18,6 +18,14 @@ before it was planned before the plant's difference was known to any per-stage f
 so its deviation is the no-feedback one: where that exceeds a target, no such feedback
 meets the target over the whole trial, and the file says so (``reachable``).
 
+On the variants whose physics differ (the web's thermal expansion, its thickness) a
+physics oracle runs too (``controller`` ``oracle``, ``feedback`` false): the plant's own
+physics *with the variant's parameters* (it knows the plant exactly), the same timing and the
+same levers as the service's answers (the tension set points; the chambers are left to the
+line), boxed by the same envelope (operating point ± max_delta inside the bounds).  Where it
+misses a target, no controller with these levers inside this envelope meets it (``oracle``
+in the target's entry, and ``reachable`` false).
+
 The echo gateway posts stage-1 samples of a plant trial for ``echo_products`` products and
 reports every commanded set point back as the next product's ``downstream_nominal`` (a
 gateway that reads back what it wrote); ``max_excursion_ratio`` is the largest
@@ -40,6 +48,7 @@ from koopline.simulator.closed_loop import (
     TEST_SEED,
     ClosedLoopConfig,
     NoSupervisor,
+    OracleSupervisor,
     ServiceSupervisor,
     calibrated_test_trials,
     run_trial,
@@ -111,6 +120,8 @@ def run_benchmark(out_dir: str | Path, *, store: str | Path, shipped: bool = Tru
     recipe = {n: v for x in xs for n, v in x.items()}
     op = {n: recipe[n] for n in ctrl}
     max_delta = {n: v.max_delta for n, v in ctrl.items()}
+    envelope = {n: (max(v.bounds[0], op[n] - v.max_delta), min(v.bounds[1], op[n] + v.max_delta))
+                for n, v in ctrl.items()}
     rows_fb = [f"fb-{v}-{t}" for v in variants for t in trials]
     rows_nofb = [f"nofb-{v}-{t}" for v in variants for t in trials]
     cfg = ClosedLoopConfig()
@@ -143,6 +154,11 @@ def run_benchmark(out_dir: str | Path, *, store: str | Path, shipped: bool = Tru
                             o = run_trial(p, sc, NoSupervisor(), seed=TEST_SEED, trial=t - 1,
                                           config=cfg, duration_s=duration_s, variant=variant)
                             results.append(_row(t, vname, "none", False, o))
+                        if variant.params(p) is not p:
+                            sup = OracleSupervisor(variant.params(p), bounds=envelope)
+                            o = run_trial(p, sc, sup, seed=TEST_SEED, trial=t - 1, config=cfg,
+                                          duration_s=duration_s, variant=variant)
+                            results.append(_row(t, vname, "oracle", False, o))
                         for fb in (False, True):
                             lid = f"{'fb' if fb else 'nofb'}-{vname}-{t}"
                             rec = _Recorder(post)
@@ -291,31 +307,43 @@ def _targets(rows: list[dict]) -> list[dict]:
             continue
         nominal = by.get(("nominal", t, "sdk", False))
         own = by[(v, t, "sdk", False)]
+        oracle = by.get((v, t, "oracle", False))
         for scope, key in (("trial", "max_dev_um"), ("settled", "settled_max_dev_um")):
             dev = row[key]
             if v == "nominal":
                 out.append(_target(row, scope, "feedback costs <= 0.5 um", dev - own[key], None,
                                    dev - own[key] <= 0.5))
                 continue
+            orc = oracle[key] if oracle else None
             if nominal is not None:
                 lim = 1.5 * nominal[key]
                 out.append(_target(row, scope, "<= 1.5 x nominal plant without feedback", dev,
-                                   lim, dev <= lim))
+                                   lim, dev <= lim, orc))
             if own[key] > 15.0:
                 lim = 0.5 * own[key]
-                out.append(_target(row, scope, "<= 0.5 x own no-feedback", dev, lim, dev <= lim))
+                out.append(_target(row, scope, "<= 0.5 x own no-feedback", dev, lim, dev <= lim,
+                                   orc))
     return out
 
 
 def _target(row: dict, scope: str, name: str, value: float, limit: float | None,
-            met: bool) -> dict:
+            met: bool, oracle: float | None = None) -> dict:
+    """One target's entry; ``lower_bound`` (whole trial): the products no per-stage feedback
+    reaches; ``oracle``: the physics oracle's figure (it knows the variant; same levers and
+    envelope); ``reachable`` false where either exceeds the limit."""
     e = {"plant_variant": row["plant_variant"], "trial": row["trial"], "scope": scope,
          "target": name, "value": value, "met": met}
     if limit is not None:
         e["limit"] = limit
+        reachable = True
         if scope == "trial":
             e["lower_bound"] = row["before_feedback_max_dev_um"]
-            e["reachable"] = e["lower_bound"] <= limit
+            reachable = e["lower_bound"] <= limit
+        if oracle is not None:
+            e["oracle"] = oracle
+            e["oracle_reachable"] = oracle <= limit
+        if scope == "trial" or oracle is not None:
+            e["reachable"] = reachable and e.get("oracle_reachable", True)
     return e
 
 
@@ -325,8 +353,8 @@ def _markdown(doc: dict) -> str:
              f"{doc['model_version']}; test trials of {doc['duration_s']:g} s; scored on "
              f"{doc['scored_on']}.", "",
              "| variant | trial | none | sdk | sdk + feedback | settled: sdk | settled: sdk + "
-             "feedback | drift (fb) |",
-             "|---|---|---|---|---|---|---|---|"]
+             "feedback | drift (fb) | oracle (variant physics) | settled: oracle |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     by = {(r["plant_variant"], r["trial"], r["controller"], r["feedback"]): r for r in doc["trials"]}
     for v in doc["variants"]:
         for t in sorted({r["trial"] for r in doc["trials"]}):
@@ -336,10 +364,13 @@ def _markdown(doc: dict) -> str:
             d = by.get((v, t, "sdk", True), {}).get("drift_state", "-")
             lines.append(f"| {v} | {t} | {f('none', False)} | {f('sdk', False)} | "
                          f"{f('sdk', True)} | {f('sdk', False, 'settled_')} | "
-                         f"{f('sdk', True, 'settled_')} | {d} |")
+                         f"{f('sdk', True, 'settled_')} | {d} | {f('oracle', False)} | "
+                         f"{f('oracle', False, 'settled_')} |")
     e = doc["envelope"]
     lines += ["", "max / RMS of the larger of l2−l1, l3−l1 [µm]; settled: the products that "
-              f"entered the line after the learning window ({doc['learning_s']:g} s).", "",
+              f"entered the line after the learning window ({doc['learning_s']:g} s); oracle: "
+              "the plant's physics with the variant's parameters, tension set points inside "
+              "the same envelope (chambers left to the line), no service.", "",
               f"Envelope: echo gateway {e['products']} products; largest |set point − "
               f"operating point| / max_delta over {e['answers_checked']} set points: "
               f"{e['max_excursion_ratio']:.3f} (echo alone {e['echo_max_excursion_ratio']:.3f}).",
@@ -347,10 +378,13 @@ def _markdown(doc: dict) -> str:
     for t in doc["targets"]:
         lim = f" (limit {t['limit']:.1f})" if "limit" in t else ""
         why = ""
-        if not t["met"] and t.get("reachable") is False:
-            why = (f"; unreachable by per-stage feedback on this loop: the products planned "
-                   f"before any quality of that stage reached the service deviate "
-                   f"{t['lower_bound']:.1f} um")
+        if not t["met"] and t.get("lower_bound", 0.0) > t.get("limit", math.inf):
+            why += (f"; unreachable by per-stage feedback on this loop: the products planned "
+                    f"before any quality of that stage reached the service deviate "
+                    f"{t['lower_bound']:.1f} um")
+        if not t["met"] and t.get("oracle_reachable") is False:
+            why += (f"; the physics oracle that knows the variant, with the same levers and "
+                    f"envelope, misses it too ({t['oracle']:.1f} um)")
         lines.append(f"- {t['plant_variant']} trial {t['trial']} ({t['scope']}): {t['target']}: "
                      f"{t['value']:.2f}{lim} — {'met' if t['met'] else 'MISSED'}{why}")
     return "\n".join(lines) + "\n"

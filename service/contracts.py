@@ -281,10 +281,14 @@ class FeedbackReport(_Wire):
     stage: int
     quality: str
     samples: int = Field(description="measured qualities seen since the model was switched in")
-    correction: float = Field(description="added to the model's predictions (EWMA, bounded)")
+    correction: float = Field(description="bias b added to the model's predictions (EWMA, "
+                              "bounded)")
+    gain: float = Field(default=0.0, description="gain correction g [-]: the prediction's "
+                        "commanded effect φ (vs the operating point) counts (1 + g) times; "
+                        "bounded by feedback.max_gain, 0 when off")
     raw_residual: float | None = Field(description="EWMA of measured − predicted (uncorrected)")
     corrected_residual: float | None = Field(
-        description="EWMA of measured − (predicted + correction)")
+        description="EWMA of measured − (predicted + correction + gain·φ)")
     z: float | None = Field(description="raw residual EWMA / its std under the bundle's "
                             "validation residuals (None: the bundle has none for this quality)")
     state: Literal["ok", "drifting", "out_of_model"]

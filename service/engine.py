@@ -45,6 +45,7 @@ from koopline.service.plan import (
     admit,
     check_idempotency_key,
     plan_post,
+    recorded_reference,
     rejected_value,
 )
 from koopline.service.state import Commit, ProductState, StateStore, StateStoreError
@@ -332,8 +333,11 @@ class ControlEngine:
                     if self.line_control is not None:
                         self.line_control.committed(line, plan.clips,
                                                     plan.result.response.commands)
-                        self.line_control.observe(line, model, k, req.quality or {},
-                                                  plan.commit.state.stages[-1].predicted_quality)
+                        st = plan.commit.state
+                        self.line_control.observe(
+                            line, model, k, req.quality or {}, st.stages[-1].predicted_quality,
+                            recorded_reference(model, self.line_control, st, k)
+                            if req.quality else None)
                     return plan.result
             raise ServiceError(409, "concurrent_update",
                                f"product {pid!r} was updated concurrently; retry",
@@ -425,7 +429,8 @@ class ControlEngine:
         if self.line_control is not None and rec.model_version == model.version:
             # (another model's residuals say nothing)
             self.line_control.observe(req.line_id, model, k, dict(req.quality),
-                                      rec.predicted_quality)
+                                      rec.predicted_quality,
+                                      recorded_reference(model, self.line_control, new_state, k))
         self._record_measured(schema, k, dict(req.quality), new_state)
         return QualityPostResponse(product_id=product_id, line_id=req.line_id, stage=k,
                                    residual=residual)

@@ -10,7 +10,18 @@ Per line, stage and quality the service keeps, from the qualities gateways measu
   from the model than the whole range the model was trained on is not one a bias can fix.
   b is added to the predictions of later
   products (an EWMA run-to-run controller); in the feed-forward problem that is the target
-  shifted by −b.  By default (``feedback.gate = drift``) only where the drift monitor finds
+  shifted by −b;
+- the **gain correction** g (``feedback.max_gain`` > 0): the plant may answer the commands
+  more or less strongly than the model (a thinner web stretches more per newton).  The
+  regressor φ = ŷ − ŷ_op is the model's own predicted effect of the product's commanded
+  inputs: its prediction minus the prediction with those inputs at the line's operating point
+  (the measured inputs that follow them moved by the bundle's input coupling).  g is the
+  exponentially weighted (``feedback.gain_lambda`` per product) least-squares slope of r on φ,
+  with an intercept and a ridge of ``feedback.gain_prior`` products at φ = the quality's
+  training std pulling it to 0 (so g moves only once the commands have varied by about the
+  quality's spread), clipped to ±``max_gain``; b is then the EWMA of r − g·φ.  The plant's
+  quality is predicted as ŷ + b + g·φ: in the feed-forward problem, prediction·(1 + g) −
+  g·ŷ_op + b = target.  Commands that never vary leave g at 0, and b alone acts as before.  By default (``feedback.gate = drift``) only where the drift monitor finds
   the bias significant (state not ``ok``): on a plant that matches the model a correction
   would only feed the residuals' noise into the commands;
 - the **drift z-score** z = m_raw / sd(m_raw): m_raw's size in units of its own standard
@@ -59,6 +70,16 @@ class FeedbackConfig(BaseModel):
         default=1.0, gt=0, description="largest |correction|, as a multiple of the quality's "
         "spread in the training data (its training std; the quality's unit where the bundle "
         "records none)")
+    max_gain: float = Field(
+        default=0.5, ge=0, le=0.9, description="largest |gain correction| g [-]: the plant's "
+        "response to the commands may be (1 ± max_gain) × the model's; 0: bias only")
+    gain_lambda: float = Field(
+        default=0.01, gt=0, le=1, description="forgetting weight per product of the gain "
+        "estimate [-] (its memory ≈ 1/gain_lambda products: long enough for the commands to "
+        "vary, the bias has its own lambda)")
+    gain_prior: float = Field(
+        default=1.0, gt=0, description="ridge of the gain estimate, in products whose "
+        "commanded effect is one training std of the quality [-]")
 
 
 class DriftConfig(BaseModel):
@@ -84,23 +105,46 @@ class QualityFeedback:
     """the quality's std in the training data [quality unit], None if the bundle has none"""
     n: int = 0
     correction: float = 0.0
+    """b [quality unit]"""
+    gain: float = 0.0
+    """g [-]"""
     raw: float = 0.0
     corrected: float = 0.0
+    stats: tuple[float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0)
+    """exponentially weighted Σw, Σwφ, Σwφ², Σwr, Σwφr of the gain estimate"""
 
     def bound(self, fb: FeedbackConfig) -> float:
         return fb.max_correction * (self.spread if self.spread else 1.0)
 
-    def observe(self, residual: float, fb: FeedbackConfig, dr: DriftConfig) -> None:
-        corrected = residual - self.correction
+    def predicted(self, effect: float) -> float:
+        """The correction b + g·φ of a product whose commanded effect is φ = `effect`."""
+        return self.correction + self.gain * effect
+
+    def observe(self, residual: float, fb: FeedbackConfig, dr: DriftConfig,
+                effect: float = 0.0) -> None:
+        """One raw residual r and the product's commanded effect φ (see the module doc)."""
+        corrected = residual - self.predicted(effect)
         if self.n == 0:
             self.raw, self.corrected = residual, corrected
         else:
             self.raw += dr.lambda_ * (residual - self.raw)
             self.corrected += dr.lambda_ * (corrected - self.corrected)
+        if fb.max_gain > 0:
+            self.gain = self._gain(residual, effect, fb)
         lim = self.bound(fb)
-        c = residual if self.n == 0 else self.correction + fb.lambda_ * (residual - self.correction)
+        r = residual - self.gain * effect
+        c = r if self.n == 0 else self.correction + fb.lambda_ * (r - self.correction)
         self.correction = min(max(c, -lim), lim)
         self.n += 1
+
+    def _gain(self, r: float, phi: float, fb: FeedbackConfig) -> float:
+        keep = 1.0 - fb.gain_lambda
+        s0, s1, s2, t0, t1 = (keep * v for v in self.stats)
+        s0, s1, s2, t0, t1 = s0 + 1.0, s1 + phi, s2 + phi * phi, t0 + r, t1 + phi * r
+        self.stats = (s0, s1, s2, t0, t1)
+        ridge = fb.gain_prior * (self.spread if self.spread else 1.0) ** 2
+        g = (t1 - s1 * t0 / s0) / (s2 - s1 * s1 / s0 + ridge)
+        return min(max(g, -fb.max_gain), fb.max_gain)
 
     def z(self, dr: DriftConfig) -> float | None:
         if not self.sigma or not self.n:
@@ -131,9 +175,11 @@ class QualityMonitor:
         self._lock = threading.Lock()
 
     def observe(self, line_id: str, stage: int, measured: dict[str, float],
-                predicted: dict[str, float], fb: FeedbackConfig, dr: DriftConfig
-                ) -> dict[str, float]:
-        """Feed the measured qualities of one product's stage; returns the raw residuals."""
+                predicted: dict[str, float], fb: FeedbackConfig, dr: DriftConfig,
+                reference: dict[str, float] | None = None) -> dict[str, float]:
+        """Feed the measured qualities of one product's stage (`reference`: the model's
+        predictions with its commanded inputs at the operating point, for the gain; None:
+        φ = 0); returns the raw residuals."""
         out = {}
         with self._lock:
             for q, v in measured.items():
@@ -145,19 +191,20 @@ class QualityMonitor:
                     f = self._q[key] = QualityFeedback(self.sigma.get((stage, q)),
                                                        self.spread.get((stage, q)))
                 r = v - predicted[q]
-                f.observe(r, fb, dr)
+                ref = (reference or {}).get(q)
+                f.observe(r, fb, dr, 0.0 if ref is None else predicted[q] - ref)
                 out[q] = r
         return out
 
     def corrections(self, line_id: str, stages: range, fb: FeedbackConfig, dr: DriftConfig
-                    ) -> dict[str, float]:
-        """quality -> correction of the line's stages in `stages` (empty when disabled; with
-        the drift gate, only qualities whose state is not ok)."""
+                    ) -> dict[str, tuple[float, float]]:
+        """quality -> (bias b, gain g) of the line's stages in `stages` (empty when disabled;
+        with the drift gate, only qualities whose state is not ok)."""
         if not fb.enabled:
             return {}
         with self._lock:
-            return {q: f.correction for (line, k, q), f in self._q.items()
-                    if line == line_id and k in stages and f.correction
+            return {q: (f.correction, f.gain) for (line, k, q), f in self._q.items()
+                    if line == line_id and k in stages and (f.correction or f.gain)
                     and (fb.gate == "always" or f.state(fb, dr) != "ok")}
 
     def reports(self, line_id: str) -> list[tuple[int, str, QualityFeedback]]:

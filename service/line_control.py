@@ -9,6 +9,7 @@ import math
 import threading
 from dataclasses import dataclass
 
+import numpy as np
 from koopline.model_store.schema import Input, SchemaError, StageSchema
 from koopline.service.contracts import (
     Command,
@@ -45,7 +46,8 @@ class Plan:
     base: dict[int, dict[str, float]]
     box: dict[int, dict[str, tuple[float, float]]]
     operating_point: dict[int, dict[str, float]]
-    corrections: dict[str, float]
+    corrections: dict[str, tuple[float, float]]
+    """downstream quality -> (bias, gain) of the line's feedback"""
     hold: bool
     warnings: list[str]
     clips: list[tuple[int, str, str]]
@@ -257,6 +259,26 @@ class LineControl:
                 for name, c in cmds.items():
                     self._last[(line_id, name)] = c.setpoint
 
+    def reference_inputs(self, line_id: str, model, k: int, x: np.ndarray) -> np.ndarray:
+        """Stage k's input vector `x` with its commanded inputs at the line's operating point
+        and the measured inputs that follow them (the bundle's input coupling) moved along:
+        what the model's gain feedback compares a product with (see :mod:`service.feedback`)."""
+        schema = model.schema
+        op = self.resolved(line_id, model).values[k]
+        index = schema.stage(k).input_index
+        coupling = (model.controller.input_coupling or [{}] * schema.n_stages)[k - 1]
+        out = np.array(x, dtype=float)
+        for v in schema.stage(k).controllable:
+            if not self.commanded(line_id, v):
+                continue
+            i = index[v.name]
+            d = op[v.name] - x[i]
+            out[i] = op[v.name]
+            for dep, gains in coupling.items():
+                if v.name in gains:
+                    out[index[dep]] += gains[v.name] * d
+        return out
+
     # --- feedback and drift ---------------------------------------------------------------
     def monitor(self, model) -> QualityMonitor:
         """The served model's monitor (a new one, everything reset, after a switch)."""
@@ -269,14 +291,22 @@ class LineControl:
                 self._last.clear()
             return self._monitor[1]
 
+    def gains(self, line_id: str) -> bool:
+        """Whether the line's feedback learns a gain (then :meth:`observe` wants references)."""
+        fb = self.line_config(line_id).feedback
+        return fb.enabled and fb.max_gain > 0
+
     def observe(self, line_id: str, model, k: int, measured: dict[str, float],
-                predicted: dict[str, float]) -> dict[str, float]:
-        """Feed a product's measured stage-k qualities; updates the gauges."""
+                predicted: dict[str, float], reference: dict[str, float] | None = None
+                ) -> dict[str, float]:
+        """Feed a product's measured stage-k qualities (`reference`: the model's predictions
+        with its commanded inputs at the operating point, see :meth:`reference_inputs`);
+        updates the gauges."""
         if not measured:
             return {}
         lc = self.line_config(line_id)
         mon = self.monitor(model)
-        res = mon.observe(line_id, k, measured, predicted, lc.feedback, lc.drift)
+        res = mon.observe(line_id, k, measured, predicted, lc.feedback, lc.drift, reference)
         for kk, q, f in mon.reports(line_id):
             if kk != k or q not in res:
                 continue
@@ -285,6 +315,7 @@ class LineControl:
             m.child(m.drift_z, line_id, str(k), q).set(z if z is not None else math.nan)
             m.child(m.drift_state, line_id, str(k), q).set(_STATE_CODE[f.state(lc.feedback, lc.drift)])
             m.child(m.feedback_correction, line_id, str(k), q).set(f.correction)
+            m.child(m.feedback_gain, line_id, str(k), q).set(f.gain)
         return res
 
     # --- GET /lines/{id} --------------------------------------------------------------------
@@ -304,6 +335,7 @@ class LineControl:
                                          commanded=self.commanded(line_id, v)))
         mon = self.monitor(model)
         fb = [FeedbackReport(stage=k, quality=q, samples=f.n, correction=f.correction,
+                             gain=f.gain,
                              raw_residual=f.raw if f.n else None,
                              corrected_residual=f.corrected if f.n else None,
                              z=f.z(lc.drift), state=f.state(lc.feedback, lc.drift))

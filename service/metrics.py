@@ -115,6 +115,9 @@ class ServiceMetrics:
         self.feedback_correction = Gauge(
             "koopline_feedback_correction", "Bias correction added to a quality's predictions, "
             "in the quality's unit", ["line", "stage", "quality"], registry=r)
+        self.feedback_gain = Gauge(
+            "koopline_feedback_gain", "Gain correction of a quality's predicted commanded "
+            "effect (dimensionless; 0: none)", ["line", "stage", "quality"], registry=r)
 
         self._children: dict[tuple, object] = {}
 

@@ -36,6 +36,7 @@ from koopline.service.contracts import (
     SolverReport,
     StageRecord,
 )
+from koopline.service.controller import QualityCorrection
 from koopline.service.errors import ServiceError
 from koopline.service.state import Commit, IdempotencyRecord, ProductState
 
@@ -45,7 +46,7 @@ if TYPE_CHECKING:
     from koopline.service.line_control import LineControl
 
 __all__ = ["PostPlan", "PostResult", "StagePost", "admit", "check_idempotency_key", "plan_post",
-           "rejected_value"]
+           "recorded_reference", "rejected_value"]
 
 _IDEM_PATTERN_CHARS = set(map(chr, range(0x21, 0x7F))) - {"|"}
 _NO_SOLVE = SolverReport(status="none", iterations=0, solve_ms=0.0)
@@ -252,9 +253,17 @@ def plan_post(model: ServedModel, post: StagePost, state: ProductState | None, r
             clips += lp.clips
             base = {j: np.array([lp.base[j][name] for name in schema.stage(j).input_names],
                                 dtype=float) for j in range(k + 1, n + 1)}
+            corrections: dict[str, float | QualityCorrection] = {
+                q: b for q, (b, _) in lp.corrections.items()}
+            if any(g for _, g in lp.corrections.values()):
+                ref = _reference(model, line_control, req.line_id,
+                                 [*_recorded_inputs(schema, stages), post.inputs,
+                                  *(base[j] for j in range(k + 1, n + 1))])
+                corrections = {q: QualityCorrection(b, g, ref[q]) if g else b
+                               for q, (b, g) in lp.corrections.items()}
             res = model.controller.solve_planned(
                 k, h, base, tracked, previous=previous, deadline_s=deadline_s, box=lp.box,
-                corrections=lp.corrections)
+                corrections=corrections)
             commands, deviation = _wire_commands(res)
             commands = line_control.finish(req.line_id, lp, commands, res.fallback)
         solver = SolverReport(status=res.status, iterations=res.iterations,
@@ -282,6 +291,37 @@ def plan_post(model: ServedModel, post: StagePost, state: ProductState | None, r
                     idempotency=IdempotencyRecord(post.fingerprint, result.body)
                     if key is not None else None, complete=k == n)
     return PostPlan(commit, result, clips)
+
+
+def _recorded_inputs(schema: StageSchema, stages) -> list[np.ndarray]:
+    return [schema.values(rec.stage, rec.measurements) for rec in stages]
+
+
+def _reference(model: ServedModel, line_control: LineControl, line_id: str,
+               inputs: list[np.ndarray]) -> dict[str, float]:
+    """quality -> the model's prediction for a product of stages 1..len(`inputs`) with
+    these inputs, their commanded ones at the line's operating point (the reference of the
+    gain feedback, :mod:`service.feedback`)."""
+    out: dict[str, float] = {}
+    h = None
+    for j, x in enumerate(inputs, start=1):
+        h, y = model.step(j, h, line_control.reference_inputs(line_id, model, j, x))
+        out.update(zip(model.schema.stage(j).quality_names, y.tolist(), strict=True))
+    return out
+
+
+def recorded_reference(model: ServedModel, line_control: LineControl, state: ProductState,
+                       k: int) -> dict[str, float] | None:
+    """The gain feedback's reference for stage k of a recorded product (its recorded
+    measurements of stages 1..k, commanded inputs at the operating point); None when the
+    line learns no gain or the records do not fit the served model."""
+    if not line_control.gains(state.line_id):
+        return None
+    try:
+        inputs = _recorded_inputs(model.schema, state.stages[:k])
+    except ValueRejected:
+        return None
+    return _reference(model, line_control, state.line_id, inputs)
 
 
 def _check_order(state: ProductState | None, k: int, n: int, pid: str) -> None:

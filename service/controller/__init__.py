@@ -12,7 +12,7 @@ The build is four public steps (:mod:`.pipeline`), each re-usable on its own:
 """
 
 from .config import ControllerConfig
-from .controller import BuildInfo, FeedforwardController, FeedforwardResult
+from .controller import BuildInfo, FeedforwardController, FeedforwardResult, QualityCorrection
 from .pipeline import (
     CompiledLibrary,
     ControllerDescription,
@@ -26,4 +26,5 @@ from .problem import FeedforwardProblem
 
 __all__ = ["BuildInfo", "CompiledLibrary", "ControllerConfig", "ControllerDescription",
            "FeedforwardController", "FeedforwardProblem", "FeedforwardResult", "GeneratedSource",
+           "QualityCorrection",
            "compile_library", "describe", "generate", "load"]

@@ -29,7 +29,7 @@ from .pipeline import compile_library, describe, generate, load
 from .problem import FeedforwardProblem
 from .solvers import IpoptSolver, SolveOutcome, fast_solve
 
-__all__ = ["BuildInfo", "FeedforwardController", "FeedforwardResult"]
+__all__ = ["BuildInfo", "FeedforwardController", "FeedforwardResult", "QualityCorrection"]
 
 log = logging.getLogger(__name__)
 
@@ -39,6 +39,18 @@ StageValues = dict[int, dict[str, float]]
 
 _EMPTY = np.zeros(0)
 _EMPTY.setflags(write=False)
+
+
+@dataclass(frozen=True)
+class QualityCorrection:
+    """Measured-quality feedback on one downstream quality: the plant's quality is taken as
+    ``prediction + bias + gain·(prediction − reference)`` (``reference``: the model's
+    prediction of it with the commanded inputs at the line's operating point; quality units,
+    gain dimensionless, > −1)."""
+
+    bias: float
+    gain: float = 0.0
+    reference: float = 0.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -274,7 +286,7 @@ class FeedforwardController:
               tracked: dict[str, float] | None = None, previous: StageValues | None = None,
               deadline_s: float | None = None, solver: str | None = None,
               box: dict[int, dict[str, tuple[float, float]]] | None = None,
-              corrections: dict[str, float] | None = None) -> FeedforwardResult:
+              corrections: dict[str, float | QualityCorrection] | None = None) -> FeedforwardResult:
         """Plan ΔX for the downstream stages of a product that has passed stage k (1-based).
 
         ``h_k``: its latent mean after stage k.  ``nominal``: planned settings of downstream
@@ -286,7 +298,8 @@ class FeedforwardController:
         overrides the config's (``fast`` | ``ipopt`` | ``ipopt_compiled``).  ``box``: absolute
         set-point limits per stage and controllable input (the line's envelope), intersected
         with the schema's; ``corrections``: per downstream quality, a bias added to the
-        model's prediction (measured-quality feedback: the target shifts by −bias).
+        model's prediction (measured-quality feedback: the target shifts by −bias), or a
+        :class:`QualityCorrection` with a gain as well.
         Bad arguments raise ValueError naming the field; solver trouble never raises.
         """
         t0 = time.perf_counter()
@@ -301,7 +314,7 @@ class FeedforwardController:
                       tracked: Mapping[str, float], *, previous: StageValues | None = None,
                       deadline_s: float | None = None,
                       box: Mapping[int, Mapping[str, tuple[float, float]]] | None = None,
-                      corrections: Mapping[str, float] | None = None) -> FeedforwardResult:
+                      corrections: Mapping[str, float | QualityCorrection] | None = None) -> FeedforwardResult:
         """:meth:`solve` for a caller that holds checked values (the service), with the
         config's solver: ``h_k`` this model's finite latent after stage k; ``nominal`` every
         downstream stage's complete input vector (schema order and units, checked against
@@ -326,7 +339,7 @@ class FeedforwardController:
                tracked: Mapping[str, float] | None, previous: StageValues | None,
                deadline: float, solver: str, t0: float,
                box: Mapping[int, Mapping[str, tuple[float, float]]] | None = None,
-               corrections: Mapping[str, float] | None = None) -> FeedforwardResult:
+               corrections: Mapping[str, float | QualityCorrection] | None = None) -> FeedforwardResult:
         if k == self.n_stages:  # nothing downstream
             elapsed = time.perf_counter() - t0
             return FeedforwardResult(k, "optimal", False, elapsed <= deadline, 0, elapsed, 0.0,
@@ -427,7 +440,7 @@ class FeedforwardController:
 
     def _parameters(self, pr: FeedforwardProblem, h_k: np.ndarray, nom: Mapping[int, np.ndarray],
                     tracked: Mapping[str, float] | None,
-                    corrections: Mapping[str, float] | None = None) -> np.ndarray:
+                    corrections: Mapping[str, float | QualityCorrection] | None = None) -> np.ndarray:
         tracked = tracked or {}
         for n, v in tracked.items():
             if n not in self._targets:
@@ -450,9 +463,21 @@ class FeedforwardController:
                     raise ValueError(
                         f"tracked: the value of {name!r} (stage {qt.tracked_stage}) is needed as the "
                         f"target of {qt.name!r}")
-        for j, qt in enumerate(pr.qualities):  # prediction + bias = target
-            tau[j] -= (corrections or {}).get(qt.name, 0.0)
         q, r = self._weights[pr.k]
+        for j, qt in enumerate(pr.qualities):
+            c = (corrections or {}).get(qt.name)
+            if c is None:
+                continue
+            if not isinstance(c, QualityCorrection):
+                c = QualityCorrection(float(c))
+            if c.gain and not qt.target_is_expression:
+                # prediction·(1+g) − g·reference + bias = target; the term weighs (1+g)²
+                # as much, as the plant's quality does
+                q = q.copy() if q is self._weights[pr.k][0] else q
+                tau[j] = (tau[j] - c.bias + c.gain * c.reference) / (1.0 + c.gain)
+                q[j] *= (1.0 + c.gain) ** 2
+            else:  # prediction + bias = target
+                tau[j] -= c.bias
         return pr.pack(h_k, [nom[ls] for ls in pr.stages], tau, q, r)
 
 

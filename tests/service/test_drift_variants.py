@@ -8,7 +8,7 @@ import httpx
 import pytest
 from koopline.simulator.closed_loop import ServiceSupervisor, http_poster, run_trial
 from koopline.simulator.params import R2RParams
-from koopline.simulator.scenarios import Scenario
+from koopline.simulator.scenarios import Scenario, SetpointChange
 from koopline.simulator.steady_state import nominal_operating_point, nominal_stage_values
 from koopline.simulator.variants import PLANT_VARIANTS
 from servicekit import ADMIN, API_TOKEN, AUTH, ROOT
@@ -65,3 +65,35 @@ def test_drift_state_on_each_plant_variant(r2r_service, variant):
     for f in pitches:
         if f["state"] == "out_of_model":
             assert abs(f["raw_residual"]) > abs(f["correction"])
+
+
+@pytest.mark.parametrize("variant", ["thin_web", "nominal"])
+def test_the_gain_feedback_learns_how_the_plant_answers_the_commands(r2r_service, variant):
+    """A Γ1 disturbance that comes and goes makes the tension commands vary: on a web 15 %
+    thinner the plant stretches 1/0.85 − 1 ≈ 18 % more per newton than the model says, and
+    the gain feedback finds about that (bounded, exposed in GET /lines and /metrics); on the
+    trained-on plant it stays near 0."""
+    p = R2RParams()
+    xs, _ = nominal_stage_values(p)
+    line = f"gain-{variant}"
+    r = httpx.put(f"{r2r_service.url}/lines/{line}/operating-point", headers=ADMIN, timeout=30,
+                  json={"values": {n: v for x in xs for n, v in x.items()}})
+    assert r.status_code == 200, r.text
+    scenario = Scenario("gamma1 up and down", 200.0, nominal_operating_point(p), (
+        SetpointChange("Gamma1_dist", 20.0, 25.0, 60.0),
+        SetpointChange("Gamma1_dist", 110.0, 0.0, 60.0)))
+    post, close = http_poster(r2r_service.url, API_TOKEN, timeout_s=30.0)
+    try:
+        sup = ServiceSupervisor("sdk", post, line_id=line)
+        run_trial(p, scenario, sup, seed=1, trial=0, variant=PLANT_VARIANTS[variant])
+    finally:
+        close()
+    assert sup.stats.errors == 0, sup.stats.error_samples
+    rep = httpx.get(f"{r2r_service.url}/lines/{line}", headers=AUTH, timeout=30).json()
+    gains = {f["quality"]: f["gain"] for f in rep["feedback"] if f["quality"] in ("l2", "l3")}
+    if variant == "thin_web":
+        assert all(0.08 < g < 0.3 for g in gains.values()), gains
+    else:
+        assert all(abs(g) < 0.05 for g in gains.values()), gains
+    metrics = httpx.get(f"{r2r_service.url}/metrics", headers=AUTH, timeout=30).text
+    assert f'koopline_feedback_gain{{line="{line}",quality="l2",stage="2"}}' in metrics

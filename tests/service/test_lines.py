@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import threading
 
+import numpy as np
 import pytest
 from koopline.service.errors import ServiceError
 from koopline.service.feedback import DriftConfig, FeedbackConfig, QualityFeedback
@@ -178,3 +179,39 @@ def test_drift_z_is_exact_from_the_first_sample_and_the_correction_starts_there(
     g = QualityFeedback(sigma=None)
     g.observe(7.0, FeedbackConfig(max_correction=3.0), dr)
     assert g.correction == 3.0
+
+
+def test_gain_learns_the_plants_response_to_the_commands_bounded_and_regularised():
+    fb, dr = FeedbackConfig(), DriftConfig(min_samples=5)
+    rng = np.random.default_rng(0)
+    # the plant answers commands 20 % more strongly than the model, on top of a 3-unit bias
+    f = QualityFeedback(sigma=1.0, spread=10.0)
+    for i in range(400):
+        phi = 20.0 * np.sin(i / 15.0)
+        f.observe(3.0 + 0.2 * phi + 0.3 * rng.standard_normal(), fb, dr, phi)
+    assert f.gain == pytest.approx(0.2, abs=0.02) and f.correction == pytest.approx(3.0, abs=0.5)
+    assert f.predicted(10.0) == pytest.approx(f.correction + 10.0 * f.gain)
+    # commands that never vary teach no gain: the bias does the work
+    g = QualityFeedback(sigma=1.0, spread=10.0)
+    for _ in range(200):
+        g.observe(3.0, fb, dr, 5.0)
+    assert g.gain == pytest.approx(0.0, abs=1e-9) and g.correction == pytest.approx(3.0)
+    # bounded by max_gain; max_gain 0 is bias only
+    h = QualityFeedback(sigma=1.0, spread=10.0)
+    for i in range(200):
+        phi = 20.0 * np.sin(i / 5.0)
+        h.observe(2.0 * phi, FeedbackConfig(max_gain=0.3), dr, phi)
+    assert h.gain == 0.3
+    off = QualityFeedback(sigma=1.0, spread=10.0)
+    for i in range(50):
+        off.observe(0.5 * i, FeedbackConfig(max_gain=0.0), dr, float(i))
+    assert off.gain == 0.0
+
+
+@pytest.mark.parametrize("bad", [{"max_gain": -0.1}, {"max_gain": 1.0}, {"gain_lambda": 0},
+                                 {"gain_lambda": 1.5}, {"gain_prior": 0}, {"gain": 0.2}])
+def test_gain_settings_are_validated(bad):
+    from pydantic import ValidationError
+
+    with pytest.raises(ValidationError):
+        FeedbackConfig.model_validate(bad)
