@@ -127,6 +127,7 @@ def run_benchmark(out_dir: str | Path, *, store: str | Path, shipped: bool = Tru
     cfg = ClosedLoopConfig()
     results, drift, setpoints = [], {}, []
     with tempfile.TemporaryDirectory() as tmp:
+        logs = Path("out") / "logs"  # kept: a failed run is read from them
         conf = Path(tmp) / "lines.json"
         conf.write_text(json.dumps(_line_config(rows_fb + ["echo"], rows_nofb)))
         token, admin_token = "bench-" + secrets.token_hex(16), "admin-" + secrets.token_hex(16)
@@ -135,7 +136,7 @@ def run_benchmark(out_dir: str | Path, *, store: str | Path, shipped: bool = Tru
                            "shipped_bundles": shipped, "line_dir": Path(tmp) / "lines",
                            "line_config": conf,
                            "latency_budget_ms": 50},
-                          log_path=Path(tmp) / "logs" / "service-robustness.log") as svc:
+                          log_path=logs / "service-robustness.log") as svc:
             svc.wait_ready()
             admin = {"Authorization": f"Bearer {admin_token}"}
             auth = {"Authorization": f"Bearer {token}"}

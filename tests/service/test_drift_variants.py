@@ -31,23 +31,28 @@ def r2r_service(tmp_path_factory):
         svc.stop()
 
 
-@pytest.mark.parametrize("variant", list(PLANT_VARIANTS))
-def test_drift_state_on_each_plant_variant(r2r_service, variant):
+def _run_line(svc, line: str, variant: str, changes=(), duration_s: float = 120.0) -> dict:
+    """One trial of `variant` on `line` (its operating point the plant's recipe) through the
+    service, the R2R line's nominal operating point and `changes`; GET /lines/{line} after."""
     p = R2RParams()
     xs, _ = nominal_stage_values(p)
-    line = f"drift-{variant}"
-    r = httpx.put(f"{r2r_service.url}/lines/{line}/operating-point", headers=ADMIN, timeout=30,
+    r = httpx.put(f"{svc.url}/lines/{line}/operating-point", headers=ADMIN, timeout=30,
                   json={"values": {n: v for x in xs for n, v in x.items()}})
     assert r.status_code == 200, r.text
-    post, close = http_poster(r2r_service.url, API_TOKEN, timeout_s=30.0)
+    post, close = http_poster(svc.url, API_TOKEN, timeout_s=30.0)
     try:
         sup = ServiceSupervisor("sdk", post, line_id=line)
-        run_trial(p, Scenario("flat", 120.0, nominal_operating_point(p)), sup, seed=1, trial=0,
-                  variant=PLANT_VARIANTS[variant])
+        run_trial(p, Scenario("trial", duration_s, nominal_operating_point(p), tuple(changes)),
+                  sup, seed=1, trial=0, variant=PLANT_VARIANTS[variant])
     finally:
         close()
     assert sup.stats.errors == 0, sup.stats.error_samples
-    rep = httpx.get(f"{r2r_service.url}/lines/{line}", headers=AUTH, timeout=30).json()
+    return httpx.get(f"{svc.url}/lines/{line}", headers=AUTH, timeout=30).json()
+
+
+@pytest.mark.parametrize("variant", list(PLANT_VARIANTS))
+def test_drift_state_on_each_plant_variant(r2r_service, variant):
+    rep = _run_line(r2r_service, f"drift-{variant}", variant)
     states = {(f["stage"], f["quality"]): f for f in rep["feedback"]}
     pitches = [states[(k, f"l{k}")] for k in (1, 2, 3)]
     assert all(f["samples"] >= 40 for f in pitches)
@@ -73,23 +78,10 @@ def test_the_gain_feedback_learns_how_the_plant_answers_the_commands(r2r_service
     thinner the plant stretches 1/0.85 − 1 ≈ 18 % more per newton than the model says, and
     the gain feedback finds about that (bounded, exposed in GET /lines and /metrics); on the
     trained-on plant it stays near 0."""
-    p = R2RParams()
-    xs, _ = nominal_stage_values(p)
     line = f"gain-{variant}"
-    r = httpx.put(f"{r2r_service.url}/lines/{line}/operating-point", headers=ADMIN, timeout=30,
-                  json={"values": {n: v for x in xs for n, v in x.items()}})
-    assert r.status_code == 200, r.text
-    scenario = Scenario("gamma1 up and down", 200.0, nominal_operating_point(p), (
-        SetpointChange("Gamma1_dist", 20.0, 25.0, 60.0),
-        SetpointChange("Gamma1_dist", 110.0, 0.0, 60.0)))
-    post, close = http_poster(r2r_service.url, API_TOKEN, timeout_s=30.0)
-    try:
-        sup = ServiceSupervisor("sdk", post, line_id=line)
-        run_trial(p, scenario, sup, seed=1, trial=0, variant=PLANT_VARIANTS[variant])
-    finally:
-        close()
-    assert sup.stats.errors == 0, sup.stats.error_samples
-    rep = httpx.get(f"{r2r_service.url}/lines/{line}", headers=AUTH, timeout=30).json()
+    rep = _run_line(r2r_service, line, variant, (SetpointChange("Gamma1_dist", 20.0, 25.0, 60.0),
+                                                 SetpointChange("Gamma1_dist", 110.0, 0.0, 60.0)),
+                    duration_s=200.0)
     gains = {f["quality"]: f["gain"] for f in rep["feedback"] if f["quality"] in ("l2", "l3")}
     if variant == "thin_web":
         assert all(0.08 < g < 0.3 for g in gains.values()), gains
