@@ -7,15 +7,19 @@ is one consistent sample):
    stage 1 passed before the gateway saw it is skipped), product id ``<epoch>-<P>`` and
    ``Idempotency-Key: <epoch>:<P>:<k>``, the epoch being the PLC's start time: a product id
    the PLC reuses after a restart is another product to the service and never replays an
-   answer meant for the old one.  Failures that may pass (down, time-out, overload) are
-   retried until P's window closes: when P is due at stage k+1 (the last stage: ``hold_s``
-   after it passed);
+   answer meant for the old one.  The later stages' readings go as
+   ``downstream_nominal``: those the event carries (a snapshot of the pass, whenever its
+   notification arrives), else the live nodes.  Failures that may pass (down, time-out,
+   overload) are retried until P's window closes: when P is due at stage k+1 (the last
+   stage: ``hold_s`` after it passed);
 2. for each stage l of the answer, ask the PLC when P reaches l (the stage's forecast
    method) and plan the write for ``lead_s`` before that; a command whose product has
    already passed (or is about to) is dropped and counted, never written for another;
 3. on each tick of the PLC's clock the due writes are made: the stage's product tag and
-   set points in one write request, then read back and compared.  A later answer for the
-   same product and stage replaces the plan;
+   set points in one write request, then read back and compared.  Where the stage has a
+   lead node the PLC applies them itself, ``lead_s`` before the product on its tracking:
+   the gateway writes ``lead_s`` there and sends the write that much earlier.  A later
+   answer for the same product and stage replaces the plan;
 4. a stage without a fresh command for ``hold_s`` (service down, product skipped) goes
    back to its recipe: the set points hold that long, then the recipe values are written
    (tag ``""``).  On shutdown every stage returns to its recipe.
@@ -73,6 +77,9 @@ class _Stage:
     recipe: dict[str, float] = field(default_factory=dict)
     fields: dict[str, str] = field(default_factory=dict)  # schema name -> event field
     live: dict[str, object] = field(default_factory=dict)  # schema input -> node
+    later: dict[int, dict[str, str]] = field(default_factory=dict)
+    """later stage j -> schema input -> field of this stage's event carrying its reading"""
+    lead: object = None  # the PLC's LeadTime node of the set points (None: applied at once)
     pending: dict[str, tuple[float, float, dict[str, float]]] = field(default_factory=dict)
     """product -> (write due, product's arrival [line s], set points)"""
     last_command_s: float = -math.inf
@@ -322,9 +329,17 @@ class Gateway:
                     if group == "measurements" and k > 1:
                         s.live[name] = ids[tag]
                         self._live_nodes[ids[tag]] = (k, name)
+            own = {*s.fields.values(), st.product_field, st.time_field}
+            for j, later in self.tags.stages.items():
+                carried = {name: browse[f"stages.{j}.measurements.{name}"]
+                           for name in later.measurements}
+                if j > k and carried and all(f in fields and f not in own
+                                             for f in carried.values()):
+                    s.later[j] = carried
             if st.setpoints:
                 s.forecast = nodes[f"{p}.forecast_method"]
                 s.tag = nodes[f"{p}.setpoint_product"]
+                s.lead = nodes.get(f"{p}.setpoint_lead")
                 s.setpoints = {n: nodes[f"{p}.setpoints.{n}.node"] for n in st.setpoints}
                 recipe_nodes = [nodes[f"{p}.setpoints.{n}.recipe"] for n in st.setpoints]
                 s.recipe = dict(zip(st.setpoints, map(float, await client.read_values(
@@ -393,6 +408,9 @@ class Gateway:
         pid = str(getattr(ev, st_tags.product_field))
         t_pass = float(getattr(ev, st_tags.time_field))
         values = {n: float(getattr(ev, f)) for n, f in st.fields.items()}
+        # the later stages' readings as the event carries them (a snapshot of the pass, the
+        # same whenever the notification arrives), else their live nodes when posting
+        later = {j: {n: float(getattr(ev, f)) for n, f in m.items()} for j, m in st.later.items()}
         self._passed[(pid, k)] = t_pass
         self.m.passes.labels(stage=str(k)).inc()
         prev = self._posts.pop((pid, k - 1), None) if k > 1 else None
@@ -403,7 +421,8 @@ class Gateway:
                 for j in range(1, k + 1):
                     self._passed.pop((pid, j), None)
             return
-        task = asyncio.create_task(self._post_stage(self.epoch, pid, k, t_pass, values, prev))
+        task = asyncio.create_task(self._post_stage(self.epoch, pid, k, t_pass, values, later,
+                                                    prev))
         if k < len(self._stages):
             self._posts[(pid, k)] = task
         else:
@@ -412,7 +431,8 @@ class Gateway:
 
     # --- posting ---------------------------------------------------------------------------
     async def _post_stage(self, epoch: str, pid: str, k: int, t_pass: float,
-                          values: dict[str, float], prev: asyncio.Task | None) -> bool:
+                          values: dict[str, float], later: dict[int, dict[str, float]],
+                          prev: asyncio.Task | None) -> bool:
         if prev is not None and not await prev:
             self.m.skipped.inc()
             return False
@@ -422,8 +442,8 @@ class Gateway:
         q = {n: values[n] for n in st_tags.quality}
         if q:
             body["quality"] = q
-        later = {j: dict(v) for j, v in self._live_values.items()
-                 if j > k and len(v) == len(self.tags.stages[j].measurements)}
+        later = {**{j: dict(v) for j, v in self._live_values.items()
+                    if j > k and len(v) == len(self.tags.stages[j].measurements)}, **later}
         if later:
             body["downstream_nominal"] = later
         key = f"{epoch}:{pid}:{k}"
@@ -527,8 +547,10 @@ class Gateway:
             for st in self._stages.values():
                 if not st.setpoints:
                     continue
-                due = [(d, pid) for pid, (d, _, _) in st.pending.items()
-                       if d <= now + _WRITE_AHEAD_S]
+                # a PLC that applies on its own tracking (a lead node) takes the write a
+                # lead earlier: a busy host's stall then delays the write, not the product's
+                ahead = _WRITE_AHEAD_S + (self.s.lead_s if st.lead is not None else 0.0)
+                due = [(d, pid) for pid, (d, _, _) in st.pending.items() if d <= now + ahead]
                 if due:
                     _, pid = max(due)
                     _, arrival, sps = st.pending[pid]
@@ -554,11 +576,14 @@ class Gateway:
 
         nodes, values, want = [], [], []
         for st, pid, sps in batch:
+            nums = [float(v) for v in sps.values()]
             nodes += [st.tag, *(st.setpoints[n] for n in sps)]
+            if st.lead is not None:  # the PLC applies a product's set points on its tracking
+                nodes.append(st.lead)
+                nums.append(float(self.s.lead_s) if pid else 0.0)
             values += [ua.DataValue(ua.Variant(pid, ua.VariantType.String)),
-                       *(ua.DataValue(ua.Variant(float(v), ua.VariantType.Double))
-                         for v in sps.values())]
-            want += [pid, *map(float, sps.values())]
+                       *(ua.DataValue(ua.Variant(v, ua.VariantType.Double)) for v in nums)]
+            want += [pid, *nums]
         async with self._write_lock:
             await self._client.write_values(nodes, values)
         now = self.now()

@@ -47,6 +47,10 @@ class StageTags(_Strict):
     required for a stage with set points"""
     setpoint_product: str | None = None
     """writable string node: the product the stage's set points are meant for ("" = recipe)"""
+    setpoint_lead: str | None = None
+    """optional writable Double node: the PLC applies the written set points this long [line
+    s] before their product reaches the stage, on its own product tracking (the gateway
+    writes its ``lead_s``; 0 with the recipe)"""
     measurements: dict[str, str] = Field(default_factory=dict)
     """schema input name -> node (the event carries it under the node's browse name)"""
     quality: dict[str, str] = Field(default_factory=dict)
@@ -92,6 +96,8 @@ class TagMap(_Strict):
                 out[f"{p}.forecast_method"] = st.forecast_method
             if st.setpoint_product:
                 out[f"{p}.setpoint_product"] = st.setpoint_product
+            if st.setpoint_lead:
+                out[f"{p}.setpoint_lead"] = st.setpoint_lead
             for group in ("measurements", "quality"):
                 for name, node in getattr(st, group).items():
                     out[f"{p}.{group}.{name}"] = node

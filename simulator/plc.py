@@ -13,16 +13,23 @@ namespace ``urn:koopline:sim-plc`` (string node ids, so tag maps can name them s
   ``EngineeringUnits`` and ``EURange`` properties; inputs: the live readings, refreshed
   every second of plant time; qualities: the latest product's sample), ``ProductsPassed`` (UInt32 counter), ``ProductId`` (the latest product sampled),
   ``PassTime`` [s]; a ``ProductPassed`` event per product (event type
-  ``Stage{k}PassedEventType``, fields ``ProductId``, ``PassTime`` and every input and
-  quality under its node's browse name: one consistent sample per product, queued, never
-  overwritten); a ``ForecastArrival(product_id) -> plant time [s]`` method (the line's
-  product tracking);
+  ``Stage{k}PassedEventType``, fields ``ProductId``, ``PassTime``, every input and
+  quality of the stage and every input of the later stages (their readings in the step
+  the sample was taken) under its node's browse name: one consistent sample per product,
+  taken in plant time, queued, never overwritten); a ``ForecastArrival(product_id) ->
+  plant time [s]`` method (the line's product tracking);
 - ``Stage{k}.Setpoints.<name>`` (writable, Double) for each controllable input of stage k,
   plus ``Stage{k}.Setpoints.ProductId`` (writable String: the product a set point is meant
-  for, ``""`` for the recipe) and read-only ``Stage{k}.Recipe.<name>``.  The plant's
-  low-level loops follow a set point from the first step after it is written (the tension
-  PI of the span, the chamber's heater loop).  Out-of-bounds values are refused (the node
-  is put back to the value in force and the refusal counted).
+  for, ``""`` for the recipe), ``Stage{k}.Setpoints.LeadTime`` (writable Double [s]) and
+  read-only ``Stage{k}.Recipe.<name>``.  A group tagged with a product and a lead time
+  > 0 waits (in product order, one queue per stage; a newer group for the same product
+  replaces it) and takes effect at the first step at which the product tracking forecasts
+  its product within that lead of the stage (decided on plant time: the same trial gives
+  the same plant whatever the wall-clock timing of the writes); otherwise, and a recipe
+  group (tag ``""``, which also clears the queue), from the first step after it is
+  written.  The plant's low-level loops then follow it (the tension PI of the span,
+  the chamber's heater loop).  Out-of-bounds values are refused (the nodes are put back
+  to the group last accepted and the refusal counted).
 
 Every set-point write is audited against the product tracking: a write tagged with a
 product that has already been sampled at that stage is *late*, one tagged with a product
@@ -100,6 +107,9 @@ class PlcReport:
     """tagged with a product that is not the next one due at that stage"""
     refused_writes: int = 0
     """out of bounds or not a number: not applied"""
+    applied: list[dict] = field(default_factory=list)
+    """every set-point group applied: plant time [s] it took effect from, stage, product tag
+    and values (schema names and units)"""
     leads_s: list[float] = field(default_factory=list)
     """per product-tagged write in time: how long before its product's sample it took effect
     [plant s] (the settling time the product got)"""
@@ -168,10 +178,16 @@ class VirtualPlc:
         self._samples: list[StageSample] = []
         self._last_sampled: dict[int, int] = {}
         self._nodes: dict[str, object] = {}
-        self._applied: dict[int, tuple] = {}
+        self._applied: dict[int, tuple] = {}  # stage -> (tag, *values) in force
+        self._written: dict[int, tuple[tuple, float]] = {}  # stage -> last group seen, lead
+        self._pending: dict[int, list[tuple[tuple, float]]] = {}  # stage -> groups waiting
         self._bounds = {v.name: v.bounds for st in self.schema.stages for v in st.inputs
                         if v.controllable}
         self.recipe = {name: self.plant.setpoint(ch) for name, ch in COMMAND_CHANNEL.items()}
+        for k, st in enumerate(self.schema.stages, start=1):
+            if st.controllable:
+                self._applied[k] = ("", *(self.recipe[v.name] for v in st.controllable))
+                self._written[k] = (self._applied[k], 0.0)
         self.stopped = asyncio.Event()
         self.finished = asyncio.Event()
         self.ready = False
@@ -228,6 +244,9 @@ class VirtualPlc:
                 await _engineering(node, var.unit, var.physical_range, var.description)
                 n[f"{p}.{var.name}"] = node
                 fields.append((var.name, ua.VariantType.Double))
+            # the later stages' readings at the pass: one snapshot, taken in plant time
+            fields += [(v.name, ua.VariantType.Double) for later in self.schema.stages[k:]
+                       for v in later.inputs]
             n[f"{p}.ProductsPassed"] = await obj.add_variable(
                 nid(f"{p}.ProductsPassed"), "ProductsPassed", 0, ua.VariantType.UInt32)
             n[f"{p}.ProductId"] = await obj.add_variable(nid(f"{p}.ProductId"), "ProductId", "",
@@ -254,7 +273,12 @@ class VirtualPlc:
                                              ua.VariantType.String)
                 await tag.set_writable()
                 n[f"{p}.sp.ProductId"] = tag
-                self._applied[k] = ("", *(self.recipe[v.name] for v in ctrl))
+                lead = await folders["Setpoints"].add_variable(
+                    nid(f"{p}.Setpoints.LeadTime"), "LeadTime", 0.0, ua.VariantType.Double)
+                await lead.set_writable()
+                await _engineering(lead, "s", (0.0, 60.0), "apply the set points this long "
+                                   "before their product reaches the stage (0: at once)")
+                n[f"{p}.sp.LeadTime"] = lead
         return server
 
     def _forecaster(self, k: int):
@@ -271,32 +295,64 @@ class VirtualPlc:
 
     # --- the line -----------------------------------------------------------------------
     async def _apply_writes(self) -> None:
-        """Apply changed set-point groups (polled once per step), auditing each."""
+        """Take in changed set-point groups (polled once per step), then apply those due.
+
+        A group tagged with a product and a ``LeadTime`` > 0 waits until its product is
+        forecast to reach the stage within that lead (the product tracking decides, on plant
+        time, so when it takes effect does not depend on when in the step it was written);
+        a recipe group (tag ``""``) or a lead of 0 takes effect at once."""
         from asyncua import ua
 
-        for k, applied in self._applied.items():
+        for k, (seen, _) in self._written.items():
             p = f"Stage{k}"
-            names = [v.name for v in self.schema.stages[k - 1].inputs if v.controllable]
+            names = [v.name for v in self.schema.stages[k - 1].controllable]
             tag = await self._nodes[f"{p}.sp.ProductId"].read_value()
             values = [await self._nodes[f"{p}.sp.{nm}"].read_value() for nm in names]
+            lead = await self._nodes[f"{p}.sp.LeadTime"].read_value()
             now = (tag, *values)
-            if now == applied:
+            if (now, lead) == self._written[k]:
                 continue
             bad = [nm for nm, v in zip(names, values, strict=True) if not _within(
                 v, self._bounds[nm])]
-            if bad:
+            if bad or not (isinstance(lead, float) and 0.0 <= lead <= 60.0):
                 self.report.refused_writes += 1
-                log.warning("PLC: refused set point(s) %s for %r (outside bounds)", bad, tag)
-                for nm, v in zip(names, applied[1:], strict=True):
+                log.warning("PLC: refused set point(s) %s for %r (outside bounds)",
+                            bad or ["LeadTime"], tag)
+                for nm, v in zip(names, seen[1:], strict=True):
                     await self._nodes[f"{p}.sp.{nm}"].write_value(ua.Variant(
                         v, ua.VariantType.Double))
-                await self._nodes[f"{p}.sp.ProductId"].write_value(applied[0])
+                await self._nodes[f"{p}.sp.ProductId"].write_value(seen[0])
+                await self._nodes[f"{p}.sp.LeadTime"].write_value(ua.Variant(
+                    self._written[k][1], ua.VariantType.Double))
                 continue
-            for nm, v, old in zip(names, values, applied[1:], strict=True):
-                if v != old:
-                    self.plant.set_input(nm, float(v))
-            self._applied[k] = now
-            self._audit(k, tag)
+            self._written[k] = (now, lead)
+            queue = self._pending.setdefault(k, [])
+            if not tag:  # the recipe: at once, instead of whatever waits
+                queue.clear()
+            queue[:] = [q for q in queue if q[0][0] != tag]  # a newer answer for that product
+            queue.append((now, lead))
+        for k, queue in self._pending.items():
+            while queue:
+                group, lead = queue[0]
+                if group[0] and lead > 0:
+                    try:
+                        ahead = self.plant.arrival_time_s(group[0], k) - self.plant.time_s
+                    except ValueError:
+                        ahead = 0.0  # not a product of this line: audited (wrong) at once
+                    if ahead > lead + 1e-9:
+                        break
+                queue.pop(0)
+                self._apply(k, group)
+
+    def _apply(self, k: int, group: tuple) -> None:
+        names = [v.name for v in self.schema.stages[k - 1].controllable]
+        for nm, v, old in zip(names, group[1:], self._applied[k][1:], strict=True):
+            if v != old:
+                self.plant.set_input(nm, float(v))
+        self._applied[k] = group
+        self.report.applied.append({"t_s": round(self.plant.time_s, 6), "stage": k,
+                                    "tag": group[0], **dict(zip(names, group[1:], strict=True))})
+        self._audit(k, group[0])
 
     def _audit(self, k: int, tag: str) -> None:
         self.report.writes += 1
@@ -323,9 +379,11 @@ class VirtualPlc:
     async def _publish(self, samples: list[StageSample]) -> None:
         from asyncua import ua
 
+        readings = self.plant.current_inputs() if samples else []
         for s in samples:
             p = f"Stage{s.stage}"
-            values = {**s.inputs, **s.qualities}
+            later = {n: v for r in readings[s.stage:] for n, v in r.items()}
+            values = {**later, **s.inputs, **s.qualities}
             for name, v in s.qualities.items():
                 await self._nodes[f"{p}.{name}"].write_value(ua.Variant(v, ua.VariantType.Double))
             _, n = parse_product_id(s.product_id)

@@ -27,13 +27,17 @@ def _wait(cond, timeout: float, what: str, every: float = 0.3):
 
 
 def test_short_trial_through_plc_gateway_and_service(tmp_path, service, secrets_, scenario_file):
-    """One trial segment (60 s of plant time, real time): the SDK loop through OPC UA
+    """One trial segment (60 s of plant time at 2x real time): the SDK loop through OPC UA
     removes most of the Γ1 step's deviation, no post fails, no write is late or for the
     wrong product, only the tension set points are commanded (the R2R line config: the
-    chambers lag), and shutdown returns the set points to the recipe.  (How close it comes
-    to the in-process HTTP loop is the benchmark's figure, bench/results/closed_loop_opcua:
-    the gateway posts each sample as its product passes, the HTTP loop once per 10 s cycle;
-    the HTTP figure is logged.)"""
+    chambers lag), and shutdown returns the set points to the recipe.  Product by product it
+    is the in-process HTTP loop at the gateway's cadence (a post per sample as it is taken,
+    the later stages' readings of that step, each set point in force from the first step
+    within `lead_s` of its product): the plant is deterministic in plant time, so the
+    OPC UA path's timing must change nothing (unless the service fell back: a solve that
+    missed its deadline on a busy host)."""
+    from koopline.bench.opcua_loop import _service_counters
+    from koopline.simulator.closed_loop import ClosedLoopConfig
     from servicekit import API_TOKEN
 
     duration = 60.0
@@ -42,10 +46,12 @@ def test_short_trial_through_plc_gateway_and_service(tmp_path, service, secrets_
                      duration_s=duration).summary()
     sup = ServiceSupervisor.connect("sdk", url=service.url, token=API_TOKEN)
     try:
-        http = run_trial(p, scenario, sup, seed=TEST_SEED, trial=0, duration_s=duration).summary()
+        http = run_trial(p, scenario, sup, seed=TEST_SEED, trial=0, duration_s=duration,
+                         config=ClosedLoopConfig(cycle_s=0.1))
     finally:
         sup.close()
-    plc = PlcProcess(tmp_path, trial=1, secrets_=secrets_, speed=1.0, scenarios=scenario_file,
+    before = _service_counters(service.url)["koopline_fallbacks_total"]
+    plc = PlcProcess(tmp_path, trial=1, secrets_=secrets_, speed=2.0, scenarios=scenario_file,
                      duration_s=duration, record=tmp_path / "plc.json", exit_at_end=False)
     gw = None
     sp = ["Stage2.Setpoints.ProductId", "Stage3.Setpoints.ProductId", "Stage2.Setpoints.t2_sp",
@@ -70,12 +76,21 @@ def test_short_trial_through_plc_gateway_and_service(tmp_path, service, secrets_
         if gw is not None:
             gw.stop()
         plc.stop()
+    fallbacks = _service_counters(service.url)["koopline_fallbacks_total"] - before
     rep = plc.report()
     s = rep["summary"]
     assert none["max_dev_um"] > 25.0, none
-    assert s["products"] == none["products"] == http["products"] and s["products"] > 25
+    assert s["products"] == none["products"] == len(http.products) and s["products"] > 25
     assert s["max_dev_um"] < 0.5 * none["max_dev_um"], (s, none)
-    print(f"OPC UA loop {s['max_dev_um']:.2f} um, HTTP loop {http['max_dev_um']:.2f} um")
+    print(f"OPC UA loop {s['max_dev_um']:.2f} um, HTTP loop {http.summary()['max_dev_um']:.2f}"
+          f" um; service fallbacks {fallbacks:.0f} (in process {sup.stats.fallbacks})")
+    opc = {r["product_id"]: r for r in rep["products"]}
+    gap = max(abs(opc[r["product_id"]][q] - r[q]) for r in http.products
+              for q in ("dev2_um", "dev3_um"))
+    if fallbacks == sup.stats.fallbacks == 0:
+        assert gap < 0.01, f"per product, OPC UA and in-process differ by up to {gap:.3f} um"
+    else:  # a held answer moves its product, and the plant from there on
+        assert abs(s["rms_dev_um"] - http.summary()["rms_dev_um"]) < 0.2 * s["rms_dev_um"]
     assert m["koopline_gateway_failed_posts_total"] == 0, gw.logs()[-3000:]
     assert m["koopline_gateway_posts_total{outcome=ok,stage=1}"] >= s["products"]
     assert rep["late_writes"] == 0 and rep["wrong_writes"] == 0, rep
