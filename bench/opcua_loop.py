@@ -279,6 +279,39 @@ def _service_counters(url: str) -> dict[str, float]:
     return out
 
 
+def same_cadence_in_process(trial: int, scenario: dict, *, url: str, token: str,
+                            record: Path, duration_s: float | None) -> dict:
+    """The trial in process against the same service at the gateway's cadence (a post per
+    sample in the step it is taken, ``ClosedLoopConfig(cycle_s=0.1)``), compared product by
+    product with the OPC UA run's PLC `record`: the OPC UA path's own share of the gap to
+    the HTTP loop (whose 10 s cycle posts batches with the readings of the cycle)."""
+    from koopline.simulator.closed_loop import (
+        TEST_SEED,
+        ClosedLoopConfig,
+        ServiceSupervisor,
+        run_trial,
+    )
+    from koopline.simulator.params import R2RParams
+    from koopline.simulator.scenarios import Scenario
+
+    before = _service_counters(url)["koopline_fallbacks_total"]
+    sup = ServiceSupervisor.connect("sdk", url=url, token=token)
+    try:
+        o = run_trial(R2RParams(), Scenario.from_dict(scenario), sup, seed=TEST_SEED,
+                      trial=trial - 1, config=ClosedLoopConfig(cycle_s=0.1),
+                      duration_s=duration_s)
+    finally:
+        sup.close()
+    fallbacks = _service_counters(url)["koopline_fallbacks_total"] - before
+    opc = {r["product_id"]: r for r in json.loads(record.read_text())["products"]}
+    gaps = [abs(opc[r["product_id"]][q] - r[q]) for r in o.products if r["product_id"] in opc
+            for q in ("dev2_um", "dev3_um")]
+    s = o.summary()
+    return {"max_dev_um": s["max_dev_um"], "rms_dev_um": s["rms_dev_um"],
+            "fallbacks": fallbacks, "max_product_gap_um": max(gaps, default=float("nan")),
+            "products_compared": len(gaps) // 2}
+
+
 def run_benchmark(*, trials: list[int], speed: float, out: Path, results: Path | None,
                   none_speed: float = 10.0,
                   duration_s: float | None = None, test_data: str = "data/r2r/test",
@@ -319,6 +352,10 @@ def run_benchmark(*, trials: list[int], speed: float, out: Path, results: Path |
                 if controller != "none":
                     row["service"] = {k.removeprefix("koopline_").removesuffix("_total"):
                                       after[k] - before[k] for k in _SERVICE_COUNTERS}
+                    row["same_cadence_in_process"] = same_cadence_in_process(
+                        trial, scen[trial - 1], url=svc.url, token=token,
+                        record=out / f"plc-trial{trial}-{controller}.json",
+                        duration_s=duration_s)
                 if m:
                     row["gateway"] = {k: m.get(f"koopline_gateway_{k}_total", 0.0) for k in (
                         "posts", "failed_posts", "late_drops", "skipped", "reconnects",
@@ -362,13 +399,17 @@ def run_benchmark(*, trials: list[int], speed: float, out: Path, results: Path |
 def markdown(payload: dict) -> str:
     lines = ["# Closed loop over OPC UA: sim plc <-> gateway <-> serve", "",
              "| trial | controller | max dev [µm] | RMS dev [µm] | HTTP loop max [µm] | Δ [µm] "
-             "| writes | late | wrong |", "|---|---|---|---|---|---|---|---|---|"]
+             "| in process, same cadence: max [µm] (largest per-product gap) "
+             "| writes | late | wrong |", "|---|---|---|---|---|---|---|---|---|---|"]
     for r in payload["trials"]:
         http = r.get("http_max_dev_um")
         delta = r.get("delta_vs_http_um")
+        same = r.get("same_cadence_in_process")
+        same = "" if same is None else (f"{same['max_dev_um']:.2f} "
+                                        f"({same['max_product_gap_um']:.3f})")
         lines.append(f"| {r['trial']} | {r['controller']} | {r['max_dev_um']:.2f} | "
                      f"{r['rms_dev_um']:.2f} | {'' if http is None else f'{http:.2f}'} | "
-                     f"{'' if delta is None else f'{delta:+.2f}'} | {r['writes']} | "
+                     f"{'' if delta is None else f'{delta:+.2f}'} | {same} | {r['writes']} | "
                      f"{r['late_writes']} | {r['wrong_writes']} |")
     c, m = payload["config"], payload["machine"]
     svc = [r["service"] for r in payload["trials"] if r.get("service")]

@@ -9,7 +9,7 @@ import time
 import pytest
 from gatewaykit import QUICK, ROOT, opcua_read
 from koopline.bench.opcua_loop import GatewayProcess, PlcProcess
-from koopline.simulator.closed_loop import TEST_SEED, NoSupervisor, ServiceSupervisor, run_trial
+from koopline.simulator.closed_loop import TEST_SEED, NoSupervisor, run_trial
 from koopline.simulator.params import R2RParams
 from koopline.simulator.scenarios import Scenario
 
@@ -36,20 +36,13 @@ def test_short_trial_through_plc_gateway_and_service(tmp_path, service, secrets_
     within `lead_s` of its product): the plant is deterministic in plant time, so the
     OPC UA path's timing must change nothing (unless the service fell back: a solve that
     missed its deadline on a busy host)."""
-    from koopline.bench.opcua_loop import _service_counters
-    from koopline.simulator.closed_loop import ClosedLoopConfig
+    from koopline.bench.opcua_loop import _service_counters, same_cadence_in_process
     from servicekit import API_TOKEN
 
     duration = 60.0
     scenario, p = Scenario.from_dict(QUICK), R2RParams()
     none = run_trial(p, scenario, NoSupervisor(), seed=TEST_SEED, trial=0,
                      duration_s=duration).summary()
-    sup = ServiceSupervisor.connect("sdk", url=service.url, token=API_TOKEN)
-    try:
-        http = run_trial(p, scenario, sup, seed=TEST_SEED, trial=0, duration_s=duration,
-                         config=ClosedLoopConfig(cycle_s=0.1))
-    finally:
-        sup.close()
     before = _service_counters(service.url)["koopline_fallbacks_total"]
     plc = PlcProcess(tmp_path, trial=1, secrets_=secrets_, speed=2.0, scenarios=scenario_file,
                      duration_s=duration, record=tmp_path / "plc.json", exit_at_end=False)
@@ -79,18 +72,17 @@ def test_short_trial_through_plc_gateway_and_service(tmp_path, service, secrets_
     fallbacks = _service_counters(service.url)["koopline_fallbacks_total"] - before
     rep = plc.report()
     s = rep["summary"]
+    same = same_cadence_in_process(1, QUICK, url=service.url, token=API_TOKEN,
+                                   record=tmp_path / "plc.json", duration_s=duration)
     assert none["max_dev_um"] > 25.0, none
-    assert s["products"] == none["products"] == len(http.products) and s["products"] > 25
+    assert s["products"] == none["products"] == same["products_compared"] and s["products"] > 25
     assert s["max_dev_um"] < 0.5 * none["max_dev_um"], (s, none)
-    print(f"OPC UA loop {s['max_dev_um']:.2f} um, HTTP loop {http.summary()['max_dev_um']:.2f}"
-          f" um; service fallbacks {fallbacks:.0f} (in process {sup.stats.fallbacks})")
-    opc = {r["product_id"]: r for r in rep["products"]}
-    gap = max(abs(opc[r["product_id"]][q] - r[q]) for r in http.products
-              for q in ("dev2_um", "dev3_um"))
-    if fallbacks == sup.stats.fallbacks == 0:
-        assert gap < 0.01, f"per product, OPC UA and in-process differ by up to {gap:.3f} um"
+    print(f"OPC UA loop {s['max_dev_um']:.2f} um, in process {same['max_dev_um']:.2f} um; "
+          f"service fallbacks {fallbacks:.0f} (in process {same['fallbacks']:.0f})")
+    if fallbacks == same["fallbacks"] == 0:
+        assert same["max_product_gap_um"] < 0.01, same
     else:  # a held answer moves its product, and the plant from there on
-        assert abs(s["rms_dev_um"] - http.summary()["rms_dev_um"]) < 0.2 * s["rms_dev_um"]
+        assert abs(s["rms_dev_um"] - same["rms_dev_um"]) < 0.2 * s["rms_dev_um"], same
     assert m["koopline_gateway_failed_posts_total"] == 0, gw.logs()[-3000:]
     assert m["koopline_gateway_posts_total{outcome=ok,stage=1}"] >= s["products"]
     assert rep["late_writes"] == 0 and rep["wrong_writes"] == 0, rep
