@@ -130,6 +130,9 @@ def _register_loadtest(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--duration", type=float, default=60.0, help="seconds per protocol")
     p.add_argument("--warmup", type=float, default=2.0, help="unrecorded seconds before each run")
     p.add_argument("--connections", type=int, default=16, help="HTTP keep-alive connections")
+    p.add_argument("--http-client", choices=("auto", "native", "python"), default="auto",
+                   help="HTTP load generator: the compiled one (C++, epoll; needs g++), the "
+                   "Python asyncio client, or auto: the compiled one where it builds (default)")
     p.add_argument("--grpc-client", choices=("auto", "native", "python"), default="auto",
                    help="gRPC load generator: the compiled one (C++; needs libgrpc++-dev, "
                    "see `make loadgen`), the Python grpc.aio client, or auto: the "
@@ -189,6 +192,7 @@ def _loadtest(args: argparse.Namespace) -> int:
         dataset=args.dataset, noise=args.noise, seed=args.seed, line_id=args.line_id,
         token=token, spawn=args.spawn,
         serve_pid=args.serve_pid, out=args.out, grpc_client=args.grpc_client,
+        http_client=args.http_client,
         model_store=settings.model_store, serve_log=settings.loadtest_serve_log,
         tools_dir=settings.tools_dir)
     if args.overload:

@@ -9,12 +9,13 @@ thousands of products in state.  Measurements are the bundle's nominal operating
 dataset with the schema's columns.
 
 Latency is measured by the client from writing the request to reading the whole answer
-(end to end over loopback).  HTTP uses a small keep-alive HTTP/1.1 client on asyncio
-streams.  gRPC uses, by choice (``grpc_client``), the compiled generator of
-:mod:`service.loadgen` (C++ callback API: microseconds of client cost per call) or
-``grpc.aio`` (the Python client: a fraction of a millisecond of CPU and several thread
-hand-offs per call, on the same cores as the service, all booked as latency); ``auto``
-takes the compiled one where it builds.  Each protocol runs separately for the duration.
+(end to end over loopback).  Each protocol has, by choice (``http_client``,
+``grpc_client``), a compiled generator of :mod:`koopline.bench.loadgen` (HTTP/1.1 on epoll,
+gRPC on the C++ callback API: microseconds of client cost per call) or a Python client (a
+small keep-alive HTTP/1.1 client on asyncio streams; ``grpc.aio``: a fraction of a
+millisecond of CPU and several thread hand-offs per call, on the same cores as the service,
+all booked as latency); ``auto`` takes the compiled one where it builds.  Each protocol runs
+separately for the duration.
 """
 
 from __future__ import annotations
@@ -66,6 +67,7 @@ class LoadtestConfig:
     serve_pid: int | None = None
     out: str | None = None
     grpc_client: str = "auto"  # native | python | auto (native where it builds)
+    http_client: str = "auto"  # native | python | auto (native where it builds)
     #: the registry --floor reads the active bundle's schema from (the shipped bundles
     #: are its fallback); None: the user's default registry
     model_store: Path | None = None
@@ -469,12 +471,17 @@ def _run_grpc(cfg: LoadtestConfig, seq: Sequencer, duration: float) -> ProtocolR
     return res
 
 
-def _plan_text(cfg: LoadtestConfig, source: ProductSource, prefix: str, n_products: int) -> str:
-    """The compiled generator's plan (see grpc_loadgen.cc): settings, names, products."""
-    check_plan_words({"line id": cfg.line_id, "token": cfg.token or "", "address": cfg.grpc})
+def _plan_text(cfg: LoadtestConfig, source: ProductSource, prefix: str, n_products: int,
+               proto: str = "grpc") -> str:
+    """A compiled generator's plan (see grpc_loadgen.cc): settings, names, products; the
+    target is the gRPC address or the HTTP URL's host:port, by `proto`."""
+    target = cfg.grpc if proto == "grpc" else _host_port(cfg.url)
+    check_plan_words({"line id": cfg.line_id, "token": cfg.token or "", "address": target})
     lines = [f"rate {cfg.rate_rps!r}", f"warmup {cfg.warmup_s!r}", f"duration {cfg.duration_s!r}",
-             f"transit {_TRANSIT_S!r}", f"target {cfg.grpc}", f"line {cfg.line_id}",
+             f"transit {_TRANSIT_S!r}", f"target {target}", f"line {cfg.line_id}",
              f"prefix {prefix}", f"stages {source.n_stages}"]
+    if proto == "http":
+        lines.append(f"connections {cfg.connections}")
     if cfg.token:
         lines.append(f"token {cfg.token}")
     lines += plan_stage_lines(source)
@@ -511,14 +518,21 @@ def plan_product_line(source: ProductSource, j: int) -> str:
     return " ".join(vals)
 
 
-def _run_grpc_native(cfg: LoadtestConfig, source: ProductSource, prefix: str, exe: Path,
-                     on_warm) -> ProtocolResult:
-    """The gRPC run with the compiled generator: the warm-up, `on_warm()`, the measured run
-    (same load and sequencing as the Python client, one process)."""
-    res = ProtocolResult("grpc", client="native")
+def _host_port(url: str) -> str:
+    parts = urlsplit(url)
+    if parts.scheme != "http" or not parts.hostname:
+        raise ValueError(f"the compiled HTTP load generator needs an http://host:port URL, got {url!r}")
+    return f"{parts.hostname}:{parts.port or 80}"
+
+
+def _run_native(cfg: LoadtestConfig, source: ProductSource, prefix: str, exe: Path,
+                on_warm, proto: str) -> ProtocolResult:
+    """A protocol's run with its compiled generator: the warm-up, `on_warm()`, the measured
+    run (same load and sequencing as the Python clients, one process)."""
+    res = ProtocolResult(proto, client="native")
     # every request may start a new product: never more products than requests
     n_products = int(math.ceil((cfg.warmup_s + cfg.duration_s) * cfg.rate_rps)) + 1
-    plan = _plan_text(cfg, source, prefix, n_products)
+    plan = _plan_text(cfg, source, prefix, n_products, proto)
     from koopline.bench.loadgen import drive
 
     out, status = drive(exe, plan, cfg.duration_s + 60, on_warm)
@@ -541,21 +555,23 @@ def _run_grpc_native(cfg: LoadtestConfig, source: ProductSource, prefix: str, ex
     return res
 
 
-def _grpc_generator(choice: str, tools_dir: Path | None) -> Path | None:
-    """The compiled generator's path, or None for the Python client (``auto``: where the
-    compiled one cannot be built, with a warning saying why)."""
+def _generator(proto: str, choice: str, tools_dir: Path | None) -> Path | None:
+    """The compiled generator's path for `proto`, or None for the Python client (``auto``:
+    where the compiled one cannot be built, with a warning saying why)."""
+    name = {"grpc": "gRPC", "http": "HTTP"}[proto]
     if choice not in ("auto", "native", "python"):
-        raise ValueError(f"unknown gRPC client {choice!r}; use auto, native or python")
+        raise ValueError(f"unknown {name} client {choice!r}; use auto, native or python")
     if choice == "python":
         return None
-    from koopline.bench.loadgen import LoadgenUnavailable, ensure_built
+    from koopline.bench.loadgen import GENERATOR, HTTP_GENERATOR, LoadgenUnavailable, ensure_built
 
     try:
-        return ensure_built(tools_dir=tools_dir)
+        return ensure_built(HTTP_GENERATOR if proto == "http" else GENERATOR, tools_dir)
     except LoadgenUnavailable as e:
         if choice == "native":
-            raise ValueError(f"--grpc-client native: {e}") from None
-        log.warning("compiled gRPC load generator unavailable (%s): using the Python client", e)
+            raise ValueError(f"--{proto}-client native: {e}") from None
+        log.warning("compiled %s load generator unavailable (%s): using the Python client",
+                    name, e)
         return None
 
 
@@ -663,8 +679,8 @@ def run_floor(cfg: LoadtestConfig) -> dict:
                 proc.wait(10)
                 raise RuntimeError(f"canned {name} server did not start: {line} "
                                    f"{proc.stdout.read()[-1000:]}")
-            res = _run_grpc_native(cfg, source, f"floor{int(time.time())}-{name}", generator,
-                                   lambda: None)
+            res = _run_native(cfg, source, f"floor{int(time.time())}-{name}", generator,
+                              lambda: None, "grpc")
         finally:
             _stop(proc, 10)
         s = res.summary()
@@ -825,8 +841,8 @@ def run_loadtest(cfg: LoadtestConfig) -> LoadtestReport:
         if p not in ("http", "grpc"):
             raise ValueError(f"unknown protocol {p!r}; use http and/or grpc")
     _check_rates(cfg)
-    generator = (_grpc_generator(cfg.grpc_client, cfg.tools_dir) if "grpc" in cfg.protocols
-                 else None)
+    generators = {p: _generator(p, cfg.http_client if p == "http" else cfg.grpc_client,
+                                cfg.tools_dir) for p in cfg.protocols}
     wakeup = _run_probe(cfg)  # before anything runs
     spawned = None
     ready_s = None
@@ -854,8 +870,9 @@ def run_loadtest(cfg: LoadtestConfig) -> LoadtestReport:
             def snapshot(proto: str = proto, before: dict = before) -> None:
                 before.update(_server_buckets(cfg.url, proto))
 
-            if proto == "grpc" and generator is not None:
-                res = _run_grpc_native(cfg, source, f"{run_id}-{proto}", generator, snapshot)
+            if generators[proto] is not None:
+                res = _run_native(cfg, source, f"{run_id}-{proto}", generators[proto], snapshot,
+                                  proto)
             else:
                 runner = _run_http if proto == "http" else _run_grpc
                 seq = Sequencer(source, f"{run_id}-{proto}")

@@ -104,8 +104,17 @@ class AdmissionGate:
     """The process's bound on posts in flight, and the start-in-time check (thread-safe)."""
 
     def __init__(self, max_in_flight: int, default_deadline_s: float,
-                 metrics: ServiceMetrics, *, concurrent: bool = False) -> None:
-        """`concurrent`: posts run on worker threads and overlap (see the module docstring)."""
+                 metrics: ServiceMetrics, *, concurrent: bool = False,
+                 headroom: float = 0.3) -> None:
+        """`concurrent`: posts run on worker threads and overlap (see the module docstring).
+        `headroom`: the share of a post's deadline that admission on arrival keeps free.
+        The posts ahead are judged at their mean pace, and they vary (a stage-1 solve takes
+        longer than a stage-3 one, a collection or a descheduled vCPU stalls the loop): a
+        post admitted to finish just within its deadline at the mean pace would often be
+        refused late (when its turn comes), or answered late."""
+        if not 0.0 <= headroom < 1.0:
+            raise ValueError(f"headroom must be in [0, 1), got {headroom}")
+        self.headroom = float(headroom)
         self.max_in_flight = int(max_in_flight)
         self.concurrent = bool(concurrent)
         self.default_deadline_s = float(default_deadline_s)
@@ -132,11 +141,13 @@ class AdmissionGate:
         return Refused(code, message, reason)
 
     def enter(self, protocol: str, arrival: float | None = None,
-              deadline_s: float | None = None) -> None:
+              deadline_s: float | None = None, *, unread_turn: bool = True) -> None:
         """Count one more post in flight, or raise :class:`Refused`: when the bound is hit,
         or (given its `arrival`, ``time.perf_counter()``) when the posts in flight ahead of
         it would keep it from starting and finishing within `deadline_s` (None: the
-        default) at the recent service time each."""
+        default) at the recent service time each.  `unread_turn`: the arrival was stamped
+        when this process's loop read the request, after it may have sat unread for a turn
+        (false where a front stamped it as it came in)."""
         with self._lock:
             ahead = self._in_flight
             if ahead >= self.max_in_flight:
@@ -154,21 +165,26 @@ class AdmissionGate:
             return
         deadline = self.default_deadline_s if deadline_s is None else deadline_s
         waited = time.perf_counter() - arrival
-        # the posts ahead, this one, and one more: the turn in which this request sat unread
-        # in its socket while the loop computed a post (what the client waited before `arrival`)
-        if self.concurrent:  # the posts ahead overlap: they move at the line's CPU pace
-            each = self.cpu_per_post_s or self.service_s
-            need = waited + ahead * each + self.service_s
-        else:
-            each = max(self.service_s, self.interval_s)
-            need = waited + (ahead + 2) * each
-        if need > deadline:
+        each, own = self.pace()
+        need = waited + ahead * each + own + (each if unread_turn and not self.concurrent else 0.0)
+        if need > deadline * (1.0 - self.headroom):
             self.leave(finished=False)
             raise self._refuse(
                 protocol, "queue", "overloaded",
                 f"refused at once: {ahead} posts ahead would keep this one from finishing "
                 f"within its {deadline * 1e3:.1f} ms deadline (about {each * 1e3:.1f} ms "
                 "each); retry later")
+
+    def pace(self) -> tuple[float, float]:
+        """(what each post in flight ahead costs a newcomer, what it costs itself), in s.
+        Inline: the recent pace of the line, for each post ahead and for itself (a post
+        whose arrival was stamped late adds one more: the turn in which it sat unread in its
+        socket while the loop computed a post, see :meth:`enter`).  Concurrent: the line's
+        CPU pace for the posts ahead (they overlap) and a post's duration for itself."""
+        if self.concurrent:
+            return self.cpu_per_post_s or self.service_s, self.service_s
+        each = max(self.service_s, self.interval_s)
+        return each, each
 
     def leave(self, *, finished: bool = True) -> None:
         """One post fewer in flight; `finished`: it was computed (its end paces the line)."""

@@ -69,7 +69,8 @@ class ServiceRuntime:
         self.offload = settings.offload == "always" or (
             settings.offload == "auto" and settings.state_backend != "memory")
         self.admission = AdmissionGate(settings.max_in_flight, settings.deadline_s, self.metrics,
-                                       concurrent=self.offload)
+                                       concurrent=self.offload,
+                                       headroom=settings.admission_headroom)
         # inline HTTP posts take turns on uvicorn's event loop (admission.py)
         self.http_turns = LoopTurns()
         # a remote store's health and product count are read by a background thread:

@@ -25,6 +25,23 @@
 //                             key, u32 len, value) trailing metadata
 //                    4 HEALTH u8 serving (0 or 1)
 //                    5 STOP   u32 grace_ms: stop taking calls, finish those in flight, exit
+//                    7 PACE   u32 per_ahead_us, u32 own_us, u32 max_in_flight,
+//                             u32 default_deadline_us, u32 headroom (per mille): the
+//                             admission gate's pace and bounds (below)
+//   front -> serve   8 REFUSED u8 reason (0: queue, 1: in_flight), i64 arrival_ns,
+//                             u32 answer_ns (arrival to Finish), u32 ahead
+//
+// Admission on arrival.  Past saturation the serve process's one interpreter thread is
+// busy computing, and a call it has to refuse waits for it like any other.  So this program
+// refuses at once what the admission gate would refuse on arrival (service/admission.py):
+// given the gate's pace (PACE: a post ahead costs per_ahead, this one own, at most
+// max_in_flight in flight), a call with n calls already handed over and not answered is
+// refused with RESOURCE_EXHAUSTED when n >= max_in_flight, or when n x per_ahead + own
+// exceeds its deadline (the client's, capped at the default) less the headroom the gate
+// keeps for the posts ahead that take longer than their mean, with the gate's message and
+// trailing metadata; the serve process hears of each refusal (REFUSED, for its metrics).
+// Before the first PACE, and while per_ahead is 0, every call is handed over; the serve
+// process's gate still judges every call it receives.
 
 #include <grpcpp/ext/proto_server_reflection_plugin.h>
 #include <grpcpp/grpcpp.h>
@@ -34,10 +51,12 @@
 #include <sys/un.h>
 #include <unistd.h>
 
+#include <algorithm>
 #include <atomic>
 #include <chrono>
 #include <csignal>
 #include <cstdint>
+#include <cstdio>
 #include <cstring>
 #include <iostream>
 #include <mutex>
@@ -51,7 +70,8 @@
 
 namespace {
 
-constexpr uint8_t kCall = 1, kOk = 2, kError = 3, kHealth = 4, kStop = 5, kBound = 6;
+constexpr uint8_t kCall = 1, kOk = 2, kError = 3, kHealth = 4, kStop = 5, kBound = 6,
+                  kPace = 7, kRefused = 8;
 const char* kForwarded[] = {"authorization", "idempotency-key", "x-request-id"};
 const char* kServiceName = "koopline.v1.QualityControl";
 
@@ -158,9 +178,28 @@ struct Pending {
   grpc::ServerUnaryReactor* reactor;
 };
 
+struct Pace {  // the admission gate's, from the last PACE frame
+  int64_t per_ahead_ns = 0;
+  int64_t own_ns = 0;
+  uint64_t max_in_flight = 0;
+  int64_t default_deadline_ns = 0;
+  int64_t headroom_permille = 0;
+};
+
+std::string fixed1(double v) {
+  char b[32];
+  std::snprintf(b, sizeof b, "%.1f", v);
+  return b;
+}
+
 class Front final : public koopline::v1::QualityControl::CallbackService {
  public:
   explicit Front(Backend* backend) : backend_(backend) {}
+
+  void set_pace(const Pace& p) {
+    std::lock_guard<std::mutex> g(mu_);
+    pace_ = p;
+  }
 
   grpc::ServerUnaryReactor* PostMeasurements(grpc::CallbackServerContext* ctx,
                                              const koopline::v1::MeasurementRequest* req,
@@ -194,6 +233,9 @@ class Front final : public koopline::v1::QualityControl::CallbackService {
       reactor->Finish(grpc::Status(grpc::StatusCode::INTERNAL, "cannot re-encode the request"));
       return reactor;
     }
+    std::string refusal;
+    uint8_t reason = 0;
+    uint64_t ahead = 0;
     {
       std::lock_guard<std::mutex> g(mu_);
       if (gone_) {
@@ -201,10 +243,45 @@ class Front final : public koopline::v1::QualityControl::CallbackService {
                                      "the service process is not answering; retry later"));
         return reactor;
       }
-      pending_.emplace(id, Pending{ctx, resp, reactor});
+      ahead = pending_.size();
+      refusal = admission(ahead, deadline == 0 ? 0 : deadline - arrival, &reason);
+      if (refusal.empty()) pending_.emplace(id, Pending{ctx, resp, reactor});
+    }
+    if (!refusal.empty()) {
+      ctx->AddTrailingMetadata("koopline-error", "overloaded");
+      ctx->AddTrailingMetadata("retry-after", "1");
+      reactor->Finish(grpc::Status(grpc::StatusCode::RESOURCE_EXHAUSTED, refusal));
+      std::string note;
+      put<uint8_t>(note, reason);
+      put<int64_t>(note, arrival);
+      put<uint32_t>(note, static_cast<uint32_t>(std::min<int64_t>(mono_ns() - arrival, UINT32_MAX)));
+      put<uint32_t>(note, static_cast<uint32_t>(ahead));
+      if (!backend_->send(kRefused, note)) fail_all();
+      return reactor;
     }
     if (!backend_->send(kCall, payload)) fail_all();
     return reactor;
+  }
+
+  // the admission gate's refusal on arrival ("" admits; `client_ns` 0: no client deadline),
+  // in the gate's words (service/admission.py); under mu_
+  std::string admission(uint64_t ahead, int64_t client_ns, uint8_t* reason) const {
+    const Pace& p = pace_;
+    if (p.per_ahead_ns <= 0 || ahead == 0) return {};
+    if (p.max_in_flight > 0 && ahead >= p.max_in_flight) {
+      *reason = 1;
+      return "refused at once: " + std::to_string(p.max_in_flight) +
+             " posts are in flight (KOOPLINE_MAX_IN_FLIGHT); retry later";
+    }
+    int64_t deadline = p.default_deadline_ns;
+    if (client_ns > 0 && client_ns < deadline) deadline = client_ns;
+    const int64_t need = static_cast<int64_t>(ahead) * p.per_ahead_ns + p.own_ns;
+    if (need * 1000 <= deadline * (1000 - p.headroom_permille)) return {};
+    *reason = 0;
+    return "refused at once: " + std::to_string(ahead) +
+           " posts ahead would keep this one from finishing within its " +
+           fixed1(deadline / 1e6) + " ms deadline (about " + fixed1(p.per_ahead_ns / 1e6) +
+           " ms each); retry later";
   }
 
   // the serve process's answer to call `id`
@@ -260,6 +337,7 @@ class Front final : public koopline::v1::QualityControl::CallbackService {
   Backend* backend_;
   std::atomic<uint64_t> next_id_{1};
   std::mutex mu_;
+  Pace pace_;
   bool gone_ = false;
   std::unordered_map<uint64_t, Pending> pending_;
 };
@@ -355,6 +433,14 @@ int main(int argc, char** argv) {
         const bool serving = r.get<uint8_t>() != 0;
         health->SetServingStatus(serving);
         health->SetServingStatus(kServiceName, serving);
+      } else if (kind == kPace) {
+        Pace p;
+        p.per_ahead_ns = static_cast<int64_t>(r.get<uint32_t>()) * 1000;
+        p.own_ns = static_cast<int64_t>(r.get<uint32_t>()) * 1000;
+        p.max_in_flight = r.get<uint32_t>();
+        p.default_deadline_ns = static_cast<int64_t>(r.get<uint32_t>()) * 1000;
+        p.headroom_permille = std::min<uint32_t>(r.get<uint32_t>(), 1000);
+        if (r.ok) front.set_pace(p);
       } else if (kind == kStop) {  // go on reading: the calls in flight get their answers
         grace_ms = r.get<uint32_t>();
         stop = true;

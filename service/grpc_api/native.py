@@ -10,8 +10,11 @@ each call as it arrives (``CLOCK_MONOTONIC``, the clock of ``time.perf_counter``
 it over one Unix stream socket to this process, where :class:`NativeGrpcServer` reads every
 waiting call at once, refuses at once what the admission gate refuses (it sees the real
 arrival), and computes the rest one per loop iteration (or on worker threads where the store
-does network I/O), exactly as the grpc.aio server does (:class:`~.server.PostCalls`).  The
-frame format is in ``front.cc``'s header comment.
+does network I/O), exactly as the grpc.aio server does (:class:`~.server.PostCalls`).  Past
+saturation this process is busy computing, and a call it has to refuse would wait for it:
+so the front also refuses on arrival, itself, what the gate would refuse on arrival, at the
+gate's pace that this process keeps it informed of (``PACE`` frames), and reports each such
+refusal for the metrics.  The frame format is in ``front.cc``'s header comment.
 
 The program is built once per sources, ``.proto`` and compiler into
 ``<tools_dir>/grpc-front/<hash>/`` (``koopline grpc-front build``, ``make grpc-front``), from
@@ -60,8 +63,14 @@ FRONT_SOURCE = HERE / "front.cc"
 DEBIAN_PACKAGES = ("libgrpc++-dev protobuf-compiler-grpc libprotobuf-dev protobuf-compiler "
                    "pkg-config g++")
 
-_CALL, _OK, _ERROR, _HEALTH, _STOP, _BOUND = 1, 2, 3, 4, 5, 6
+_CALL, _OK, _ERROR, _HEALTH, _STOP, _BOUND, _PACE, _REFUSED = 1, 2, 3, 4, 5, 6, 7, 8
 _CALL_HEAD = struct.Struct("<QqqH")
+_PACE_BODY = struct.Struct("<IIIII")
+_REFUSED_BODY = struct.Struct("<BqII")
+_REFUSAL_REASONS = ("queue", "in_flight")
+#: the gate's pace is sent to the front when it moved by this fraction, or after this long
+_PACE_CHANGE = 0.02
+_PACE_EVERY_S = 0.1
 _U16, _U32 = struct.Struct("<H"), struct.Struct("<I")
 #: seconds the front has to bind its port and say so
 _BIND_TIMEOUT_S = 10.0
@@ -253,6 +262,7 @@ class NativeGrpcServer:
         self._bound: asyncio.Future | None = None
         self._queue: deque[_Call] = deque()
         self._scheduled = False
+        self._pace_sent: tuple[float, float, float] = (0.0, 0.0, 0.0)  # per, own, when
         self._stopping = False
         self._workers = (futures.ThreadPoolExecutor(runtime.settings.grpc_workers,
                                                     thread_name_prefix="koopline-grpc")
@@ -340,6 +350,23 @@ class NativeGrpcServer:
             await asyncio.wait([self._bound], timeout=0.02)
         self.port = self._bound.result()
         self._send(_frame(_HEALTH, bytes((1 if self.rt.is_ready() else 0,))))
+        self._pace_sent = (0.0, 0.0, 0.0)
+        self._send_pace()
+
+    def _send_pace(self) -> None:
+        """Tell the front the admission gate's pace where it moved (or now and then)."""
+        gate = self.rt.admission
+        per, own = gate.pace()
+        last_per, last_own, when = self._pace_sent
+        now = time.monotonic()
+        if (abs(per - last_per) <= _PACE_CHANGE * last_per
+                and abs(own - last_own) <= _PACE_CHANGE * last_own and now - when < _PACE_EVERY_S):
+            return
+        self._pace_sent = (per, own, now)
+        us = [min(int(v * 1e6), 2**32 - 1) for v in (per, own, 0, gate.default_deadline_s)]
+        us[2] = min(gate.max_in_flight, 2**32 - 1)
+        us.append(round(gate.headroom * 1000))
+        self._send(_frame(_PACE, _PACE_BODY.pack(*us)))
 
     def _connected(self, conn: _BackendProtocol) -> None:
         self._conn = conn
@@ -388,6 +415,12 @@ class NativeGrpcServer:
         kind = frame[0]
         if kind == _CALL:
             self._on_call(frame)
+        elif kind == _REFUSED:
+            reason, arrival_ns, answer_ns, _ahead = _REFUSED_BODY.unpack_from(frame, 1)
+            m = self.rt.metrics
+            m.child(m.refused, "grpc", _REFUSAL_REASONS[min(reason, 1)]).inc()
+            self.calls.observe(grpc.StatusCode.RESOURCE_EXHAUSTED, arrival_ns / 1e9,
+                               answer_ns / 1e9)
         elif kind == _BOUND and self._bound is not None and not self._bound.done():
             self._bound.set_result(_U32.unpack_from(frame, 1)[0])
 
@@ -410,7 +443,7 @@ class NativeGrpcServer:
             request = pb2.MeasurementRequest.FromString(frame[off:])
             client = None if deadline_ns == 0 else (deadline_ns - arrival_ns) / 1e9
             call.k, call.req, call.remaining = self.calls.admit(md, request, call.arrival,
-                                                                client)
+                                                                client, stamped_on_arrival=True)
         except ServiceError as e:
             self._fail(call, e)
             return
@@ -479,6 +512,7 @@ class NativeGrpcServer:
             body = response_to_proto(out.response).SerializeToString()
             self._send(_frame(_OK, struct.pack("<QB", call.id, 1 if out.replayed else 0) + body))
             self.calls.observe(grpc.StatusCode.OK, call.arrival)
+            self._send_pace()
 
     def _fail(self, call: _Call, e: ServiceError) -> None:
         code, trailing = self.calls.error_status(e)

@@ -92,11 +92,13 @@ class PostCalls:
     def __init__(self, runtime: ServiceRuntime) -> None:
         self.rt = runtime
 
-    def admit(self, md: dict, request, arrival: float,
-              client_remaining_s: float | None) -> tuple[int, MeasurementRequest, float | None]:
+    def admit(self, md: dict, request, arrival: float, client_remaining_s: float | None, *,
+              stamped_on_arrival: bool = False) -> tuple[int, MeasurementRequest, float | None]:
         """Authorise, decode and validate the call and pass the admission gate (one more post
         in flight: the caller calls ``rt.admission.leave()`` after :meth:`post`); returns the
-        stage, the request and the post's deadline.  Raises :class:`ServiceError`."""
+        stage, the request and the post's deadline.  `stamped_on_arrival`: `arrival` is when
+        the call came in (the compiled front's stamp), not when this process read it.
+        Raises :class:`ServiceError`."""
         if self.rt.settings.auth != "off":
             check_bearer(md.get("authorization"), self.rt.api_tokens, field="authorization")
         k, body = request_from_proto(request)
@@ -111,7 +113,7 @@ class PostCalls:
         remaining = client_remaining_s
         if remaining is not None:
             remaining = min(remaining, self.rt.admission.default_deadline_s)
-        self.rt.admission.enter("grpc", arrival, remaining)
+        self.rt.admission.enter("grpc", arrival, remaining, unread_turn=not stamped_on_arrival)
         return k, req, remaining
 
     def post(self, md: dict, k: int, req: MeasurementRequest, arrival: float,
@@ -134,8 +136,10 @@ class PostCalls:
             trailing.append(("koopline-expected-stage", str(e.body.expected_stage)))
         return code, tuple(trailing)
 
-    def observe(self, code: grpc.StatusCode, arrival: float) -> None:
-        dt = time.perf_counter() - arrival
+    def observe(self, code: grpc.StatusCode, arrival: float, dt: float | None = None) -> None:
+        """A finished call's metrics (`dt`: its duration, default from `arrival` to now)."""
+        if dt is None:
+            dt = time.perf_counter() - arrival
         m = self.rt.metrics
         m.child(m.grpc_duration, "PostMeasurements", code.name).observe(dt)
         if self.rt.settings.access_log:

@@ -10,8 +10,8 @@ from koopline.service.admission import AdmissionGate, LoopTurns, Refused, _user_
 from koopline.service.metrics import ServiceMetrics
 
 
-def _gate(service_s: float, max_in_flight: int = 32) -> AdmissionGate:
-    gate = AdmissionGate(max_in_flight, 0.010, ServiceMetrics(process=False))
+def _gate(service_s: float, max_in_flight: int = 32, headroom: float = 0.0) -> AdmissionGate:
+    gate = AdmissionGate(max_in_flight, 0.010, ServiceMetrics(process=False), headroom=headroom)
     gate.service_s = service_s
     return gate
 
@@ -32,11 +32,29 @@ def test_a_post_is_refused_on_arrival_when_the_work_ahead_would_miss_its_deadlin
     assert gate.in_flight == 4
 
 
+def test_the_headroom_keeps_a_share_of_the_deadline_free_on_arrival():
+    """Headroom 0.2 of a 1 s deadline: the work ahead must fit 0.8 s.  At 0.18 s a post,
+    2 ahead + itself + its unread turn (0.72 s) fits; 3 ahead (0.9 s) would fit the
+    deadline but not the headroom; a front's stamp (no unread turn: 0.72 s) lets it in.
+    (Seconds, so that another thread holding the interpreter cannot eat the margin.)"""
+    gate = _gate(0.18, headroom=0.2)
+    now = time.perf_counter()
+    for _ in range(3):
+        gate.enter("http", now, 1.0)
+    with pytest.raises(Refused, match="3 posts ahead"):
+        gate.enter("http", now, 1.0)
+    gate.enter("grpc", now, 1.0, unread_turn=False)
+    assert gate.in_flight == 4
+    with pytest.raises(ValueError, match="headroom"):
+        AdmissionGate(32, 0.010, ServiceMetrics(process=False), headroom=1.0)
+
+
 def test_overlapping_posts_are_judged_at_the_process_cpu_pace_not_their_duration():
     """Worker threads (offload): posts of 4 ms each (mostly network waits) at a CPU pace of
     1 ms: with 3 ahead 3 x 1 + 4 = 7 ms fits 10 ms, where the serial rule (5 x 4 ms) would
     refuse; at a CPU pace of 2.5 ms a post with 4 ahead (4 x 2.5 + 4 ms) is refused."""
-    gate = AdmissionGate(32, 0.010, ServiceMetrics(process=False), concurrent=True)
+    gate = AdmissionGate(32, 0.010, ServiceMetrics(process=False), concurrent=True,
+                         headroom=0.0)
     gate.service_s, gate.cpu_per_post_s = 0.004, 0.001
     now = time.perf_counter()
     for _ in range(4):

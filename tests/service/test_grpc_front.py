@@ -96,6 +96,46 @@ def test_a_burst_beyond_what_fits_the_deadline_is_refused_not_cancelled(spawn, n
     assert _call(svc, f"burst-{i}").stage == 1
 
 
+def test_the_front_refuses_on_arrival_while_the_serve_process_is_busy(spawn, native_front):
+    """The front judges arrivals at the gate's pace itself: with the serve process frozen
+    (SIGSTOP: as busy as it gets), a burst is answered RESOURCE_EXHAUSTED at once, beyond the
+    few calls that fit the deadline, each in the gate's words; once the process runs again
+    it answers or refuses those few, and counts every refusal the front made."""
+    svc = spawn(KOOPLINE_GRPC_FRONT="native", KOOPLINE_DEFAULT_DEADLINE_MS="5")
+    svc.wait_ready()
+    for i in range(20):  # the gate learns its pace (and tells the front)
+        assert _call(svc, f"warm-{i}").stage == 1
+    refused_before = metric(svc, "koopline_refused_total", protocol="grpc") or 0
+    os.kill(svc.pid, signal.SIGSTOP)
+    try:
+        with grpc.insecure_channel(svc.grpc) as ch:
+            stub = pb2_grpc.QualityControlStub(ch)
+            futs = [stub.PostMeasurements.future(pb2.MeasurementRequest(
+                stage=1, product_id=f"frozen-{i}", measurements=stage_inputs(1)), metadata=MD,
+                timeout=30) for i in range(60)]
+            time.sleep(1.0)
+            done = [f for f in futs if f.done()]
+            early = [f.exception() for f in done]
+            os.kill(svc.pid, signal.SIGCONT)
+            for f in futs:
+                f.exception()
+    finally:
+        os.kill(svc.pid, signal.SIGCONT)
+    # a post of the toy model costs well under 1 ms: a few of them fit 5 ms, handed over
+    assert len(early) >= 30, len(early)
+    assert all(e is not None and e.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+               for e in early), {e.code() if e else "OK" for e in early}
+    assert all("posts ahead would keep this one from finishing within its 5.0 ms deadline"
+               in e.details() and dict(e.trailing_metadata())["koopline-error"] == "overloaded"
+               for e in early), early[0].details()
+    codes = [f.exception().code() if f.exception() else grpc.StatusCode.OK for f in futs]
+    assert set(codes) <= {grpc.StatusCode.OK, grpc.StatusCode.RESOURCE_EXHAUSTED}
+    refused = codes.count(grpc.StatusCode.RESOURCE_EXHAUSTED)
+    until(lambda: metric(svc, "koopline_refused_total", protocol="grpc") - refused_before
+          == refused)
+    assert metric(svc, "koopline_posts_in_flight") == 0
+
+
 def test_a_front_that_dies_is_started_again_on_its_port(spawn, native_front):
     svc = spawn(KOOPLINE_GRPC_FRONT="native")
     svc.wait_ready()

@@ -99,7 +99,8 @@ def _loadtest(toy_registry, solver_cache, tmp_path, *args: str, **serve_env: str
 @pytest.mark.e2e
 @pytest.mark.slow
 def test_ci_loadtest_zero_errors_and_solves_under_10_ms(toy_registry, solver_cache, tmp_path):
-    r, doc = _loadtest(toy_registry, solver_cache, tmp_path, "--grpc-client", "python")
+    r, doc = _loadtest(toy_registry, solver_cache, tmp_path, "--grpc-client", "python",
+                       "--http-client", "python")
     assert r.returncode == 0, r.stdout + r.stderr
     for proto in ("http", "grpc"):
         res = doc[proto]
@@ -109,7 +110,7 @@ def test_ci_loadtest_zero_errors_and_solves_under_10_ms(toy_registry, solver_cac
         assert 0 < res["p50_ms"] <= res["p99_ms"] <= res["max_ms"]
         assert res["solve_p99_ms"] < 10
         assert 0 < res["server_p50_ms_le"] <= res["server_p99_ms_le"]
-    assert doc["grpc"]["client"] == "python"
+    assert doc["grpc"]["client"] == doc["http"]["client"] == "python"
     assert 0 < doc["rss_mb"] < 1000 and 0 < doc["ready_s"] < 60
     assert doc["machine"]["cores"] >= 1 and doc["timestamp"]
     wake = doc["idle_wakeup"]
@@ -122,12 +123,13 @@ def test_ci_loadtest_zero_errors_and_solves_under_10_ms(toy_registry, solver_cac
 
 @pytest.mark.e2e
 @pytest.mark.slow
-def test_native_grpc_generator_drives_the_same_product_sequences(
-        native_generator, toy_registry, solver_cache, tmp_path):
-    r, doc = _loadtest(toy_registry, solver_cache, tmp_path, "--protocols", "grpc",
-                       "--grpc-client", "native")
+@pytest.mark.parametrize("proto", ["grpc", "http"])
+def test_native_generators_drive_the_same_product_sequences(
+        native_generator, toy_registry, solver_cache, tmp_path, proto):
+    r, doc = _loadtest(toy_registry, solver_cache, tmp_path, "--protocols", proto,
+                       f"--{proto}-client", "native")
     assert r.returncode == 0, r.stdout + r.stderr
-    res = doc["grpc"]
+    res = doc[proto]
     assert res["client"] == "native" and "(native client)" in r.stdout
     # every post accepted: each product went 1, 2, 3 in order (else the service answers 409)
     assert res["errors"] == 0 and res["requests"] == 400
