@@ -1,7 +1,8 @@
 # koopline images, built from the repository root (the build context is the repository):
 #
-#   serving (default target): `koopline serve`, HTTP :8000 + gRPC :50051 in one process,
-#     torch-free, non-root, runs with a read-only root file system
+#   serving (default target): `koopline serve`, HTTP :8000 + gRPC :50051 (through the
+#     compiled gRPC front, a child process), torch-free, non-root, runs with a read-only
+#     root file system
 #       docker build -f deploy/Dockerfile -t koopline:0.1.0 .
 #   training: `koopline model train` / `train-reference` with torch (CPU build)
 #       docker build -f deploy/Dockerfile --target train -t koopline-train:0.1.0 .
@@ -42,6 +43,19 @@ RUN /opt/build/bin/pip wheel -q --no-deps --no-build-isolation -w /wheels . \
  && hardlink --ignore-time /opt/koopline >/dev/null \
  && mkdir -p /models \
  && cp -r model_store/bundles/. /models/
+# the compiled gRPC front (service/grpc_api/front.cc) against the distribution's gRPC C++
+# library; the serving stage installs the packages that hold the libraries it links
+# (front/packages: found by dpkg from ldd, so the names follow the base's release)
+RUN apt-get update -qq \
+ && apt-get install -y -qq --no-install-recommends libgrpc++-dev protobuf-compiler-grpc \
+      libprotobuf-dev protobuf-compiler pkg-config g++ >/dev/null \
+ && KOOPLINE_TOOLS_DIR=/tmp/tools /opt/koopline/bin/koopline grpc-front build \
+ && mkdir -p /opt/front \
+ && cp /tmp/tools/grpc-front/*/koopline-grpc-front /opt/front/ \
+ && for lib in $(ldd /opt/front/koopline-grpc-front | awk '/=> \//{print $3}'); do \
+      dpkg -S "$lib" 2>/dev/null || dpkg -S "$(realpath "$lib")" 2>/dev/null || true; done \
+    | cut -d: -f1 | sort -u > /opt/front/packages \
+ && grep -q grpc /opt/front/packages
 
 # --- training (`--target train`; the serving stage below is the default) -------------
 # torch's CPU build comes from its own index (the default PyPI torch wheel pulls CUDA)
@@ -72,8 +86,10 @@ CMD ["model", "train", "--help"]
 FROM ${BASE} AS serve
 # gcc compiles a bundle's feed-forward solver on its first load (cached in
 # KOOPLINE_SOLVER_CACHE; the compiler's version is part of the cache key)
+COPY --from=build /opt/front /opt/front
 RUN apt-get update -qq \
- && apt-get install -y -qq --no-install-recommends gcc libc6-dev \
+ && apt-get install -y -qq --no-install-recommends gcc libc6-dev $(cat /opt/front/packages) \
+ && ! ldd /opt/front/koopline-grpc-front | grep "not found" \
  && apt-get clean && rm -rf /var/lib/apt/lists/* /var/cache/apt/* /var/log/* /usr/share/doc/* \
  && (getent passwd koopline || useradd --system --uid 10001 --user-group --no-create-home \
       --home-dir /nonexistent --shell /usr/sbin/nologin koopline) \
@@ -92,7 +108,9 @@ ENV PATH=/opt/koopline/bin:$PATH \
     KOOPLINE_HTTP_PORT=8000 \
     KOOPLINE_GRPC_PORT=50051 \
     KOOPLINE_MODEL_STORE=/models \
-    KOOPLINE_SOLVER_CACHE=/var/cache/koopline
+    KOOPLINE_SOLVER_CACHE=/var/cache/koopline \
+    KOOPLINE_GRPC_FRONT=native \
+    KOOPLINE_GRPC_FRONT_EXE=/opt/front/koopline-grpc-front
 USER 10001:10001
 # The shipped bundles' solvers, compiled now into the cache: a new named volume mounted
 # there starts with them (Kubernetes: the initContainer copies them into its emptyDir), so

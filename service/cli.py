@@ -95,7 +95,7 @@ def _grpc_front(args: argparse.Namespace) -> int:
 
     tools_dir = args.settings.tools_dir
     if args.action == "status":
-        exe, why = built_front(tools_dir)
+        exe, why = built_front(tools_dir, args.settings.grpc_front_exe)
         print(f"grpc-front: {exe}" if exe is not None else f"grpc-front: not available: {why}")
         return 0 if exe is not None else 1
     try:

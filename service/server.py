@@ -79,7 +79,7 @@ def _grpc_server(runtime: ServiceRuntime):
 
     choice = runtime.settings.grpc_front
     if choice != "python":
-        exe, why = built_front(runtime.settings.tools_dir)
+        exe, why = built_front(runtime.settings.tools_dir, runtime.settings.grpc_front_exe)
         if exe is not None:
             log.info("gRPC through the compiled front", extra={"grpc_front": str(exe)})
             return NativeGrpcServer(runtime, exe)

@@ -59,6 +59,10 @@ class ServiceSettings(RegistrySettings):
         "time at C++ cost), python, grpcio's asyncio server; auto: native where it is built")
     tools_dir: Path = Field(default_factory=default_tools_dir, description="where the "
                             "compiled gRPC front is built (as the CLI's compiled load tools)")
+    grpc_front_exe: Path | None = Field(
+        default=None, description="a prebuilt koopline-grpc-front to use as is instead of "
+        "one built in tools_dir (an image without build tools: deploy/Dockerfile); it must "
+        "speak this version's frame protocol (checked at start)")
     grpc_workers: int = Field(default=4, ge=1, le=256,
                               description="gRPC worker threads for offloaded stage posts")
     switch_interval_ms: float = Field(

@@ -10,7 +10,9 @@
 // nothing of the model, the state or the line: it moves bytes and statuses.
 //
 // Usage: koopline-grpc-front --listen HOST:PORT --backend PATH --max-message BYTES
-//                            [--reuse-port 0|1]
+//                            [--reuse-port 0|1] [--protocol N]
+// --protocol: the frame protocol the serve process speaks; another than kProtocol (below)
+// exits with status 2 before anything is bound (a prebuilt front of another version).
 // Once the port is bound it sends a BOUND frame with the port; it exits when the backend
 // socket closes, when told to stop, and with its parent (PR_SET_PDEATHSIG).
 //
@@ -70,6 +72,7 @@
 
 namespace {
 
+constexpr int kProtocol = 2;  // the frames below; service/grpc_api/native.py PROTOCOL
 constexpr uint8_t kCall = 1, kOk = 2, kError = 3, kHealth = 4, kStop = 5, kBound = 6,
                   kPace = 7, kRefused = 8;
 const char* kForwarded[] = {"authorization", "idempotency-key", "x-request-id"};
@@ -363,7 +366,7 @@ int connect_unix(const std::string& path) {
 int usage(const std::string& why) {
   std::cerr << "koopline-grpc-front: " << why
             << "\nusage: koopline-grpc-front --listen HOST:PORT --backend PATH "
-               "--max-message BYTES [--reuse-port 0|1]" << std::endl;
+               "--max-message BYTES [--reuse-port 0|1] [--protocol N]" << std::endl;
   return 2;
 }
 
@@ -374,6 +377,7 @@ int main(int argc, char** argv) {
   std::string listen, backend_path;
   long max_message = -1;
   int reuse_port = 0;
+  int protocol = kProtocol;
   for (int i = 1; i < argc; ++i) {
     const std::string a = argv[i];
     if (i + 1 >= argc) return usage("missing a value after " + a);
@@ -383,6 +387,7 @@ int main(int argc, char** argv) {
       else if (a == "--backend") backend_path = v;
       else if (a == "--max-message") max_message = std::stol(v);
       else if (a == "--reuse-port") reuse_port = std::stoi(v);
+      else if (a == "--protocol") protocol = std::stoi(v);
       else return usage("unknown option " + a);
     } catch (const std::exception&) {
       return usage("not a number for " + a + ": " + v);
@@ -390,6 +395,9 @@ int main(int argc, char** argv) {
   }
   if (listen.empty() || backend_path.empty() || max_message <= 0 || max_message > INT32_MAX)
     return usage("--listen, --backend and a positive --max-message are required");
+  if (protocol != kProtocol)
+    return usage("the serve process speaks frame protocol " + std::to_string(protocol) +
+                 ", this front " + std::to_string(kProtocol) + ": rebuild it for this version");
 
   const int fd = connect_unix(backend_path);
   if (fd < 0) {

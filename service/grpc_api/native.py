@@ -63,6 +63,9 @@ FRONT_SOURCE = HERE / "front.cc"
 DEBIAN_PACKAGES = ("libgrpc++-dev protobuf-compiler-grpc libprotobuf-dev protobuf-compiler "
                    "pkg-config g++")
 
+#: the frame protocol's version (front.cc's kProtocol): a front of another version refuses
+#: to start, naming both
+PROTOCOL = 2
 _CALL, _OK, _ERROR, _HEALTH, _STOP, _BOUND, _PACE, _REFUSED = 1, 2, 3, 4, 5, 6, 7, 8
 _CALL_HEAD = struct.Struct("<QqqH")
 _PACE_BODY = struct.Struct("<IIIII")
@@ -170,9 +173,16 @@ def build_front(tools_dir: Path | None = None) -> Path:
     return directory / FRONT
 
 
-def built_front(tools_dir: Path | None = None) -> tuple[Path | None, str | None]:
-    """(the compiled front, None) where it is built for these sources and tools; else (None,
-    why not).  Builds nothing."""
+def built_front(tools_dir: Path | None = None,
+                prebuilt: Path | None = None) -> tuple[Path | None, str | None]:
+    """(the compiled front, None) where it is built for these sources and tools, or
+    `prebuilt` (``KOOPLINE_GRPC_FRONT_EXE``) where given and executable; else (None, why
+    not).  Builds nothing."""
+    if prebuilt is not None:
+        prebuilt = Path(prebuilt)
+        if prebuilt.is_file() and os.access(prebuilt, os.X_OK):
+            return prebuilt, None
+        return None, f"KOOPLINE_GRPC_FRONT_EXE={prebuilt} is not an executable file"
     try:
         directory = build_programs({FRONT: FRONT_SOURCE}, _front_root(tools_dir),
                                    libs=("-lgrpc++_reflection",), build=False)
@@ -336,7 +346,8 @@ class NativeGrpcServer:
         self._bound = asyncio.get_running_loop().create_future()
         self._proc = proc = subprocess.Popen(
             [str(self.exe), "--listen", f"{host}:{port}", "--backend", str(self._path),
-             "--max-message", str(s.max_body_bytes), "--reuse-port", "1" if s.reuse_port else "0"],
+             "--max-message", str(s.max_body_bytes), "--reuse-port", "1" if s.reuse_port else "0",
+             "--protocol", str(PROTOCOL)],
             stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
         deadline = time.monotonic() + _BIND_TIMEOUT_S
         while not self._bound.done():

@@ -222,6 +222,12 @@ def test_the_image_serves_a_product_through_every_stage_on_a_read_only_root(
         finally:
             close()
         assert g["commands"], g
+        # ... through the compiled front the image carries (KOOPLINE_GRPC_FRONT=native)
+        r = podman("logs", name)
+        assert "gRPC through the compiled front" in r.stdout + r.stderr, podman.logs(name)
+        ps = podman("exec", name, "sh", "-c", "cat /proc/[0-9]*/cmdline | tr '\\0' ' '",
+                    check=False).stdout
+        assert "/opt/front/koopline-grpc-front --listen" in ps, ps
         built = _controller_built(podman, name)
     except BaseException:
         print(podman.logs(name))

@@ -6,6 +6,7 @@ cannot be had."""
 from __future__ import annotations
 
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -185,3 +186,34 @@ def test_a_bad_grpc_front_setting_is_refused_by_name(tmp_path, toy_registry):
     r = subprocess.run([sys.executable, "-m", "koopline", "serve"], env=env,
                        capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert r.returncode == 2 and "grpc_front" in r.stderr, r.stderr[-2000:]
+
+
+def test_a_prebuilt_front_is_used_as_is_without_build_tools(spawn, native_front, tmp_path):
+    """KOOPLINE_GRPC_FRONT_EXE (an image without protoc or a compiler): the program is used
+    where it is, nothing is built, and gRPC is served through it."""
+    exe = tmp_path / "bin" / "koopline-grpc-front"
+    exe.parent.mkdir()
+    shutil.copy2(native_front, exe)
+    svc = spawn(KOOPLINE_GRPC_FRONT="native", KOOPLINE_GRPC_FRONT_EXE=str(exe),
+                KOOPLINE_TOOLS_DIR=str(tmp_path / "no-tools"))
+    svc.wait_ready()
+    assert _call(svc, "prebuilt").stage == 1
+    assert str(exe) in Path(f"/proc/{_front_pid(svc)}/cmdline").read_bytes().decode(errors="replace")
+    assert not (tmp_path / "no-tools").exists()
+
+
+def test_a_prebuilt_front_that_is_missing_or_of_another_version_is_refused(
+        tmp_path, toy_registry, native_front):
+    env = {**os.environ, "KOOPLINE_GRPC_FRONT": "native", "KOOPLINE_MODEL_STORE": str(toy_registry),
+           "KOOPLINE_GRPC_FRONT_EXE": str(tmp_path / "nothing"), "KOOPLINE_API_TOKENS": API_TOKEN}
+    r = subprocess.run([sys.executable, "-m", "koopline", "serve", "--http-port", "0",
+                        "--grpc-port", "0"], env=env, capture_output=True, text=True,
+                       timeout=120, cwd=ROOT)
+    assert r.returncode == 2, r.stderr[-2000:]
+    assert f"KOOPLINE_GRPC_FRONT_EXE={tmp_path / 'nothing'} is not an executable file" \
+        in r.stderr, r.stderr[-2000:]
+    # a front of another frame protocol says so and binds nothing
+    r = subprocess.run([str(native_front), "--listen", "127.0.0.1:0", "--backend",
+                        str(tmp_path / "sock"), "--max-message", "1000", "--protocol", "1"],
+                       capture_output=True, text=True, timeout=30)
+    assert r.returncode == 2 and "speaks frame protocol 1" in r.stderr, r.stderr
