@@ -57,6 +57,11 @@ T = TypeVar("T")
 RETRY_AFTER_S = 1
 #: weight of the latest post in the running mean of the service time
 _EWMA = 0.05
+#: a sample of a post's duration or of the time between two ends counts at most this many
+#: times the running mean: a stall of the loop (a collection, a descheduled vCPU) is over
+#: when it is over, and it must not make the gate refuse at moderate load for the next
+#: hundred posts (measured: with the raw samples 1.5-2 % refused at 560 req/s after stalls)
+_STALL = 2.0
 #: offload: the process CPU per finished post is measured over windows this long (s) and of
 #: at least this many posts, and each window weighs this much in the running mean
 _CPU_WINDOW_S = 0.25
@@ -194,7 +199,10 @@ class AdmissionGate:
             n = self._in_flight
             if finished:
                 if self._last_leave is not None:  # it waited behind the last: the pace
-                    self.interval_s += _EWMA * (now - self._last_leave - self.interval_s)
+                    gap = now - self._last_leave
+                    if self.service_s > 0:  # a stall is not the line's pace (see _STALL)
+                        gap = min(gap, _STALL * self.service_s)
+                    self.interval_s += _EWMA * (gap - self.interval_s)
                 self._last_leave = now if n > 0 else None
                 self._finished += 1
                 if self.concurrent:
@@ -243,6 +251,8 @@ class AdmissionGate:
             return fn()
         finally:
             dt = time.perf_counter() - now
+            if self.service_s > 0:
+                dt = min(dt, _STALL * self.service_s)
             self.service_s += _EWMA * (dt - self.service_s)
 
 

@@ -156,15 +156,29 @@ def test_the_pace_of_the_line_counts_where_posts_cost_more_than_their_computatio
 
 
 def test_the_pace_is_sampled_only_while_posts_wait():
-    gate = _gate(0.0001)
-    gate.enter("http", time.perf_counter(), None)
-    gate.enter("http", time.perf_counter(), None)
+    gate = _gate(0.015)
+    gate.enter("http", time.perf_counter(), 10.0)
+    gate.enter("http", time.perf_counter(), 10.0)
     gate.leave()  # one still in flight: starts the clock
     time.sleep(0.02)
     gate.leave()  # 20 ms later, a backlog still there when the first ended: sampled
     assert gate.interval_s == pytest.approx(0.05 * 0.02, rel=0.5)
     before = gate.interval_s
-    gate.enter("http", time.perf_counter(), None)
+    gate.enter("http", time.perf_counter(), 10.0)
     time.sleep(0.02)
     gate.leave()  # alone: an idle gap is not the pace
     assert gate.interval_s == before
+
+
+def test_a_stall_counts_as_at_most_twice_the_running_mean():
+    """A 100 ms stall between two ends, with posts of 10 ms: the pace takes a sample of 20 ms,
+    not 100 (a stall must not make the gate refuse at moderate load long after it)."""
+    gate = _gate(0.010)
+    gate.enter("http", time.perf_counter(), 10.0)
+    gate.enter("http", time.perf_counter(), 10.0)
+    gate.leave()
+    time.sleep(0.1)
+    gate.leave()
+    assert gate.interval_s == pytest.approx(0.05 * 0.020, rel=1e-6)
+    gate.run("http", time.perf_counter(), 1.0, lambda: time.sleep(0.1))  # a stalled post
+    assert gate.service_s == pytest.approx(0.010 + 0.05 * (0.020 - 0.010), rel=1e-6)
