@@ -80,7 +80,7 @@ bench-overload: venv loadgen
 	$(BENCH_TOKENS) KOOPLINE_ACCESS_LOG=false $(PY) -m koopline loadtest --overload --spawn --rate 300 --out bench/results/overload.json
 
 bench-scaling: venv
-	$(PY) -m koopline controller scaling --out bench/results/scaling.json
+	$(BENCH_TOKENS) KOOPLINE_ACCESS_LOG=false $(PY) -m koopline controller scaling --throughput --out bench/results/scaling.json
 
 # The lock files of the images (deploy/Dockerfile installs them with --require-hashes):
 # serve = koopline[service], build = the wheel's build requirements, train = koopline[train]
