@@ -13,10 +13,19 @@ line after the learning window (``settled_max_dev_um``, ``settled_rms_dev_um``).
 The learning window (``LEARNING_S``, three supervisory cycles) is what a feedback from
 measured quality needs at the least on this loop: one cycle before the first measured
 qualities reach the service, one in which the products posted are planned with the
-correction, and the time those products take to pass the line.  A product that entered
-before it was planned before the plant's difference was known to any per-stage feedback,
-so its deviation is the no-feedback one: where that exceeds a target, no such feedback
-meets the target over the whole trial, and the file says so (``reachable``).
+correction, and the time those products take to pass the line.
+
+The lower bound over the whole trial is measured, not assumed: from the order of the
+supervisor's own posts, the products whose stage-k set point was planned (at every post that
+planned it) before the first post carrying a measured stage-k quality (``planned``, see
+:func:`_learning_bound`).  Until that quality arrives a per-stage feedback has no residual and
+plans as the no-feedback controller, so those products deviate alike in the feedback and the
+no-feedback run; both runs' figures are recorded, with whether they are the same products and
+the largest gap between their deviations.  The smaller of the two is the target's
+``lower_bound``, and a target is called unreachable (``reachable`` false) only where that
+bound itself exceeds its limit.  ``lower_bound_applied``: of those, the products whose set
+point had already reached the plant when that first quality reached the service (not even
+re-planning the products in the line the moment it arrived would have changed them).
 
 On the variants whose physics differ (the web's thermal expansion, its thickness) a
 physics oracle runs too (``controller`` ``oracle``, ``feedback`` false): the plant's own
@@ -160,6 +169,7 @@ def run_benchmark(out_dir: str | Path, *, store: str | Path, shipped: bool = Tru
                             o = run_trial(p, sc, sup, seed=TEST_SEED, trial=t - 1, config=cfg,
                                           duration_s=duration_s, variant=variant)
                             results.append(_row(t, vname, "oracle", False, o))
+                        bounds = {}
                         for fb in (False, True):
                             lid = f"{'fb' if fb else 'nofb'}-{vname}-{t}"
                             rec = _Recorder(post)
@@ -174,6 +184,10 @@ def run_benchmark(out_dir: str | Path, *, store: str | Path, shipped: bool = Tru
                                              timeout=30).json()
                             drift[lid] = line["drift"]["state"]
                             row = _row(t, vname, "sdk", fb, o)
+                            bounds[fb] = _learning_bound(o, sup.posted, cfg)
+                            row.update(_bound_fields(bounds[fb]))
+                            if fb:
+                                row.update(_agreement(bounds[False], bounds[True]))
                             row["drift_state"] = line["drift"]["state"]
                             row["excursion_ratio"] = _excursion(rec.setpoints, op, max_delta)
                             results.append(row)
@@ -237,7 +251,6 @@ def _row(trial: int, variant: str, controller: str, feedback: bool, o) -> dict:
             "feedback": feedback, "max_dev_um": s["max_dev_um"], "rms_dev_um": s["rms_dev_um"],
             "settled_max_dev_um": w["max_dev_um"], "settled_rms_dev_um": w["rms_dev_um"],
             "learning_max_dev_um": _learning_max(o),
-            "before_feedback_max_dev_um": _before_feedback(o),
             "products": s["products"], "wall_s": round(o.wall_s, 2)}
 
 
@@ -247,28 +260,65 @@ def _learning_max(o) -> float:
                 if r["time_s_1"] < LEARNING_S), default=0.0)
 
 
-def _before_feedback(o) -> float:
-    """max |l_k − l1| [um] (k = 2, 3) of the products whose stage-k set point was last
-    planned before any stage-k quality had reached the service.  The supervisor posts what it
-    collected once a cycle: a product's stage-2 set point is planned in the cycle after its
-    stage-1 sample, its stage-3 set point re-planned in the cycle after its stage-2 sample,
-    and the first stage-k quality arrives in the cycle after the first stage-k sample.  Such
-    a product is the same in every run of the trial, whatever a feedback from measured
-    stage-k quality does: a lower bound of the whole-trial max of any per-stage feedback on
-    this loop."""
-    c = ClosedLoopConfig().cycle_s
-    if not o.products:
-        return 0.0
+def _learning_bound(o, posted, cfg: ClosedLoopConfig) -> dict[int, dict[str, dict[str, float]]]:
+    """Per stage k (2, 3), the products of one run no per-stage feedback from measured
+    quality can reach, with their l_k − l1 [um]:
 
-    def cycle(t: float) -> int:
-        return math.ceil(t / c - 1e-9)
+    - ``planned``: every post that planned the product's stage-k set point (its stage-1 post,
+      for k = 3 its stage-2 post too) was sent before the first post carrying a measured
+      stage-k quality.  Until then a feedback controller has no stage-k residual and plans as
+      the no-feedback one, so these products deviate as much in both runs (the benchmark
+      checks it);
+    - ``applied``: the product's stage-k set point reached the plant (``lead_s`` before its
+      stage-k sample) before that first stage-k quality reached the service: not even a
+      controller that re-planned the products in the line the moment it arrived could have
+      changed them.
 
-    out = 0.0
-    for k, planned_at in ((2, "time_s_1"), (3, "time_s_2")):
-        first = cycle(min(r[f"time_s_{k}"] for r in o.products))
-        out = max([out] + [abs(r[f"dev{k}_um"]) for r in o.products
-                           if cycle(r[planned_at]) < first])
+    `posted`: the supervisor's posts in the order sent (:class:`PostedSample`); a post is sent
+    in the first supervisory cycle after its sample."""
+    stages = sorted(int(key[3:-3]) for key in (o.products[0] if o.products else ())
+                    if key.startswith("dev"))
+    first: dict[int, int] = {}
+    planned_at: dict[tuple[str, int], int] = {}
+    for i, ps in enumerate(posted):
+        if ps.quality:
+            first.setdefault(ps.stage, i)
+        for k in stages:
+            if k > ps.stage:
+                planned_at[(ps.product_id, k)] = i
+    out: dict[int, dict[str, dict[str, float]]] = {}
+    for k in stages:
+        f = first.get(k, len(posted))
+        arrived = (math.ceil(posted[f].time_s / cfg.cycle_s - 1e-9) * cfg.cycle_s
+                   if f < len(posted) else math.inf)
+        rows = [r for r in o.products if planned_at.get((r["product_id"], k), f) < f]
+        out[k] = {"planned": {r["product_id"]: r[f"dev{k}_um"] for r in rows},
+                  "applied": {r["product_id"]: r[f"dev{k}_um"] for r in rows
+                              if r[f"time_s_{k}"] - cfg.lead_s < arrived}}
     return out
+
+
+def _bound_fields(bound: dict[int, dict[str, dict[str, float]]]) -> dict:
+    """A row's summary of :func:`_learning_bound` (max |l_k − l1| over k, and the counts)."""
+    def worst(which: str) -> float:
+        return max((abs(d) for b in bound.values() for d in b[which].values()), default=0.0)
+
+    return {"before_feedback_max_dev_um": worst("planned"),
+            "before_feedback_products": {str(k): len(b["planned"]) for k, b in bound.items()},
+            "applied_before_feedback_max_dev_um": worst("applied"),
+            "applied_before_feedback_products": {str(k): len(b["applied"])
+                                                 for k, b in bound.items()}}
+
+
+def _agreement(nofb: dict, fb: dict) -> dict:
+    """How the feedback run's before-feedback products compare with the no-feedback run's
+    (the same products, the same deviations, where the bound holds)."""
+    diffs = [abs(fb[k]["planned"][pid] - nofb[k]["planned"][pid])
+             for k in fb for pid in fb[k]["planned"].keys() & nofb.get(k, {}).get("planned", {}).keys()]
+    return {"before_feedback_nofb_max_dev_um": _bound_fields(nofb)["before_feedback_max_dev_um"],
+            "before_feedback_same_products": all(
+                fb[k]["planned"].keys() == nofb.get(k, {}).get("planned", {}).keys() for k in fb),
+            "before_feedback_max_gap_um": max(diffs, default=0.0)}
 
 
 def _echo(post, p: R2RParams, scenario, n: int) -> list[tuple[str, float]]:
@@ -329,16 +379,23 @@ def _targets(rows: list[dict]) -> list[dict]:
 
 def _target(row: dict, scope: str, name: str, value: float, limit: float | None,
             met: bool, oracle: float | None = None) -> dict:
-    """One target's entry; ``lower_bound`` (whole trial): the products no per-stage feedback
-    reaches; ``oracle``: the physics oracle's figure (it knows the variant; same levers and
-    envelope); ``reachable`` false where either exceeds the limit."""
+    """One target's entry.  Over the whole trial, ``lower_bound``: the largest deviation of
+    the products no per-stage feedback reaches (:func:`_learning_bound`), the smaller of the
+    feedback and the no-feedback run's figures (they agree where the bound holds; both are
+    given); ``oracle``: the physics oracle's figure (it knows the variant; same levers and
+    envelope).  ``reachable`` false only where one of them itself exceeds the limit."""
     e = {"plant_variant": row["plant_variant"], "trial": row["trial"], "scope": scope,
          "target": name, "value": value, "met": met}
     if limit is not None:
         e["limit"] = limit
         reachable = True
         if scope == "trial":
-            e["lower_bound"] = row["before_feedback_max_dev_um"]
+            runs = {"feedback": row["before_feedback_max_dev_um"],
+                    "no_feedback": row["before_feedback_nofb_max_dev_um"]}
+            e["lower_bound"] = min(runs.values())
+            e["lower_bound_runs"] = runs
+            e["lower_bound_products_same"] = row["before_feedback_same_products"]
+            e["lower_bound_applied"] = row["applied_before_feedback_max_dev_um"]
             reachable = e["lower_bound"] <= limit
         if oracle is not None:
             e["oracle"] = oracle
@@ -379,10 +436,15 @@ def _markdown(doc: dict) -> str:
     for t in doc["targets"]:
         lim = f" (limit {t['limit']:.1f})" if "limit" in t else ""
         why = ""
+        if "lower_bound" in t:
+            r = t["lower_bound_runs"]
+            why += (f"; lower bound {t['lower_bound']:.2f} (products planned before the first "
+                    f"quality of their stage reached the service: {r['no_feedback']:.2f} "
+                    f"without feedback, {r['feedback']:.2f} with"
+                    f"{'' if t['lower_bound_products_same'] else ', not the same products'}; "
+                    f"set point already applied by then: {t['lower_bound_applied']:.2f})")
         if not t["met"] and t.get("lower_bound", 0.0) > t.get("limit", math.inf):
-            why += (f"; unreachable by per-stage feedback on this loop: the products planned "
-                    f"before any quality of that stage reached the service deviate "
-                    f"{t['lower_bound']:.1f} um")
+            why += "; unreachable by any per-stage feedback on this loop"
         if not t["met"] and t.get("oracle_reachable") is False:
             why += (f"; the physics oracle that knows the variant, with the same levers and "
                     f"envelope, misses it too ({t['oracle']:.1f} um)")

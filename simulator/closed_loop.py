@@ -47,6 +47,7 @@ __all__ = [
     "NoSupervisor",
     "OracleSupervisor",
     "PlannedSetpoint",
+    "PostedSample",
     "ServiceSupervisor",
     "Supervisor",
     "TrialOutcome",
@@ -85,6 +86,19 @@ class PlannedSetpoint:
     stage: int
     name: str
     value: float
+
+
+@dataclass(frozen=True)
+class PostedSample:
+    """One stage sample a :class:`ServiceSupervisor` posted (in the order posted)."""
+
+    product_id: str
+    """the plant's product id"""
+    stage: int
+    time_s: float
+    """when the sample was taken [s] (posted in the first supervisory cycle after it)"""
+    quality: bool
+    """whether the post carried the sample's measured qualities"""
 
 
 @dataclass
@@ -205,6 +219,8 @@ class ServiceSupervisor(Supervisor):
         self._run = ""
         self._latest: dict[int, dict[str, float]] = {}
         self._posted: dict[str, int] = {}
+        self.posted: list[PostedSample] = []
+        """every successful post of the current trial, in the order sent"""
 
     @classmethod
     def connect(cls, name: str, *, url: str | None = None, grpc: str | None = None,
@@ -226,6 +242,7 @@ class ServiceSupervisor(Supervisor):
         self._run = f"{int(time.time() * 1e3) % 10**10:010d}"
         self._posted.clear()
         self._latest.clear()
+        self.posted = []
 
     def observe(self, readings: list[dict[str, float]]) -> None:
         # what each stage's instruments read now: the downstream settings a gateway sends
@@ -260,6 +277,8 @@ class ServiceSupervisor(Supervisor):
             self.stats.request_ms.append((time.perf_counter() - t0) * 1e3)
             self.stats.posts += 1
             self._posted[s.product_id] = s.stage
+            self.posted.append(PostedSample(s.product_id, s.stage, s.time_s,
+                                            bool(self.send_quality and s.qualities)))
             self.stats.fallbacks += bool(ans.get("fallback"))
             if ans["solver"]["status"] != "none":
                 self.stats.solve_ms.append(float(ans["solver"]["solve_ms"]))

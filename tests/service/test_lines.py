@@ -215,3 +215,25 @@ def test_gain_settings_are_validated(bad):
 
     with pytest.raises(ValidationError):
         FeedbackConfig.model_validate(bad)
+
+
+def test_a_model_switch_resets_bias_gain_and_drift(tmp_path):
+    from types import SimpleNamespace
+
+    from koopline.service.line_control import LineControl
+    from koopline.service.metrics import ServiceMetrics
+
+    model = _two_lever_model()
+    lc = LineControl(OperatingPointRegistry(tmp_path), LineConfigFile.model_validate({"lines": {}}),
+                     ServiceMetrics(process=False))
+    for i in range(60):  # the plant answers the commands 20 % more strongly, plus a bias
+        phi = 5.0 * np.sin(i / 4.0)
+        lc.observe("a", model, 2, {"q2": 0.5 + 1.2 * phi}, {"q2": phi}, {"q2": 0.0})
+    (fb,) = lc.report("a", model).feedback
+    assert fb.samples == 60 and fb.gain == pytest.approx(0.2, abs=0.05) and fb.correction
+    switched = SimpleNamespace(**{**vars(model), "version": "m2"})
+    assert lc.report("a", switched).feedback == []
+    assert lc.monitor(switched).corrections("a", range(2, 4), FeedbackConfig(gate="always"),
+                                            DriftConfig()) == {}
+    # the old model's figures are not kept for a switch back either
+    assert lc.report("a", model).feedback == []
