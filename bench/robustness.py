@@ -85,24 +85,13 @@ def _line_config(lines_fb: list[str], lines_nofb: list[str]) -> dict:
     return {"lines": {**{lid: on for lid in lines_fb}, **{lid: off for lid in lines_nofb}}}
 
 
-class _Recorder:
-    """Wraps a post callable: keeps every answer's set points (envelope check) and the
-    line's drift state after the trial."""
-
-    def __init__(self, post):
-        self._post = post
-        self.setpoints: list[tuple[str, float]] = []
-
-    def __call__(self, stage: int, body: dict) -> dict:
-        ans = self._post(stage, body)
-        for cmds in ans.get("commands", {}).values():
-            for name, c in cmds.items():
-                self.setpoints.append((name, float(c["setpoint"])))
-        return ans
-
-
 def _excursion(setpoints, op: dict[str, float], max_delta: dict[str, float]) -> float:
     return max((abs(sp - op[n]) / max_delta[n] for n, sp in setpoints), default=0.0)
+
+
+def _answered(posted) -> list[tuple[str, float]]:
+    """(input, set point) of every answer of a supervisor's trial"""
+    return [(n, sp) for ps in posted for cmds in ps.commands.values() for n, sp in cmds.items()]
 
 
 def run_benchmark(out_dir: str | Path, *, store: str | Path, shipped: bool = True,
@@ -172,24 +161,27 @@ def run_benchmark(out_dir: str | Path, *, store: str | Path, shipped: bool = Tru
                         bounds = {}
                         for fb in (False, True):
                             lid = f"{'fb' if fb else 'nofb'}-{vname}-{t}"
-                            rec = _Recorder(post)
-                            sup = ServiceSupervisor("sdk", rec, line_id=lid)
+                            sup = ServiceSupervisor("sdk", post, line_id=lid)
                             o = run_trial(p, sc, sup, seed=TEST_SEED, trial=t - 1, config=cfg,
                                           duration_s=duration_s, variant=variant)
                             if sup.stats.errors:
                                 raise RuntimeError(f"{lid}: {sup.stats.errors} failed posts: "
                                                    f"{sup.stats.error_samples}")
-                            setpoints += rec.setpoints
+                            setpoints += _answered(sup.posted)
                             line = httpx.get(f"{svc.url}/lines/{lid}", headers=auth,
                                              timeout=30).json()
                             drift[lid] = line["drift"]["state"]
                             row = _row(t, vname, "sdk", fb, o)
                             bounds[fb] = _learning_bound(o, sup.posted, cfg)
                             row.update(_bound_fields(bounds[fb]))
+                            row["saturated_max_dev_um"] = _saturated(o, sup.posted, envelope)
+                            row["settled_saturated_max_dev_um"] = _saturated(
+                                o, sup.posted, envelope, LEARNING_S)
                             if fb:
                                 row.update(_agreement(bounds[False], bounds[True]))
                             row["drift_state"] = line["drift"]["state"]
-                            row["excursion_ratio"] = _excursion(rec.setpoints, op, max_delta)
+                            row["excursion_ratio"] = _excursion(_answered(sup.posted), op,
+                                                                max_delta)
                             results.append(row)
                             log.info("%s: max %.1f um (drift %s)", lid, row["max_dev_um"],
                                      row["drift_state"])
@@ -298,6 +290,28 @@ def _learning_bound(o, posted, cfg: ClosedLoopConfig) -> dict[int, dict[str, dic
     return out
 
 
+def _saturated(o, posted, envelope: dict[str, tuple[float, float]],
+               entered_after_s: float = 0.0) -> float:
+    """max |l_k − l1| [um] of the products (entered at or after `entered_after_s` [s]) whose
+    last answered stage-k set points all sat at the envelope's edge on the side that would
+    have reduced their deviation: a pitch grows with its span's tension, so a pitch too short
+    at the highest tension set point (too long at the lowest) is one no command of these
+    levers inside the envelope makes better (the chambers are left to the line)."""
+    last: dict[str, dict[int, dict[str, float]]] = {}
+    for ps in posted:
+        last.setdefault(ps.product_id, {}).update(ps.commands)
+
+    def at_edge(name: str, sp: float, dev: float) -> bool:
+        lo, hi = envelope[name]
+        tol = 1e-9 * (hi - lo)
+        return (dev < 0 and sp >= hi - tol) or (dev > 0 and sp <= lo + tol)
+
+    return max((abs(r[f"dev{k}_um"]) for r in o.products if r["time_s_1"] >= entered_after_s
+                for k, cmds in last.get(r["product_id"], {}).items()
+                if cmds and all(at_edge(n, sp, r[f"dev{k}_um"]) for n, sp in cmds.items())),
+               default=0.0)
+
+
 def _bound_fields(bound: dict[int, dict[str, dict[str, float]]]) -> dict:
     """A row's summary of :func:`_learning_bound` (max |l_k − l1| over k, and the counts)."""
     def worst(which: str) -> float:
@@ -349,8 +363,8 @@ def _echo(post, p: R2RParams, scenario, n: int) -> list[tuple[str, float]]:
 
 def _targets(rows: list[dict]) -> list[dict]:
     """The benchmark's targets per (variant, trial): met or not, with the figures; each over
-    the whole trial (``scope`` trial, with ``lower_bound``: what no controller of this loop
-    can beat, and ``reachable``) and over the settled products (``scope`` settled)."""
+    the whole trial (``scope`` trial, with ``lower_bound``) and over the settled products
+    (``scope`` settled); where measured, what shows a limit out of reach (see :func:`_target`)."""
     by = {(r["plant_variant"], r["trial"], r["controller"], r["feedback"]): r for r in rows}
     out = []
     for (v, t, c, fb), row in sorted(by.items()):
@@ -366,42 +380,48 @@ def _targets(rows: list[dict]) -> list[dict]:
                                    dev - own[key] <= 0.5))
                 continue
             orc = oracle[key] if oracle else None
+            limits = []
             if nominal is not None:
-                lim = 1.5 * nominal[key]
-                out.append(_target(row, scope, "<= 1.5 x nominal plant without feedback", dev,
-                                   lim, dev <= lim, orc))
+                limits.append(("<= 1.5 x nominal plant without feedback", 1.5 * nominal[key]))
             if own[key] > 15.0:
-                lim = 0.5 * own[key]
-                out.append(_target(row, scope, "<= 0.5 x own no-feedback", dev, lim, dev <= lim,
-                                   orc))
+                limits.append(("<= 0.5 x own no-feedback", 0.5 * own[key]))
+            out += [_target(row, scope, name, dev, lim, dev <= lim, orc) for name, lim in limits]
     return out
 
 
 def _target(row: dict, scope: str, name: str, value: float, limit: float | None,
             met: bool, oracle: float | None = None) -> dict:
-    """One target's entry.  Over the whole trial, ``lower_bound``: the largest deviation of
-    the products no per-stage feedback reaches (:func:`_learning_bound`), the smaller of the
-    feedback and the no-feedback run's figures (they agree where the bound holds; both are
-    given); ``oracle``: the physics oracle's figure (it knows the variant; same levers and
-    envelope).  ``reachable`` false only where one of them itself exceeds the limit."""
+    """One target's entry, with what the runs measured of its reach:
+
+    - ``lower_bound`` (whole trial): the largest deviation of the products no per-stage
+      feedback reaches (:func:`_learning_bound`), the smaller of the feedback and the
+      no-feedback run's figures (both given: they agree where the bound holds);
+    - ``saturated``: the largest deviation of the products whose tension set points sat at the
+      envelope's edge on the side that would have helped (:func:`_saturated`, in the feedback
+      run): no command of these levers inside the envelope does better for them;
+    - ``oracle``: the physics oracle's figure (it knows the variant; same levers and envelope).
+
+    ``reachable`` false only where one of these itself exceeds the limit."""
     e = {"plant_variant": row["plant_variant"], "trial": row["trial"], "scope": scope,
          "target": name, "value": value, "met": met}
-    if limit is not None:
-        e["limit"] = limit
-        reachable = True
-        if scope == "trial":
-            runs = {"feedback": row["before_feedback_max_dev_um"],
-                    "no_feedback": row["before_feedback_nofb_max_dev_um"]}
-            e["lower_bound"] = min(runs.values())
-            e["lower_bound_runs"] = runs
-            e["lower_bound_products_same"] = row["before_feedback_same_products"]
-            e["lower_bound_applied"] = row["applied_before_feedback_max_dev_um"]
-            reachable = e["lower_bound"] <= limit
-        if oracle is not None:
-            e["oracle"] = oracle
-            e["oracle_reachable"] = oracle <= limit
-        if scope == "trial" or oracle is not None:
-            e["reachable"] = reachable and e.get("oracle_reachable", True)
+    if limit is None:
+        return e
+    e["limit"] = limit
+    if scope == "trial":
+        runs = {"feedback": row["before_feedback_max_dev_um"],
+                "no_feedback": row["before_feedback_nofb_max_dev_um"]}
+        e["lower_bound"] = min(runs.values())
+        e["lower_bound_runs"] = runs
+        e["lower_bound_products_same"] = row["before_feedback_same_products"]
+        e["lower_bound_gap_um"] = row["before_feedback_max_gap_um"]
+        e["lower_bound_applied"] = row["applied_before_feedback_max_dev_um"]
+    e["saturated"] = row["settled_saturated_max_dev_um" if scope == "settled"
+                         else "saturated_max_dev_um"]
+    if oracle is not None:
+        e["oracle"] = oracle
+        e["oracle_reachable"] = oracle <= limit
+    e["reachable"] = (e.get("lower_bound", 0.0) <= limit and e["saturated"] <= limit
+                      and e.get("oracle_reachable", True))
     return e
 
 
@@ -410,25 +430,32 @@ def _markdown(doc: dict) -> str:
              f"{doc['timestamp']}, {doc['machine'].get('cpu_model', '')}; bundle "
              f"{doc['model_version']}; test trials of {doc['duration_s']:g} s; scored on "
              f"{doc['scored_on']}.", "",
+             *([] if doc["complete"] else ["**Partial**: the run has not finished (no echo "
+                                            "gateway yet).", ""]),
              "| variant | trial | none | sdk | sdk + feedback | settled: sdk | settled: sdk + "
-             "feedback | drift (fb) | oracle (variant physics) | settled: oracle |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "feedback | drift (fb) | oracle (variant physics) | settled: oracle | lower bound: "
+             "sdk / sdk + feedback |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     by = {(r["plant_variant"], r["trial"], r["controller"], r["feedback"]): r for r in doc["trials"]}
     for v in doc["variants"]:
         for t in sorted({r["trial"] for r in doc["trials"]}):
             def f(c, fb, pre="", v=v, t=t):
                 r = by.get((v, t, c, fb))
                 return f"{r[pre + 'max_dev_um']:.1f} / {r[pre + 'rms_dev_um']:.1f}" if r else "-"
-            d = by.get((v, t, "sdk", True), {}).get("drift_state", "-")
+            fbr = by.get((v, t, "sdk", True), {})
+            lb = (f"{fbr['before_feedback_nofb_max_dev_um']:.1f} / "
+                  f"{fbr['before_feedback_max_dev_um']:.1f}" if fbr else "-")
             lines.append(f"| {v} | {t} | {f('none', False)} | {f('sdk', False)} | "
                          f"{f('sdk', True)} | {f('sdk', False, 'settled_')} | "
-                         f"{f('sdk', True, 'settled_')} | {d} | {f('oracle', False)} | "
-                         f"{f('oracle', False, 'settled_')} |")
+                         f"{f('sdk', True, 'settled_')} | {fbr.get('drift_state', '-')} | "
+                         f"{f('oracle', False)} | {f('oracle', False, 'settled_')} | {lb} |")
     e = doc["envelope"]
     lines += ["", "max / RMS of the larger of l2−l1, l3−l1 [µm]; settled: the products that "
               f"entered the line after the learning window ({doc['learning_s']:g} s); oracle: "
               "the plant's physics with the variant's parameters, tension set points inside "
-              "the same envelope (chambers left to the line), no service.", "",
+              "the same envelope (chambers left to the line), no service; lower bound: max "
+              "|l_k − l1| of the products whose stage-k set point was planned before the first "
+              "measured stage-k quality reached the service, in each run.", "",
               f"Envelope: echo gateway {e['products']} products; largest |set point − "
               f"operating point| / max_delta over {e['answers_checked']} set points: "
               f"{e['max_excursion_ratio']:.3f} (echo alone {e['echo_max_excursion_ratio']:.3f}).",
@@ -445,6 +472,10 @@ def _markdown(doc: dict) -> str:
                     f"set point already applied by then: {t['lower_bound_applied']:.2f})")
         if not t["met"] and t.get("lower_bound", 0.0) > t.get("limit", math.inf):
             why += "; unreachable by any per-stage feedback on this loop"
+        if not t["met"] and t.get("saturated", 0.0) > t.get("limit", math.inf):
+            why += (f"; products whose tension set point sat at the envelope's edge on the side "
+                    f"that would have helped deviate {t['saturated']:.1f} um: no command "
+                    f"inside the envelope does better for them")
         if not t["met"] and t.get("oracle_reachable") is False:
             why += (f"; the physics oracle that knows the variant, with the same levers and "
                     f"envelope, misses it too ({t['oracle']:.1f} um)")

@@ -99,6 +99,8 @@ class PostedSample:
     """when the sample was taken [s] (posted in the first supervisory cycle after it)"""
     quality: bool
     """whether the post carried the sample's measured qualities"""
+    commands: dict[int, dict[str, float]] = field(default_factory=dict)
+    """the answer's set points: downstream stage -> controllable input -> set point"""
 
 
 @dataclass
@@ -277,14 +279,16 @@ class ServiceSupervisor(Supervisor):
             self.stats.request_ms.append((time.perf_counter() - t0) * 1e3)
             self.stats.posts += 1
             self._posted[s.product_id] = s.stage
-            self.posted.append(PostedSample(s.product_id, s.stage, s.time_s,
-                                            bool(self.send_quality and s.qualities)))
             self.stats.fallbacks += bool(ans.get("fallback"))
             if ans["solver"]["status"] != "none":
                 self.stats.solve_ms.append(float(ans["solver"]["solve_ms"]))
+            answered: dict[int, dict[str, float]] = {}
             for stage, cmds in ans.get("commands", {}).items():
                 for name, c in cmds.items():
+                    answered.setdefault(int(stage), {})[name] = float(c["setpoint"])
                     out.append(PlannedSetpoint(s.product_id, int(stage), name, float(c["setpoint"])))
+            self.posted.append(PostedSample(s.product_id, s.stage, s.time_s,
+                                            bool(self.send_quality and s.qualities), answered))
         return out
 
 

@@ -6,7 +6,13 @@ from __future__ import annotations
 from types import SimpleNamespace
 
 import pytest
-from koopline.bench.robustness import _agreement, _bound_fields, _learning_bound, _target
+from koopline.bench.robustness import (
+    _agreement,
+    _bound_fields,
+    _learning_bound,
+    _saturated,
+    _target,
+)
 from koopline.simulator.closed_loop import ClosedLoopConfig, PostedSample
 
 
@@ -59,7 +65,27 @@ def test_a_target_is_unreachable_only_where_its_lower_bound_exceeds_the_limit(
         nofb, fb, limit, reachable):
     row = {"plant_variant": "v", "trial": 1, "before_feedback_max_dev_um": fb,
            "before_feedback_nofb_max_dev_um": nofb, "before_feedback_same_products": True,
-           "applied_before_feedback_max_dev_um": 1.0}
+           "before_feedback_max_gap_um": 0.0, "applied_before_feedback_max_dev_um": 1.0,
+           "saturated_max_dev_um": 0.0, "settled_saturated_max_dev_um": 25.0}
     e = _target(row, "trial", "t", 30.0, limit, False)
     assert e["lower_bound"] == min(nofb, fb) and e["reachable"] is reachable and not e["met"]
     assert _target(row, "trial", "t", 5.0, limit, True)["met"]  # a target met shows as met
+    # settled: the saturated products and the oracle each may show a limit out of reach
+    assert _target(row, "settled", "t", 30.0, limit, False)["reachable"] is False
+    ok = {**row, "settled_saturated_max_dev_um": 5.0}
+    assert _target(ok, "settled", "t", 30.0, limit, False, oracle=10.0)["reachable"] is True
+    assert _target(ok, "settled", "t", 30.0, limit, False, oracle=21.0)["reachable"] is False
+
+
+def test_saturated_products_are_those_the_envelope_edge_could_not_help():
+    env = {"t2_sp": (10.0, 84.0), "t3_sp": (10.0, 84.0)}
+    posted = [PostedSample("A", 1, 1.0, True, {2: {"t2_sp": 84.0}, 3: {"t3_sp": 50.0}}),
+              PostedSample("A", 2, 11.0, True, {3: {"t3_sp": 84.0}}),  # re-planned: at the edge
+              PostedSample("B", 1, 10.5, True, {2: {"t2_sp": 84.0}, 3: {"t3_sp": 84.0}}),
+              PostedSample("C", 1, 12.0, True, {2: {"t2_sp": 10.0}, 3: {"t3_sp": 10.0}})]
+    # A: stage 2 too short at the highest tension; stage 3 too long there (less would help).
+    # B: stage 2 too long at the highest, stage 3 too short there.  C: too long at the lowest
+    o = SimpleNamespace(products=PRODUCTS)
+    assert _saturated(o, posted, env) == 30.0  # A's stage 2; its stage 3 is too long
+    assert _saturated(o, posted, env, entered_after_s=5.0) == 25.0  # B's stage 3 (and C)
+    assert _saturated(o, posted, env, entered_after_s=11.0) == 5.0  # C's stage 2
