@@ -15,17 +15,17 @@ measured quality needs at the least on this loop: one cycle before the first mea
 qualities reach the service, one in which the products posted are planned with the
 correction, and the time those products take to pass the line.
 
-The lower bound over the whole trial is measured, not assumed: from the order of the
-supervisor's own posts, the products whose stage-k set point was planned (at every post that
-planned it) before the first post carrying a measured stage-k quality (``planned``, see
-:func:`_learning_bound`).  Until that quality arrives a per-stage feedback has no residual and
-plans as the no-feedback controller, so those products deviate alike in the feedback and the
-no-feedback run; both runs' figures are recorded, with whether they are the same products and
-the largest gap between their deviations.  The smaller of the two is the target's
-``lower_bound``, and a target is called unreachable (``reachable`` false) only where that
-bound itself exceeds its limit.  ``lower_bound_applied``: of those, the products whose set
-point had already reached the plant when that first quality reached the service (not even
-re-planning the products in the line the moment it arrived would have changed them).
+The lower bound over the whole trial is measured, not assumed (:func:`_learning_bound`):
+from the supervisor's own posts, the time the first answer planned after the first measured
+quality (of stage 2 or later) reached the plant; the products sampled before it met a plant
+driven only by commands planned without any such quality, the same in the feedback and the
+no-feedback run.  Both runs' figures are recorded, with whether they are the same products
+and the largest gap between their deviations; the bound is used (``lower_bound_holds``) only
+where they agree, and a target is called unreachable (``reachable`` false) only where the
+bound itself exceeds its limit.  The per-stage sets (products whose stage-k set point was
+planned before the first stage-k quality) are recorded too: they do not agree between the
+runs, since a later product's span-2 tension step reaches the span-3 pitch of the product
+ahead of it.
 
 On the variants whose physics differ (the web's thermal expansion, its thickness) a
 physics oracle runs too (``controller`` ``oracle``, ``feedback`` false): the plant's own
@@ -252,42 +252,56 @@ def _learning_max(o) -> float:
                 if r["time_s_1"] < LEARNING_S), default=0.0)
 
 
-def _learning_bound(o, posted, cfg: ClosedLoopConfig) -> dict[int, dict[str, dict[str, float]]]:
-    """Per stage k (2, 3), the products of one run no per-stage feedback from measured
-    quality can reach, with their l_k − l1 [um]:
+def _learning_bound(o, posted, cfg: ClosedLoopConfig) -> dict:
+    """The products of one run that no feedback from measured quality can have changed, per
+    stage k (2, 3) with their l_k − l1 [um], from the supervisor's own posts (`posted`, in the
+    order sent; a post goes out in the first supervisory cycle after its sample):
 
-    - ``planned``: every post that planned the product's stage-k set point (its stage-1 post,
-      for k = 3 its stage-2 post too) was sent before the first post carrying a measured
-      stage-k quality.  Until then a feedback controller has no stage-k residual and plans as
-      the no-feedback one, so these products deviate as much in both runs (the benchmark
-      checks it);
-    - ``applied``: the product's stage-k set point reached the plant (``lead_s`` before its
-      stage-k sample) before that first stage-k quality reached the service: not even a
-      controller that re-planned the products in the line the moment it arrived could have
-      changed them.
-
-    `posted`: the supervisor's posts in the order sent (:class:`PostedSample`); a post is sent
-    in the first supervisory cycle after its sample."""
+    - ``unchanged``: sampled at stage k before any set point answered at or after the first
+      post carrying a measured quality of stage 2 or later reached the plant (``lead_s``
+      before its product's sample, or when answered if later).  Until then the plant met
+      only commands planned with no measured quality of a stage a feedback could correct (a
+      stage-1 quality is the products' own tracked target, alike in every run), so its
+      trajectory, and these products, are the same in a run with feedback and one without
+      (the benchmark compares the two).  The lower bound of any feedback on this loop;
+    - ``before_quality``: sampled before that first measured quality even reached the
+      service: no controller could have changed them, whenever it re-planned;
+    - ``per_stage``: the products whose stage-k set point was planned, at every post that
+      planned it, before the first post carrying a stage-k quality.  A per-stage feedback
+      plans them as the no-feedback controller does, but not the products around them: a
+      later product's span-2 tension step reaches the span-3 pitch of the product just
+      ahead, so these are not the same in both runs (the gap is recorded) and not a bound."""
     stages = sorted(int(key[3:-3]) for key in (o.products[0] if o.products else ())
                     if key.startswith("dev"))
-    first: dict[int, int] = {}
+    due = {(r["product_id"], k): r[f"time_s_{k}"] - cfg.lead_s for r in o.products for k in stages}
+
+    def sent_at(ps) -> float:
+        return math.ceil(ps.time_s / cfg.cycle_s - 1e-9) * cfg.cycle_s
+
+    first = next((i for i, ps in enumerate(posted) if ps.quality and ps.stage >= 2), len(posted))
+    quality_s = sent_at(posted[first]) if first < len(posted) else math.inf
+    changed_s = min((max(due.get((ps.product_id, k), math.inf), sent_at(ps))
+                     for ps in posted[first:] for k in ps.commands), default=math.inf)
+    first_k: dict[int, int] = {}
     planned_at: dict[tuple[str, int], int] = {}
     for i, ps in enumerate(posted):
         if ps.quality:
-            first.setdefault(ps.stage, i)
+            first_k.setdefault(ps.stage, i)
         for k in stages:
             if k > ps.stage:
                 planned_at[(ps.product_id, k)] = i
-    out: dict[int, dict[str, dict[str, float]]] = {}
-    for k in stages:
-        f = first.get(k, len(posted))
-        arrived = (math.ceil(posted[f].time_s / cfg.cycle_s - 1e-9) * cfg.cycle_s
-                   if f < len(posted) else math.inf)
-        rows = [r for r in o.products if planned_at.get((r["product_id"], k), f) < f]
-        out[k] = {"planned": {r["product_id"]: r[f"dev{k}_um"] for r in rows},
-                  "applied": {r["product_id"]: r[f"dev{k}_um"] for r in rows
-                              if r[f"time_s_{k}"] - cfg.lead_s < arrived}}
-    return out
+
+    def devs(k: int, keep) -> dict[str, float]:
+        return {r["product_id"]: r[f"dev{k}_um"] for r in o.products if keep(r)}
+
+    return {
+        "first_quality_s": quality_s, "first_changed_s": changed_s,
+        "unchanged": {k: devs(k, lambda r, k=k: r[f"time_s_{k}"] < changed_s) for k in stages},
+        "before_quality": {k: devs(k, lambda r, k=k: r[f"time_s_{k}"] < quality_s)
+                           for k in stages},
+        "per_stage": {k: devs(k, lambda r, k=k: planned_at.get((r["product_id"], k), math.inf)
+                              < first_k.get(k, len(posted))) for k in stages},
+    }
 
 
 def _saturated(o, posted, envelope: dict[str, tuple[float, float]],
@@ -312,27 +326,35 @@ def _saturated(o, posted, envelope: dict[str, tuple[float, float]],
                default=0.0)
 
 
-def _bound_fields(bound: dict[int, dict[str, dict[str, float]]]) -> dict:
-    """A row's summary of :func:`_learning_bound` (max |l_k − l1| over k, and the counts)."""
-    def worst(which: str) -> float:
-        return max((abs(d) for b in bound.values() for d in b[which].values()), default=0.0)
+def _worst(by_stage: dict[int, dict[str, float]]) -> float:
+    return max((abs(d) for devs in by_stage.values() for d in devs.values()), default=0.0)
 
-    return {"before_feedback_max_dev_um": worst("planned"),
-            "before_feedback_products": {str(k): len(b["planned"]) for k, b in bound.items()},
-            "applied_before_feedback_max_dev_um": worst("applied"),
-            "applied_before_feedback_products": {str(k): len(b["applied"])
-                                                 for k, b in bound.items()}}
+
+def _bound_fields(bound: dict) -> dict:
+    """A row's summary of :func:`_learning_bound` (max |l_k − l1| over k, and the counts)."""
+    return {"before_feedback_max_dev_um": _worst(bound["unchanged"]),
+            "before_feedback_products": {str(k): len(v) for k, v in bound["unchanged"].items()},
+            "before_quality_max_dev_um": _worst(bound["before_quality"]),
+            "per_stage_before_feedback_max_dev_um": _worst(bound["per_stage"]),
+            "first_quality_s": bound["first_quality_s"],
+            "first_feedback_command_s": bound["first_changed_s"]}
+
+
+def _gap(a: dict[int, dict[str, float]], b: dict[int, dict[str, float]]) -> float:
+    return max((abs(b[k][pid] - a[k][pid]) for k in b for pid in b[k].keys() & a.get(k, {}).keys()),
+               default=0.0)
 
 
 def _agreement(nofb: dict, fb: dict) -> dict:
-    """How the feedback run's before-feedback products compare with the no-feedback run's
-    (the same products, the same deviations, where the bound holds)."""
-    diffs = [abs(fb[k]["planned"][pid] - nofb[k]["planned"][pid])
-             for k in fb for pid in fb[k]["planned"].keys() & nofb.get(k, {}).get("planned", {}).keys()]
-    return {"before_feedback_nofb_max_dev_um": _bound_fields(nofb)["before_feedback_max_dev_um"],
+    """How the feedback run's bound compares with the no-feedback run's: the same products,
+    the same deviations (and, for the record, the per-stage sets' gap)."""
+    return {"before_feedback_nofb_max_dev_um": _worst(nofb["unchanged"]),
             "before_feedback_same_products": all(
-                fb[k]["planned"].keys() == nofb.get(k, {}).get("planned", {}).keys() for k in fb),
-            "before_feedback_max_gap_um": max(diffs, default=0.0)}
+                fb["unchanged"][k].keys() == nofb["unchanged"].get(k, {}).keys()
+                for k in fb["unchanged"]),
+            "before_feedback_max_gap_um": _gap(nofb["unchanged"], fb["unchanged"]),
+            "per_stage_nofb_max_dev_um": _worst(nofb["per_stage"]),
+            "per_stage_max_gap_um": _gap(nofb["per_stage"], fb["per_stage"])}
 
 
 def _echo(post, p: R2RParams, scenario, n: int) -> list[tuple[str, float]]:
@@ -393,9 +415,12 @@ def _target(row: dict, scope: str, name: str, value: float, limit: float | None,
             met: bool, oracle: float | None = None) -> dict:
     """One target's entry, with what the runs measured of its reach:
 
-    - ``lower_bound`` (whole trial): the largest deviation of the products no per-stage
-      feedback reaches (:func:`_learning_bound`), the smaller of the feedback and the
-      no-feedback run's figures (both given: they agree where the bound holds);
+    - ``lower_bound`` (whole trial): the largest deviation of the products no feedback on
+      this loop can have changed (:func:`_learning_bound`, ``unchanged``), in the feedback and
+      the no-feedback run (both given; ``lower_bound_holds`` only where they are the same
+      products with the same deviations, else the bound is not used); ``before_quality``:
+      those sampled before any measured quality reached the service (no controller reaches
+      them); ``per_stage``: the per-stage sets, for the record (not a bound, see there);
     - ``saturated``: the largest deviation of the products whose tension set points sat at the
       envelope's edge on the side that would have helped (:func:`_saturated`, in the feedback
       run): no command of these levers inside the envelope does better for them;
@@ -414,14 +439,19 @@ def _target(row: dict, scope: str, name: str, value: float, limit: float | None,
         e["lower_bound_runs"] = runs
         e["lower_bound_products_same"] = row["before_feedback_same_products"]
         e["lower_bound_gap_um"] = row["before_feedback_max_gap_um"]
-        e["lower_bound_applied"] = row["applied_before_feedback_max_dev_um"]
+        e["lower_bound_holds"] = (row["before_feedback_same_products"]
+                                  and row["before_feedback_max_gap_um"] <= 1e-6)
+        e["before_quality"] = row["before_quality_max_dev_um"]
+        e["per_stage"] = {"no_feedback": row["per_stage_nofb_max_dev_um"],
+                          "feedback": row["per_stage_before_feedback_max_dev_um"],
+                          "gap_um": row["per_stage_max_gap_um"]}
     e["saturated"] = row["settled_saturated_max_dev_um" if scope == "settled"
                          else "saturated_max_dev_um"]
     if oracle is not None:
         e["oracle"] = oracle
         e["oracle_reachable"] = oracle <= limit
-    e["reachable"] = (e.get("lower_bound", 0.0) <= limit and e["saturated"] <= limit
-                      and e.get("oracle_reachable", True))
+    bound = e["lower_bound"] if e.get("lower_bound_holds") else 0.0
+    e["reachable"] = bound <= limit and e["saturated"] <= limit and e.get("oracle_reachable", True)
     return e
 
 
@@ -465,13 +495,14 @@ def _markdown(doc: dict) -> str:
         why = ""
         if "lower_bound" in t:
             r = t["lower_bound_runs"]
-            why += (f"; lower bound {t['lower_bound']:.2f} (products planned before the first "
-                    f"quality of their stage reached the service: {r['no_feedback']:.2f} "
-                    f"without feedback, {r['feedback']:.2f} with"
-                    f"{'' if t['lower_bound_products_same'] else ', not the same products'}; "
-                    f"set point already applied by then: {t['lower_bound_applied']:.2f})")
-        if not t["met"] and t.get("lower_bound", 0.0) > t.get("limit", math.inf):
-            why += "; unreachable by any per-stage feedback on this loop"
+            why += (f"; lower bound {t['lower_bound']:.2f} (products sampled before any answer "
+                    f"planned with a measured quality reached the plant: {r['no_feedback']:.2f} "
+                    f"without feedback, {r['feedback']:.2f} with, "
+                    f"{'the same products, gap' if t['lower_bound_products_same'] else 'NOT the same products, gap'} "
+                    f"{t['lower_bound_gap_um']:.2g}; sampled before any measured quality reached "
+                    f"the service: {t['before_quality']:.2f})")
+        if not t["met"] and t.get("lower_bound_holds") and t["lower_bound"] > t["limit"]:
+            why += "; unreachable by any feedback on this loop"
         if not t["met"] and t.get("saturated", 0.0) > t.get("limit", math.inf):
             why += (f"; products whose tension set point sat at the envelope's edge on the side "
                     f"that would have helped deviate {t['saturated']:.1f} um: no command "

@@ -1,5 +1,5 @@
-"""The robustness benchmark's lower bound over the whole trial: the products no per-stage
-feedback reaches, found from the order of the supervisor's own posts."""
+"""The robustness benchmark's measured reach: the products no feedback can have changed
+(from the supervisor's own posts), the saturated ones, and when a target is unreachable."""
 
 from __future__ import annotations
 
@@ -21,32 +21,36 @@ def _product(pid, t1, dev2, dev3):
             "dev2_um": dev2, "dev3_um": dev3}
 
 
-# A enters at 1 s, B at 10.5 s, C at 12 s; a post goes in the first 10 s cycle after its sample
+# A enters at 1 s, B at 10.5 s, C at 12 s; a post goes in the first 10 s cycle after its
+# sample; a set point reaches the plant 0.5 s before its product's sample at that stage
 PRODUCTS = [_product("A", 1.0, -30.0, 40.0), _product("B", 10.5, 20.0, -25.0),
             _product("C", 12.0, 5.0, 3.0)]
-POSTED = [PostedSample("A", 1, 1.0, True),  # cycle 10
-          PostedSample("B", 1, 10.5, True),  # cycle 20, before the first stage-2 quality
-          PostedSample("A", 2, 11.0, True),  # the first stage-2 quality
-          PostedSample("C", 1, 12.0, True),  # planned with it
-          PostedSample("B", 2, 20.5, True),  # cycle 30, before the first stage-3 quality
-          PostedSample("A", 3, 21.0, True),
-          PostedSample("C", 2, 22.0, True)]
+BOTH = {2: {"t2_sp": 30.0}, 3: {"t3_sp": 30.0}}
+POSTED = [PostedSample("A", 1, 1.0, True, BOTH),  # cycle 10
+          PostedSample("B", 1, 10.5, True, BOTH),  # cycle 20, before the first stage-2 quality
+          PostedSample("A", 2, 11.0, True, {3: {"t3_sp": 30.0}}),  # the first one: its answer
+          # reaches the plant at 20.5 s, the first planned with a measured quality
+          PostedSample("C", 1, 12.0, True, BOTH),
+          PostedSample("B", 2, 20.5, True, {3: {"t3_sp": 30.0}}),  # cycle 30, before the first
+          PostedSample("A", 3, 21.0, True),  # stage-3 quality
+          PostedSample("C", 2, 22.0, True, {3: {"t3_sp": 30.0}})]
 
 
-def test_the_bound_holds_the_products_planned_before_their_stages_first_quality():
+def test_the_bound_holds_the_products_the_plant_met_before_any_feedback_could_act():
     b = _learning_bound(SimpleNamespace(products=PRODUCTS), POSTED, ClosedLoopConfig())
-    assert b[2]["planned"] == {"A": -30.0, "B": 20.0}
-    assert b[3]["planned"] == {"A": 40.0, "B": -25.0}
-    # B's stage-2 set point reached the plant at 20.0 s, as the first stage-2 quality reached
-    # the service: a controller that re-planned the line's products then could still move it
-    assert b[2]["applied"] == {"A": -30.0} and b[3]["applied"] == {"A": 40.0}
+    assert b["first_quality_s"] == 20.0 and b["first_changed_s"] == 20.5
+    # sampled before 20.5 s: A at stage 2 only (B's stage-2 sample is at 20.5)
+    assert b["unchanged"] == {2: {"A": -30.0}, 3: {}}
+    assert b["before_quality"] == {2: {"A": -30.0}, 3: {}}
+    # per stage: planned before the first quality of that stage (not a bound: see the doc)
+    assert b["per_stage"] == {2: {"A": -30.0, "B": 20.0}, 3: {"A": 40.0, "B": -25.0}}
     f = _bound_fields(b)
-    assert f["before_feedback_max_dev_um"] == 40.0 and f["before_feedback_products"] == {"2": 2, "3": 2}
-    assert f["applied_before_feedback_max_dev_um"] == 40.0
-    # posts without qualities teach nothing: every product is planned before any quality
-    blind = [PostedSample(p.product_id, p.stage, p.time_s, False) for p in POSTED]
-    assert len(_learning_bound(SimpleNamespace(products=PRODUCTS), blind,
-                               ClosedLoopConfig())[2]["planned"]) == 3
+    assert f["before_feedback_max_dev_um"] == 30.0 and f["before_feedback_products"] == {"2": 1, "3": 0}
+    assert f["per_stage_before_feedback_max_dev_um"] == 40.0
+    # posts without qualities teach nothing: the whole run is unchanged
+    blind = [PostedSample(p.product_id, p.stage, p.time_s, False, p.commands) for p in POSTED]
+    b = _learning_bound(SimpleNamespace(products=PRODUCTS), blind, ClosedLoopConfig())
+    assert b["first_changed_s"] == float("inf") and len(b["unchanged"][3]) == 3
 
 
 def test_the_two_runs_are_compared_product_by_product():
@@ -54,21 +58,26 @@ def test_the_two_runs_are_compared_product_by_product():
     moved = [{**r, "dev3_um": r["dev3_um"] + 0.25} for r in PRODUCTS]
     fb = _learning_bound(SimpleNamespace(products=moved), POSTED, ClosedLoopConfig())
     a = _agreement(nofb, fb)
-    assert a["before_feedback_same_products"] and a["before_feedback_max_gap_um"] == pytest.approx(0.25)
-    assert a["before_feedback_nofb_max_dev_um"] == 40.0
+    assert a["before_feedback_same_products"] and a["before_feedback_max_gap_um"] == 0.0
+    assert a["per_stage_max_gap_um"] == pytest.approx(0.25)
+    assert a["before_feedback_nofb_max_dev_um"] == 30.0
 
 
 @pytest.mark.parametrize(("nofb", "fb", "limit", "reachable"),
-                         [(40.0, 40.1, 20.0, False), (40.0, 10.0, 20.0, True),
-                          (15.0, 15.0, 20.0, True)])
+                         [(40.0, 40.0, 20.0, False), (15.0, 15.0, 20.0, True)])
 def test_a_target_is_unreachable_only_where_its_lower_bound_exceeds_the_limit(
         nofb, fb, limit, reachable):
     row = {"plant_variant": "v", "trial": 1, "before_feedback_max_dev_um": fb,
            "before_feedback_nofb_max_dev_um": nofb, "before_feedback_same_products": True,
-           "before_feedback_max_gap_um": 0.0, "applied_before_feedback_max_dev_um": 1.0,
+           "before_feedback_max_gap_um": 0.0, "before_quality_max_dev_um": 1.0,
+           "per_stage_before_feedback_max_dev_um": 1.0, "per_stage_nofb_max_dev_um": 1.0,
+           "per_stage_max_gap_um": 0.0,
            "saturated_max_dev_um": 0.0, "settled_saturated_max_dev_um": 25.0}
     e = _target(row, "trial", "t", 30.0, limit, False)
     assert e["lower_bound"] == min(nofb, fb) and e["reachable"] is reachable and not e["met"]
+    # where the two runs disagree the bound is not used
+    off = _target({**row, "before_feedback_max_gap_um": 0.1}, "trial", "t", 30.0, limit, False)
+    assert not off["lower_bound_holds"] and off["reachable"]
     assert _target(row, "trial", "t", 5.0, limit, True)["met"]  # a target met shows as met
     # settled: the saturated products and the oracle each may show a limit out of reach
     assert _target(row, "settled", "t", 30.0, limit, False)["reachable"] is False
