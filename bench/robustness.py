@@ -484,8 +484,9 @@ def _markdown(doc: dict) -> str:
               f"entered the line after the learning window ({doc['learning_s']:g} s); oracle: "
               "the plant's physics with the variant's parameters, tension set points inside "
               "the same envelope (chambers left to the line), no service; lower bound: max "
-              "|l_k − l1| of the products whose stage-k set point was planned before the first "
-              "measured stage-k quality reached the service, in each run.", "",
+              "|l_k − l1| of the products sampled before the first answer planned with a "
+              "measured quality reached the plant, in each run (what no feedback on this loop "
+              "can change).", "",
               f"Envelope: echo gateway {e['products']} products; largest |set point − "
               f"operating point| / max_delta over {e['answers_checked']} set points: "
               f"{e['max_excursion_ratio']:.3f} (echo alone {e['echo_max_excursion_ratio']:.3f}).",
