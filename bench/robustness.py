@@ -426,7 +426,9 @@ def _target(row: dict, scope: str, name: str, value: float, limit: float | None,
       run): no command of these levers inside the envelope does better for them;
     - ``oracle``: the physics oracle's figure (it knows the variant; same levers and envelope).
 
-    ``reachable`` false only where one of these itself exceeds the limit."""
+    ``reachable`` false only where the target is missed and one of these itself exceeds the
+    limit.  The oracle is not a strict bound (its steady-state inverse can lose to the service,
+    e.g. on the thin web's trial 3): the lower bound and the saturated products are."""
     e = {"plant_variant": row["plant_variant"], "trial": row["trial"], "scope": scope,
          "target": name, "value": value, "met": met}
     if limit is None:
@@ -451,7 +453,8 @@ def _target(row: dict, scope: str, name: str, value: float, limit: float | None,
         e["oracle"] = oracle
         e["oracle_reachable"] = oracle <= limit
     bound = e["lower_bound"] if e.get("lower_bound_holds") else 0.0
-    e["reachable"] = bound <= limit and e["saturated"] <= limit and e.get("oracle_reachable", True)
+    e["reachable"] = met or (bound <= limit and e["saturated"] <= limit
+                             and e.get("oracle_reachable", True))
     return e
 
 

@@ -84,6 +84,8 @@ def test_a_target_is_unreachable_only_where_its_lower_bound_exceeds_the_limit(
     ok = {**row, "settled_saturated_max_dev_um": 5.0}
     assert _target(ok, "settled", "t", 30.0, limit, False, oracle=10.0)["reachable"] is True
     assert _target(ok, "settled", "t", 30.0, limit, False, oracle=21.0)["reachable"] is False
+    # the oracle is no strict bound: a target met is reachable whatever it did
+    assert _target(ok, "settled", "t", 8.0, limit, True, oracle=21.0)["reachable"] is True
 
 
 def test_saturated_products_are_those_the_envelope_edge_could_not_help():
