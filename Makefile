@@ -5,7 +5,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 
-.PHONY: venv test lint demo demo-full bench bench-overload bench-scaling data services proto loadgen lock clean
+.PHONY: venv test lint demo demo-full bench bench-overload bench-scaling bench-robustness data services proto loadgen lock clean
 
 venv: $(STAMP)
 
@@ -71,6 +71,7 @@ bench: venv services data loadgen
 	$(PY) -m koopline loadtest --floor --rate 300 --duration 60 --grpc 127.0.0.1:50061 --out bench/results/grpc_floor.json
 	@$(MAKE) --no-print-directory bench-overload bench-scaling
 	$(PY) -m koopline demo --results --out out/bench-closed-loop
+	@$(MAKE) --no-print-directory bench-robustness
 	DEPLOY_RESULTS_DIR=bench/results $(PY) -m pytest -q -p no:cacheprovider tests/deploy/test_podman.py
 	-$(PY) ../shared/tools/check_results.py
 
@@ -81,6 +82,14 @@ bench-overload: venv loadgen
 
 bench-scaling: venv
 	$(PY) -m koopline controller scaling --out bench/results/scaling.json
+
+# The robustness benchmark (plant variants, feedback, echo gateway; ≈ 16 min on 2 cores). It
+# exits 1 when a target is missed; what fails the target is a run that did not finish.
+bench-robustness: export KOOPLINE_DATASETS := $(CURDIR)/data
+bench-robustness: venv data
+	-$(PY) -m koopline sim robustness --out bench/results
+	@$(PY) -c "import json, sys; d = json.load(open('bench/results/robustness.json')); \
+	  sys.exit(0 if d['complete'] else 'robustness: the run did not finish (complete: false)')"
 
 # The lock files of the images (deploy/Dockerfile installs them with --require-hashes):
 # serve = koopline[service], build = the wheel's build requirements, train = koopline[train]

@@ -31,14 +31,17 @@ On the variants whose physics differ (the web's thermal expansion, its thickness
 physics oracle runs too (``controller`` ``oracle``, ``feedback`` false): the plant's own
 physics *with the variant's parameters* (it knows the plant exactly), the same timing and the
 same levers as the service's answers (the tension set points; the chambers are left to the
-line), boxed by the same envelope (operating point ± max_delta inside the bounds).  Where it
-misses a target, no controller with these levers inside this envelope meets it (``oracle``
-in the target's entry, and ``reachable`` false).
+line), boxed by the same envelope (operating point ± max_delta inside the bounds); its figure
+is the target's ``oracle``.  It is no strict bound (its steady-state inverse can lose to the
+service); the measured one for the envelope is ``saturated``: the products whose tension set
+points sat at the envelope's edge on the side that would have helped (:func:`_saturated`).
+A missed target whose oracle or saturated figure exceeds the limit is ``reachable`` false.
 
-The echo gateway posts stage-1 samples of a plant trial for ``echo_products`` products and
-reports every commanded set point back as the next product's ``downstream_nominal`` (a
-gateway that reads back what it wrote); ``max_excursion_ratio`` is the largest
-|set point − operating point| / max_delta over every answer of the benchmark.
+The echo gateway (run first, so that a run cut short still shows it) posts stage-1 samples
+of a plant trial for ``echo_products`` products and reports every commanded set point back as
+the next product's ``downstream_nominal`` (a gateway that reads back what it wrote);
+``max_excursion_ratio`` is the largest |set point − operating point| / max_delta over every
+answer of the benchmark.
 """
 
 from __future__ import annotations
@@ -124,6 +127,8 @@ def run_benchmark(out_dir: str | Path, *, store: str | Path, shipped: bool = Tru
     rows_nofb = [f"nofb-{v}-{t}" for v in variants for t in trials]
     cfg = ClosedLoopConfig()
     results, drift, setpoints = [], {}, []
+    # a stale file must not pass for this run: partial until the last row
+    _write(out_dir, _document(version, variants, [], duration_s, [], [], op, max_delta, False))
     with tempfile.TemporaryDirectory() as tmp:
         logs = Path("out") / "logs"  # kept: a failed run is read from them
         conf = Path(tmp) / "lines.json"
@@ -145,6 +150,8 @@ def run_benchmark(out_dir: str | Path, *, store: str | Path, shipped: bool = Tru
                 r.raise_for_status()
             post, close = http_poster(svc.url, token, timeout_s=30.0)
             try:
+                # first: a run cut short still shows the envelope under the echo gateway
+                echo = _echo(post, p, scenarios[0], echo_products)
                 for vname in variants:
                     variant = PLANT_VARIANTS[vname]
                     for t in trials:
@@ -186,8 +193,8 @@ def run_benchmark(out_dir: str | Path, *, store: str | Path, shipped: bool = Tru
                             log.info("%s: max %.1f um (drift %s)", lid, row["max_dev_um"],
                                      row["drift_state"])
                             _write(out_dir, _document(version, variants, results, duration_s,
-                                                      None, setpoints, op, max_delta, False))
-                echo = _echo(post, p, scenarios[0], echo_products)
+                                                      echo, setpoints + echo, op, max_delta,
+                                                      False, echo_products))
             finally:
                 close()
     doc = _document(version, variants, results, duration_s, echo, setpoints + echo, op,
@@ -463,8 +470,7 @@ def _markdown(doc: dict) -> str:
              f"{doc['timestamp']}, {doc['machine'].get('cpu_model', '')}; bundle "
              f"{doc['model_version']}; test trials of {doc['duration_s']:g} s; scored on "
              f"{doc['scored_on']}.", "",
-             *([] if doc["complete"] else ["**Partial**: the run has not finished (no echo "
-                                            "gateway yet).", ""]),
+             *([] if doc["complete"] else ["**Partial**: the run has not finished.", ""]),
              "| variant | trial | none | sdk | sdk + feedback | settled: sdk | settled: sdk + "
              "feedback | drift (fb) | oracle (variant physics) | settled: oracle | lower bound: "
              "sdk / sdk + feedback |",
