@@ -13,23 +13,35 @@ line after the learning window (``settled_max_dev_um``, ``settled_rms_dev_um``).
 The learning window (``LEARNING_S``, three supervisory cycles) is what a feedback from
 measured quality needs at the least on this loop: one cycle before the first measured
 qualities reach the service, one in which the products posted are planned with the
-correction, and the time those products take to pass the line.  A product that entered
-before it was planned before the plant's difference was known to any per-stage feedback,
-so its deviation is the no-feedback one: where that exceeds a target, no such feedback
-meets the target over the whole trial, and the file says so (``reachable``).
+correction, and the time those products take to pass the line.
+
+The lower bound over the whole trial is measured, not assumed (:func:`_learning_bound`):
+from the supervisor's own posts, the time the first answer planned after the first measured
+quality (of stage 2 or later) reached the plant; the products sampled before it met a plant
+driven only by commands planned without any such quality, the same in the feedback and the
+no-feedback run.  Both runs' figures are recorded, with whether they are the same products
+and the largest gap between their deviations; the bound is used (``lower_bound_holds``) only
+where they agree, and a target is called unreachable (``reachable`` false) only where the
+bound itself exceeds its limit.  The per-stage sets (products whose stage-k set point was
+planned before the first stage-k quality) are recorded too: they do not agree between the
+runs, since a later product's span-2 tension step reaches the span-3 pitch of the product
+ahead of it.
 
 On the variants whose physics differ (the web's thermal expansion, its thickness) a
 physics oracle runs too (``controller`` ``oracle``, ``feedback`` false): the plant's own
 physics *with the variant's parameters* (it knows the plant exactly), the same timing and the
 same levers as the service's answers (the tension set points; the chambers are left to the
-line), boxed by the same envelope (operating point ± max_delta inside the bounds).  Where it
-misses a target, no controller with these levers inside this envelope meets it (``oracle``
-in the target's entry, and ``reachable`` false).
+line), boxed by the same envelope (operating point ± max_delta inside the bounds); its figure
+is the target's ``oracle``.  It is no strict bound (its steady-state inverse can lose to the
+service); the measured one for the envelope is ``saturated``: the products whose tension set
+points sat at the envelope's edge on the side that would have helped (:func:`_saturated`).
+A missed target whose oracle or saturated figure exceeds the limit is ``reachable`` false.
 
-The echo gateway posts stage-1 samples of a plant trial for ``echo_products`` products and
-reports every commanded set point back as the next product's ``downstream_nominal`` (a
-gateway that reads back what it wrote); ``max_excursion_ratio`` is the largest
-|set point − operating point| / max_delta over every answer of the benchmark.
+The echo gateway (run first, so that a run cut short still shows it) posts stage-1 samples
+of a plant trial for ``echo_products`` products and reports every commanded set point back as
+the next product's ``downstream_nominal`` (a gateway that reads back what it wrote);
+``max_excursion_ratio`` is the largest |set point − operating point| / max_delta over every
+answer of the benchmark.
 """
 
 from __future__ import annotations
@@ -76,24 +88,13 @@ def _line_config(lines_fb: list[str], lines_nofb: list[str]) -> dict:
     return {"lines": {**{lid: on for lid in lines_fb}, **{lid: off for lid in lines_nofb}}}
 
 
-class _Recorder:
-    """Wraps a post callable: keeps every answer's set points (envelope check) and the
-    line's drift state after the trial."""
-
-    def __init__(self, post):
-        self._post = post
-        self.setpoints: list[tuple[str, float]] = []
-
-    def __call__(self, stage: int, body: dict) -> dict:
-        ans = self._post(stage, body)
-        for cmds in ans.get("commands", {}).values():
-            for name, c in cmds.items():
-                self.setpoints.append((name, float(c["setpoint"])))
-        return ans
-
-
 def _excursion(setpoints, op: dict[str, float], max_delta: dict[str, float]) -> float:
     return max((abs(sp - op[n]) / max_delta[n] for n, sp in setpoints), default=0.0)
+
+
+def _answered(posted) -> list[tuple[str, float]]:
+    """(input, set point) of every answer of a supervisor's trial"""
+    return [(n, sp) for ps in posted for cmds in ps.commands.values() for n, sp in cmds.items()]
 
 
 def run_benchmark(out_dir: str | Path, *, store: str | Path, shipped: bool = True,
@@ -126,6 +127,8 @@ def run_benchmark(out_dir: str | Path, *, store: str | Path, shipped: bool = Tru
     rows_nofb = [f"nofb-{v}-{t}" for v in variants for t in trials]
     cfg = ClosedLoopConfig()
     results, drift, setpoints = [], {}, []
+    # a stale file must not pass for this run: partial until the last row
+    _write(out_dir, _document(version, variants, [], duration_s, [], [], op, max_delta, False))
     with tempfile.TemporaryDirectory() as tmp:
         logs = Path("out") / "logs"  # kept: a failed run is read from them
         conf = Path(tmp) / "lines.json"
@@ -147,6 +150,8 @@ def run_benchmark(out_dir: str | Path, *, store: str | Path, shipped: bool = Tru
                 r.raise_for_status()
             post, close = http_poster(svc.url, token, timeout_s=30.0)
             try:
+                # first: a run cut short still shows the envelope under the echo gateway
+                echo = _echo(post, p, scenarios[0], echo_products)
                 for vname in variants:
                     variant = PLANT_VARIANTS[vname]
                     for t in trials:
@@ -160,28 +165,36 @@ def run_benchmark(out_dir: str | Path, *, store: str | Path, shipped: bool = Tru
                             o = run_trial(p, sc, sup, seed=TEST_SEED, trial=t - 1, config=cfg,
                                           duration_s=duration_s, variant=variant)
                             results.append(_row(t, vname, "oracle", False, o))
+                        bounds = {}
                         for fb in (False, True):
                             lid = f"{'fb' if fb else 'nofb'}-{vname}-{t}"
-                            rec = _Recorder(post)
-                            sup = ServiceSupervisor("sdk", rec, line_id=lid)
+                            sup = ServiceSupervisor("sdk", post, line_id=lid)
                             o = run_trial(p, sc, sup, seed=TEST_SEED, trial=t - 1, config=cfg,
                                           duration_s=duration_s, variant=variant)
                             if sup.stats.errors:
                                 raise RuntimeError(f"{lid}: {sup.stats.errors} failed posts: "
                                                    f"{sup.stats.error_samples}")
-                            setpoints += rec.setpoints
+                            setpoints += _answered(sup.posted)
                             line = httpx.get(f"{svc.url}/lines/{lid}", headers=auth,
                                              timeout=30).json()
                             drift[lid] = line["drift"]["state"]
                             row = _row(t, vname, "sdk", fb, o)
+                            bounds[fb] = _learning_bound(o, sup.posted, cfg)
+                            row.update(_bound_fields(bounds[fb]))
+                            row["saturated_max_dev_um"] = _saturated(o, sup.posted, envelope)
+                            row["settled_saturated_max_dev_um"] = _saturated(
+                                o, sup.posted, envelope, LEARNING_S)
+                            if fb:
+                                row.update(_agreement(bounds[False], bounds[True]))
                             row["drift_state"] = line["drift"]["state"]
-                            row["excursion_ratio"] = _excursion(rec.setpoints, op, max_delta)
+                            row["excursion_ratio"] = _excursion(_answered(sup.posted), op,
+                                                                max_delta)
                             results.append(row)
                             log.info("%s: max %.1f um (drift %s)", lid, row["max_dev_um"],
                                      row["drift_state"])
                             _write(out_dir, _document(version, variants, results, duration_s,
-                                                      None, setpoints, op, max_delta, False))
-                echo = _echo(post, p, scenarios[0], echo_products)
+                                                      echo, setpoints + echo, op, max_delta,
+                                                      False, echo_products))
             finally:
                 close()
     doc = _document(version, variants, results, duration_s, echo, setpoints + echo, op,
@@ -237,7 +250,6 @@ def _row(trial: int, variant: str, controller: str, feedback: bool, o) -> dict:
             "feedback": feedback, "max_dev_um": s["max_dev_um"], "rms_dev_um": s["rms_dev_um"],
             "settled_max_dev_um": w["max_dev_um"], "settled_rms_dev_um": w["rms_dev_um"],
             "learning_max_dev_um": _learning_max(o),
-            "before_feedback_max_dev_um": _before_feedback(o),
             "products": s["products"], "wall_s": round(o.wall_s, 2)}
 
 
@@ -247,28 +259,109 @@ def _learning_max(o) -> float:
                 if r["time_s_1"] < LEARNING_S), default=0.0)
 
 
-def _before_feedback(o) -> float:
-    """max |l_k − l1| [um] (k = 2, 3) of the products whose stage-k set point was last
-    planned before any stage-k quality had reached the service.  The supervisor posts what it
-    collected once a cycle: a product's stage-2 set point is planned in the cycle after its
-    stage-1 sample, its stage-3 set point re-planned in the cycle after its stage-2 sample,
-    and the first stage-k quality arrives in the cycle after the first stage-k sample.  Such
-    a product is the same in every run of the trial, whatever a feedback from measured
-    stage-k quality does: a lower bound of the whole-trial max of any per-stage feedback on
-    this loop."""
-    c = ClosedLoopConfig().cycle_s
-    if not o.products:
-        return 0.0
+def _learning_bound(o, posted, cfg: ClosedLoopConfig) -> dict:
+    """The products of one run that no feedback from measured quality can have changed, per
+    stage k (2, 3) with their l_k − l1 [um], from the supervisor's own posts (`posted`, in the
+    order sent; a post goes out in the first supervisory cycle after its sample):
 
-    def cycle(t: float) -> int:
-        return math.ceil(t / c - 1e-9)
+    - ``unchanged``: sampled at stage k before any set point answered at or after the first
+      post carrying a measured quality of stage 2 or later reached the plant (``lead_s``
+      before its product's sample, or when answered if later).  Until then the plant met
+      only commands planned with no measured quality of a stage a feedback could correct (a
+      stage-1 quality is the products' own tracked target, alike in every run), so its
+      trajectory, and these products, are the same in a run with feedback and one without
+      (the benchmark compares the two).  The lower bound of any feedback on this loop;
+    - ``before_quality``: sampled before that first measured quality even reached the
+      service: no controller could have changed them, whenever it re-planned;
+    - ``per_stage``: the products whose stage-k set point was planned, at every post that
+      planned it, before the first post carrying a stage-k quality.  A per-stage feedback
+      plans them as the no-feedback controller does, but not the products around them: a
+      later product's span-2 tension step reaches the span-3 pitch of the product just
+      ahead, so these are not the same in both runs (the gap is recorded) and not a bound."""
+    stages = sorted(int(key[3:-3]) for key in (o.products[0] if o.products else ())
+                    if key.startswith("dev"))
+    due = {(r["product_id"], k): r[f"time_s_{k}"] - cfg.lead_s for r in o.products for k in stages}
 
-    out = 0.0
-    for k, planned_at in ((2, "time_s_1"), (3, "time_s_2")):
-        first = cycle(min(r[f"time_s_{k}"] for r in o.products))
-        out = max([out] + [abs(r[f"dev{k}_um"]) for r in o.products
-                           if cycle(r[planned_at]) < first])
-    return out
+    def sent_at(ps) -> float:
+        return math.ceil(ps.time_s / cfg.cycle_s - 1e-9) * cfg.cycle_s
+
+    first = next((i for i, ps in enumerate(posted) if ps.quality and ps.stage >= 2), len(posted))
+    quality_s = sent_at(posted[first]) if first < len(posted) else math.inf
+    changed_s = min((max(due.get((ps.product_id, k), math.inf), sent_at(ps))
+                     for ps in posted[first:] for k in ps.commands), default=math.inf)
+    first_k: dict[int, int] = {}
+    planned_at: dict[tuple[str, int], int] = {}
+    for i, ps in enumerate(posted):
+        if ps.quality:
+            first_k.setdefault(ps.stage, i)
+        for k in stages:
+            if k > ps.stage:
+                planned_at[(ps.product_id, k)] = i
+
+    def devs(k: int, keep) -> dict[str, float]:
+        return {r["product_id"]: r[f"dev{k}_um"] for r in o.products if keep(r)}
+
+    return {
+        "first_quality_s": quality_s, "first_changed_s": changed_s,
+        "unchanged": {k: devs(k, lambda r, k=k: r[f"time_s_{k}"] < changed_s) for k in stages},
+        "before_quality": {k: devs(k, lambda r, k=k: r[f"time_s_{k}"] < quality_s)
+                           for k in stages},
+        "per_stage": {k: devs(k, lambda r, k=k: planned_at.get((r["product_id"], k), math.inf)
+                              < first_k.get(k, len(posted))) for k in stages},
+    }
+
+
+def _saturated(o, posted, envelope: dict[str, tuple[float, float]],
+               entered_after_s: float = 0.0) -> float:
+    """max |l_k − l1| [um] of the products (entered at or after `entered_after_s` [s]) whose
+    last answered stage-k set points all sat at the envelope's edge on the side that would
+    have reduced their deviation: a pitch grows with its span's tension, so a pitch too short
+    at the highest tension set point (too long at the lowest) is one no command of these
+    levers inside the envelope makes better (the chambers are left to the line)."""
+    last: dict[str, dict[int, dict[str, float]]] = {}
+    for ps in posted:
+        last.setdefault(ps.product_id, {}).update(ps.commands)
+
+    def at_edge(name: str, sp: float, dev: float) -> bool:
+        lo, hi = envelope[name]
+        tol = 1e-9 * (hi - lo)
+        return (dev < 0 and sp >= hi - tol) or (dev > 0 and sp <= lo + tol)
+
+    return max((abs(r[f"dev{k}_um"]) for r in o.products if r["time_s_1"] >= entered_after_s
+                for k, cmds in last.get(r["product_id"], {}).items()
+                if cmds and all(at_edge(n, sp, r[f"dev{k}_um"]) for n, sp in cmds.items())),
+               default=0.0)
+
+
+def _worst(by_stage: dict[int, dict[str, float]]) -> float:
+    return max((abs(d) for devs in by_stage.values() for d in devs.values()), default=0.0)
+
+
+def _bound_fields(bound: dict) -> dict:
+    """A row's summary of :func:`_learning_bound` (max |l_k − l1| over k, and the counts)."""
+    return {"before_feedback_max_dev_um": _worst(bound["unchanged"]),
+            "before_feedback_products": {str(k): len(v) for k, v in bound["unchanged"].items()},
+            "before_quality_max_dev_um": _worst(bound["before_quality"]),
+            "per_stage_before_feedback_max_dev_um": _worst(bound["per_stage"]),
+            "first_quality_s": bound["first_quality_s"],
+            "first_feedback_command_s": bound["first_changed_s"]}
+
+
+def _gap(a: dict[int, dict[str, float]], b: dict[int, dict[str, float]]) -> float:
+    return max((abs(b[k][pid] - a[k][pid]) for k in b for pid in b[k].keys() & a.get(k, {}).keys()),
+               default=0.0)
+
+
+def _agreement(nofb: dict, fb: dict) -> dict:
+    """How the feedback run's bound compares with the no-feedback run's: the same products,
+    the same deviations (and, for the record, the per-stage sets' gap)."""
+    return {"before_feedback_nofb_max_dev_um": _worst(nofb["unchanged"]),
+            "before_feedback_same_products": all(
+                fb["unchanged"][k].keys() == nofb["unchanged"].get(k, {}).keys()
+                for k in fb["unchanged"]),
+            "before_feedback_max_gap_um": _gap(nofb["unchanged"], fb["unchanged"]),
+            "per_stage_nofb_max_dev_um": _worst(nofb["per_stage"]),
+            "per_stage_max_gap_um": _gap(nofb["per_stage"], fb["per_stage"])}
 
 
 def _echo(post, p: R2RParams, scenario, n: int) -> list[tuple[str, float]]:
@@ -299,8 +392,8 @@ def _echo(post, p: R2RParams, scenario, n: int) -> list[tuple[str, float]]:
 
 def _targets(rows: list[dict]) -> list[dict]:
     """The benchmark's targets per (variant, trial): met or not, with the figures; each over
-    the whole trial (``scope`` trial, with ``lower_bound``: what no controller of this loop
-    can beat, and ``reachable``) and over the settled products (``scope`` settled)."""
+    the whole trial (``scope`` trial, with ``lower_bound``) and over the settled products
+    (``scope`` settled); where measured, what shows a limit out of reach (see :func:`_target`)."""
     by = {(r["plant_variant"], r["trial"], r["controller"], r["feedback"]): r for r in rows}
     out = []
     for (v, t, c, fb), row in sorted(by.items()):
@@ -316,35 +409,59 @@ def _targets(rows: list[dict]) -> list[dict]:
                                    dev - own[key] <= 0.5))
                 continue
             orc = oracle[key] if oracle else None
+            limits = []
             if nominal is not None:
-                lim = 1.5 * nominal[key]
-                out.append(_target(row, scope, "<= 1.5 x nominal plant without feedback", dev,
-                                   lim, dev <= lim, orc))
+                limits.append(("<= 1.5 x nominal plant without feedback", 1.5 * nominal[key]))
             if own[key] > 15.0:
-                lim = 0.5 * own[key]
-                out.append(_target(row, scope, "<= 0.5 x own no-feedback", dev, lim, dev <= lim,
-                                   orc))
+                limits.append(("<= 0.5 x own no-feedback", 0.5 * own[key]))
+            out += [_target(row, scope, name, dev, lim, dev <= lim, orc) for name, lim in limits]
     return out
 
 
 def _target(row: dict, scope: str, name: str, value: float, limit: float | None,
             met: bool, oracle: float | None = None) -> dict:
-    """One target's entry; ``lower_bound`` (whole trial): the products no per-stage feedback
-    reaches; ``oracle``: the physics oracle's figure (it knows the variant; same levers and
-    envelope); ``reachable`` false where either exceeds the limit."""
+    """One target's entry, with what the runs measured of its reach:
+
+    - ``lower_bound`` (whole trial): the largest deviation of the products no feedback on
+      this loop can have changed (:func:`_learning_bound`, ``unchanged``), in the feedback and
+      the no-feedback run (both given; ``lower_bound_holds`` only where they are the same
+      products with the same deviations, else the bound is not used); ``before_quality``:
+      those sampled before any measured quality reached the service (no controller reaches
+      them); ``per_stage``: the per-stage sets, for the record (not a bound, see there);
+    - ``saturated``: the largest deviation of the products whose tension set points sat at the
+      envelope's edge on the side that would have helped (:func:`_saturated`, in the feedback
+      run): no command of these levers inside the envelope does better for them;
+    - ``oracle``: the physics oracle's figure (it knows the variant; same levers and envelope).
+
+    ``reachable`` false only where the target is missed and one of these itself exceeds the
+    limit.  The oracle is not a strict bound (its steady-state inverse can lose to the service,
+    e.g. on the thin web's trial 3): the lower bound and the saturated products are."""
     e = {"plant_variant": row["plant_variant"], "trial": row["trial"], "scope": scope,
          "target": name, "value": value, "met": met}
-    if limit is not None:
-        e["limit"] = limit
-        reachable = True
-        if scope == "trial":
-            e["lower_bound"] = row["before_feedback_max_dev_um"]
-            reachable = e["lower_bound"] <= limit
-        if oracle is not None:
-            e["oracle"] = oracle
-            e["oracle_reachable"] = oracle <= limit
-        if scope == "trial" or oracle is not None:
-            e["reachable"] = reachable and e.get("oracle_reachable", True)
+    if limit is None:
+        return e
+    e["limit"] = limit
+    if scope == "trial":
+        runs = {"feedback": row["before_feedback_max_dev_um"],
+                "no_feedback": row["before_feedback_nofb_max_dev_um"]}
+        e["lower_bound"] = min(runs.values())
+        e["lower_bound_runs"] = runs
+        e["lower_bound_products_same"] = row["before_feedback_same_products"]
+        e["lower_bound_gap_um"] = row["before_feedback_max_gap_um"]
+        e["lower_bound_holds"] = (row["before_feedback_same_products"]
+                                  and row["before_feedback_max_gap_um"] <= 1e-6)
+        e["before_quality"] = row["before_quality_max_dev_um"]
+        e["per_stage"] = {"no_feedback": row["per_stage_nofb_max_dev_um"],
+                          "feedback": row["per_stage_before_feedback_max_dev_um"],
+                          "gap_um": row["per_stage_max_gap_um"]}
+    e["saturated"] = row["settled_saturated_max_dev_um" if scope == "settled"
+                         else "saturated_max_dev_um"]
+    if oracle is not None:
+        e["oracle"] = oracle
+        e["oracle_reachable"] = oracle <= limit
+    bound = e["lower_bound"] if e.get("lower_bound_holds") else 0.0
+    e["reachable"] = met or (bound <= limit and e["saturated"] <= limit
+                             and e.get("oracle_reachable", True))
     return e
 
 
@@ -353,25 +470,32 @@ def _markdown(doc: dict) -> str:
              f"{doc['timestamp']}, {doc['machine'].get('cpu_model', '')}; bundle "
              f"{doc['model_version']}; test trials of {doc['duration_s']:g} s; scored on "
              f"{doc['scored_on']}.", "",
+             *([] if doc["complete"] else ["**Partial**: the run has not finished.", ""]),
              "| variant | trial | none | sdk | sdk + feedback | settled: sdk | settled: sdk + "
-             "feedback | drift (fb) | oracle (variant physics) | settled: oracle |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "feedback | drift (fb) | oracle (variant physics) | settled: oracle | lower bound: "
+             "sdk / sdk + feedback |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     by = {(r["plant_variant"], r["trial"], r["controller"], r["feedback"]): r for r in doc["trials"]}
     for v in doc["variants"]:
         for t in sorted({r["trial"] for r in doc["trials"]}):
             def f(c, fb, pre="", v=v, t=t):
                 r = by.get((v, t, c, fb))
                 return f"{r[pre + 'max_dev_um']:.1f} / {r[pre + 'rms_dev_um']:.1f}" if r else "-"
-            d = by.get((v, t, "sdk", True), {}).get("drift_state", "-")
+            fbr = by.get((v, t, "sdk", True), {})
+            lb = (f"{fbr['before_feedback_nofb_max_dev_um']:.1f} / "
+                  f"{fbr['before_feedback_max_dev_um']:.1f}" if fbr else "-")
             lines.append(f"| {v} | {t} | {f('none', False)} | {f('sdk', False)} | "
                          f"{f('sdk', True)} | {f('sdk', False, 'settled_')} | "
-                         f"{f('sdk', True, 'settled_')} | {d} | {f('oracle', False)} | "
-                         f"{f('oracle', False, 'settled_')} |")
+                         f"{f('sdk', True, 'settled_')} | {fbr.get('drift_state', '-')} | "
+                         f"{f('oracle', False)} | {f('oracle', False, 'settled_')} | {lb} |")
     e = doc["envelope"]
     lines += ["", "max / RMS of the larger of l2−l1, l3−l1 [µm]; settled: the products that "
               f"entered the line after the learning window ({doc['learning_s']:g} s); oracle: "
               "the plant's physics with the variant's parameters, tension set points inside "
-              "the same envelope (chambers left to the line), no service.", "",
+              "the same envelope (chambers left to the line), no service; lower bound: max "
+              "|l_k − l1| of the products sampled before the first answer planned with a "
+              "measured quality reached the plant, in each run (what no feedback on this loop "
+              "can change).", "",
               f"Envelope: echo gateway {e['products']} products; largest |set point − "
               f"operating point| / max_delta over {e['answers_checked']} set points: "
               f"{e['max_excursion_ratio']:.3f} (echo alone {e['echo_max_excursion_ratio']:.3f}).",
@@ -379,10 +503,20 @@ def _markdown(doc: dict) -> str:
     for t in doc["targets"]:
         lim = f" (limit {t['limit']:.1f})" if "limit" in t else ""
         why = ""
-        if not t["met"] and t.get("lower_bound", 0.0) > t.get("limit", math.inf):
-            why += (f"; unreachable by per-stage feedback on this loop: the products planned "
-                    f"before any quality of that stage reached the service deviate "
-                    f"{t['lower_bound']:.1f} um")
+        if "lower_bound" in t:
+            r = t["lower_bound_runs"]
+            why += (f"; lower bound {t['lower_bound']:.2f} (products sampled before any answer "
+                    f"planned with a measured quality reached the plant: {r['no_feedback']:.2f} "
+                    f"without feedback, {r['feedback']:.2f} with, "
+                    f"{'the same products, gap' if t['lower_bound_products_same'] else 'NOT the same products, gap'} "
+                    f"{t['lower_bound_gap_um']:.2g}; sampled before any measured quality reached "
+                    f"the service: {t['before_quality']:.2f})")
+        if not t["met"] and t.get("lower_bound_holds") and t["lower_bound"] > t["limit"]:
+            why += "; unreachable by any feedback on this loop"
+        if not t["met"] and t.get("saturated", 0.0) > t.get("limit", math.inf):
+            why += (f"; products whose tension set point sat at the envelope's edge on the side "
+                    f"that would have helped deviate {t['saturated']:.1f} um: no command "
+                    f"inside the envelope does better for them")
         if not t["met"] and t.get("oracle_reachable") is False:
             why += (f"; the physics oracle that knows the variant, with the same levers and "
                     f"envelope, misses it too ({t['oracle']:.1f} um)")

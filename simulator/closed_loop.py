@@ -47,6 +47,7 @@ __all__ = [
     "NoSupervisor",
     "OracleSupervisor",
     "PlannedSetpoint",
+    "PostedSample",
     "ServiceSupervisor",
     "Supervisor",
     "TrialOutcome",
@@ -85,6 +86,21 @@ class PlannedSetpoint:
     stage: int
     name: str
     value: float
+
+
+@dataclass(frozen=True)
+class PostedSample:
+    """One stage sample a :class:`ServiceSupervisor` posted (in the order posted)."""
+
+    product_id: str
+    """the plant's product id"""
+    stage: int
+    time_s: float
+    """when the sample was taken [s] (posted in the first supervisory cycle after it)"""
+    quality: bool
+    """whether the post carried the sample's measured qualities"""
+    commands: dict[int, dict[str, float]] = field(default_factory=dict)
+    """the answer's set points: downstream stage -> controllable input -> set point"""
 
 
 @dataclass
@@ -205,6 +221,8 @@ class ServiceSupervisor(Supervisor):
         self._run = ""
         self._latest: dict[int, dict[str, float]] = {}
         self._posted: dict[str, int] = {}
+        self.posted: list[PostedSample] = []
+        """every successful post of the current trial, in the order sent"""
 
     @classmethod
     def connect(cls, name: str, *, url: str | None = None, grpc: str | None = None,
@@ -226,6 +244,7 @@ class ServiceSupervisor(Supervisor):
         self._run = f"{int(time.time() * 1e3) % 10**10:010d}"
         self._posted.clear()
         self._latest.clear()
+        self.posted = []
 
     def observe(self, readings: list[dict[str, float]]) -> None:
         # what each stage's instruments read now: the downstream settings a gateway sends
@@ -263,9 +282,13 @@ class ServiceSupervisor(Supervisor):
             self.stats.fallbacks += bool(ans.get("fallback"))
             if ans["solver"]["status"] != "none":
                 self.stats.solve_ms.append(float(ans["solver"]["solve_ms"]))
+            answered: dict[int, dict[str, float]] = {}
             for stage, cmds in ans.get("commands", {}).items():
                 for name, c in cmds.items():
+                    answered.setdefault(int(stage), {})[name] = float(c["setpoint"])
                     out.append(PlannedSetpoint(s.product_id, int(stage), name, float(c["setpoint"])))
+            self.posted.append(PostedSample(s.product_id, s.stage, s.time_s,
+                                            bool(self.send_quality and s.qualities), answered))
         return out
 
 
