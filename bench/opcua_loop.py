@@ -25,6 +25,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import httpx
+import numpy as np
 
 log = logging.getLogger(__name__)
 
@@ -279,12 +280,13 @@ def _service_counters(url: str) -> dict[str, float]:
     return out
 
 
-def same_cadence_in_process(trial: int, scenario: dict, *, url: str, token: str,
-                            record: Path, duration_s: float | None) -> dict:
-    """The trial in process against the same service at the gateway's cadence (a post per
-    sample in the step it is taken, ``ClosedLoopConfig(cycle_s=0.1)``), compared product by
-    product with the OPC UA run's PLC `record`: the OPC UA path's own share of the gap to
-    the HTTP loop (whose 10 s cycle posts batches with the readings of the cycle)."""
+def in_process(trial: int, scenario: dict, *, url: str, token: str, record: Path,
+               duration_s: float | None, cycle_s: float, line_id: str) -> dict:
+    """The trial in process (the simulator's own HTTP closed loop, posting every `cycle_s`)
+    against the same service on line `line_id`, compared product by product with the OPC UA
+    run's PLC `record`.  Each such loop posts to a line of its own, so it never moves the
+    service state (feedback, max_step) of the gateway's line, and every line sees the trials
+    in the same order (the reference's line saw trial 1, 2, 3)."""
     from koopline.simulator.closed_loop import (
         TEST_SEED,
         ClosedLoopConfig,
@@ -295,10 +297,10 @@ def same_cadence_in_process(trial: int, scenario: dict, *, url: str, token: str,
     from koopline.simulator.scenarios import Scenario
 
     before = _service_counters(url)["koopline_fallbacks_total"]
-    sup = ServiceSupervisor.connect("sdk", url=url, token=token)
+    sup = ServiceSupervisor.connect("sdk", url=url, token=token, line_id=line_id)
     try:
         o = run_trial(R2RParams(), Scenario.from_dict(scenario), sup, seed=TEST_SEED,
-                      trial=trial - 1, config=ClosedLoopConfig(cycle_s=0.1),
+                      trial=trial - 1, config=ClosedLoopConfig(cycle_s=cycle_s),
                       duration_s=duration_s)
     finally:
         sup.close()
@@ -309,7 +311,29 @@ def same_cadence_in_process(trial: int, scenario: dict, *, url: str, token: str,
     s = o.summary()
     return {"max_dev_um": s["max_dev_um"], "rms_dev_um": s["rms_dev_um"],
             "fallbacks": fallbacks, "max_product_gap_um": max(gaps, default=float("nan")),
-            "products_compared": len(gaps) // 2}
+            "rms_product_gap_um": float(np.sqrt(np.mean(np.square(gaps)))) if gaps
+            else float("nan"), "products_compared": len(gaps) // 2, "line_id": line_id}
+
+
+def same_cadence_in_process(trial: int, scenario: dict, *, url: str, token: str,
+                            record: Path, duration_s: float | None,
+                            line_id: str = "same-cadence") -> dict:
+    """:func:`in_process` at the gateway's cadence (a post per sample in the step it is
+    taken, ``ClosedLoopConfig(cycle_s=0.1)``): the OPC UA path's own share of the gap to
+    the HTTP loop (whose 10 s cycle posts batches with the readings of the cycle)."""
+    return in_process(trial, scenario, url=url, token=token, record=record,
+                      duration_s=duration_s, cycle_s=0.1, line_id=line_id)
+
+
+def http_loop_in_process(trial: int, scenario: dict, *, url: str, token: str, record: Path,
+                         duration_s: float | None, line_id: str = "http-reference") -> dict:
+    """:func:`in_process` exactly as ``closed_loop.json`` is made (``ClosedLoopConfig()``:
+    a 10 s cycle): the reference rerun now, on the code and service of this run."""
+    from koopline.simulator.closed_loop import ClosedLoopConfig
+
+    return in_process(trial, scenario, url=url, token=token, record=record,
+                      duration_s=duration_s, cycle_s=ClosedLoopConfig().cycle_s,
+                      line_id=line_id)
 
 
 def run_benchmark(*, trials: list[int], speed: float, out: Path, results: Path | None,
@@ -352,9 +376,12 @@ def run_benchmark(*, trials: list[int], speed: float, out: Path, results: Path |
                 if controller != "none":
                     row["service"] = {k.removeprefix("koopline_").removesuffix("_total"):
                                       after[k] - before[k] for k in _SERVICE_COUNTERS}
+                    rec = out / f"plc-trial{trial}-{controller}.json"
                     row["same_cadence_in_process"] = same_cadence_in_process(
-                        trial, scen[trial - 1], url=svc.url, token=token,
-                        record=out / f"plc-trial{trial}-{controller}.json",
+                        trial, scen[trial - 1], url=svc.url, token=token, record=rec,
+                        duration_s=duration_s)
+                    row["http_loop_now"] = http_loop_in_process(
+                        trial, scen[trial - 1], url=svc.url, token=token, record=rec,
                         duration_s=duration_s)
                 if m:
                     row["gateway"] = {k: m.get(f"koopline_gateway_{k}_total", 0.0) for k in (
@@ -399,18 +426,22 @@ def run_benchmark(*, trials: list[int], speed: float, out: Path, results: Path |
 def markdown(payload: dict) -> str:
     lines = ["# Closed loop over OPC UA: sim plc <-> gateway <-> serve", "",
              "| trial | controller | max dev [µm] | RMS dev [µm] | HTTP loop max [µm] | Δ [µm] "
+             "| HTTP loop rerun now: max [µm] (per-product gap RMS / max) "
              "| in process, same cadence: max [µm] (largest per-product gap) "
-             "| writes | late | wrong |", "|---|---|---|---|---|---|---|---|---|---|"]
+             "| writes | late | wrong |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in payload["trials"]:
         http = r.get("http_max_dev_um")
         delta = r.get("delta_vs_http_um")
         same = r.get("same_cadence_in_process")
         same = "" if same is None else (f"{same['max_dev_um']:.2f} "
                                         f"({same['max_product_gap_um']:.3f})")
+        now = r.get("http_loop_now")
+        now = "" if now is None else (f"{now['max_dev_um']:.2f} ({now['rms_product_gap_um']:.2f}"
+                                      f" / {now['max_product_gap_um']:.2f})")
         lines.append(f"| {r['trial']} | {r['controller']} | {r['max_dev_um']:.2f} | "
                      f"{r['rms_dev_um']:.2f} | {'' if http is None else f'{http:.2f}'} | "
-                     f"{'' if delta is None else f'{delta:+.2f}'} | {same} | {r['writes']} | "
-                     f"{r['late_writes']} | {r['wrong_writes']} |")
+                     f"{'' if delta is None else f'{delta:+.2f}'} | {now} | {same} | "
+                     f"{r['writes']} | {r['late_writes']} | {r['wrong_writes']} |")
     c, m = payload["config"], payload["machine"]
     svc = [r["service"] for r in payload["trials"] if r.get("service")]
     lines += ["", f"Failed posts: {payload['failed_posts']}; service fallbacks (a solve that "
