@@ -281,18 +281,13 @@ def _service_counters(url: str) -> dict[str, float]:
 
 
 def in_process(trial: int, scenario: dict, *, url: str, token: str, record: Path,
-               duration_s: float | None, cycle_s: float, line_id: str) -> dict:
-    """The trial in process (the simulator's own HTTP closed loop, posting every `cycle_s`)
+               duration_s: float | None, config, line_id: str) -> dict:
+    """The trial in process (the simulator's own HTTP closed loop under `config`)
     against the same service on line `line_id`, compared product by product with the OPC UA
     run's PLC `record`.  Each such loop posts to a line of its own, so it never moves the
     service state (feedback, max_step) of the gateway's line, and every line sees the trials
     in the same order (the reference's line saw trial 1, 2, 3)."""
-    from koopline.simulator.closed_loop import (
-        TEST_SEED,
-        ClosedLoopConfig,
-        ServiceSupervisor,
-        run_trial,
-    )
+    from koopline.simulator.closed_loop import TEST_SEED, ServiceSupervisor, run_trial
     from koopline.simulator.params import R2RParams
     from koopline.simulator.scenarios import Scenario
 
@@ -300,8 +295,7 @@ def in_process(trial: int, scenario: dict, *, url: str, token: str, record: Path
     sup = ServiceSupervisor.connect("sdk", url=url, token=token, line_id=line_id)
     try:
         o = run_trial(R2RParams(), Scenario.from_dict(scenario), sup, seed=TEST_SEED,
-                      trial=trial - 1, config=ClosedLoopConfig(cycle_s=cycle_s),
-                      duration_s=duration_s)
+                      trial=trial - 1, config=config, duration_s=duration_s)
     finally:
         sup.close()
     fallbacks = _service_counters(url)["koopline_fallbacks_total"] - before
@@ -318,11 +312,17 @@ def in_process(trial: int, scenario: dict, *, url: str, token: str, record: Path
 def same_cadence_in_process(trial: int, scenario: dict, *, url: str, token: str,
                             record: Path, duration_s: float | None,
                             line_id: str = "same-cadence") -> dict:
-    """:func:`in_process` at the gateway's cadence (a post per sample in the step it is
-    taken, ``ClosedLoopConfig(cycle_s=0.1)``): the OPC UA path's own share of the gap to
-    the HTTP loop (whose 10 s cycle posts batches with the readings of the cycle)."""
+    """:func:`in_process` at the gateway's cadence and with the PLC's rule (a post per
+    sample in the step it is taken, each set point in force from the first step at which
+    the product tracking forecasts its product within ``lead_s``: ``ClosedLoopConfig(
+    cycle_s=0.1, track_arrival=True)``): what the OPC UA path itself adds (nothing, product
+    by product, when no solve fell back) against what the cadence does to the HTTP loop
+    (a 10 s cycle posts batches with the readings of the cycle)."""
+    from koopline.simulator.closed_loop import ClosedLoopConfig
+
     return in_process(trial, scenario, url=url, token=token, record=record,
-                      duration_s=duration_s, cycle_s=0.1, line_id=line_id)
+                      duration_s=duration_s, config=ClosedLoopConfig(
+                          cycle_s=0.1, track_arrival=True), line_id=line_id)
 
 
 def http_loop_in_process(trial: int, scenario: dict, *, url: str, token: str, record: Path,
@@ -332,8 +332,7 @@ def http_loop_in_process(trial: int, scenario: dict, *, url: str, token: str, re
     from koopline.simulator.closed_loop import ClosedLoopConfig
 
     return in_process(trial, scenario, url=url, token=token, record=record,
-                      duration_s=duration_s, cycle_s=ClosedLoopConfig().cycle_s,
-                      line_id=line_id)
+                      duration_s=duration_s, config=ClosedLoopConfig(), line_id=line_id)
 
 
 def run_benchmark(*, trials: list[int], speed: float, out: Path, results: Path | None,

@@ -67,6 +67,11 @@ class ClosedLoopConfig:
     noise-free plant), and the pitch is set by the span's strain at the sample time"""
     step_s: float = 0.1
     """resolution at which planned set points are applied [s]"""
+    track_arrival: bool = False
+    """re-forecast each planned set point's product arrival at every step and apply it at
+    the first step within ``lead_s`` of that forecast (what the product tracking of
+    ``koopline sim plc`` does with a tagged set point), instead of fixing its due time from
+    the forecast made when it was planned (the default, the reference loop)"""
 
     def __post_init__(self) -> None:
         for name in ("cycle_s", "lead_s", "step_s"):
@@ -420,7 +425,10 @@ def run_trial(
                 due = plant.arrival_time_s(cmd.product_id, cmd.stage) - config.lead_s
                 pending.setdefault((cmd.stage, cmd.name), {})[cmd.product_id] = (due, cmd.value)
             collected = []
-        for (_stage, name), plans in pending.items():
+        for (stage, name), plans in pending.items():
+            if config.track_arrival:
+                plans.update({pid: (plant.arrival_time_s(pid, stage) - config.lead_s, v)
+                              for pid, (_, v) in plans.items()})
             due_now = [(d, v, pid) for pid, (d, v) in plans.items() if d <= t + 1e-9]
             if not due_now:
                 continue
