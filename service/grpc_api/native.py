@@ -374,10 +374,12 @@ class NativeGrpcServer:
                 and abs(own - last_own) <= _PACE_CHANGE * last_own and now - when < _PACE_EVERY_S):
             return
         self._pace_sent = (per, own, now)
-        us = [min(int(v * 1e6), 2**32 - 1) for v in (per, own, 0, gate.default_deadline_s)]
-        us[2] = min(gate.max_in_flight, 2**32 - 1)
-        us.append(round(gate.headroom * 1000))
-        self._send(_frame(_PACE, _PACE_BODY.pack(*us)))
+        def us(v: float) -> int:
+            return min(int(v * 1e6), 2**32 - 1)
+
+        self._send(_frame(_PACE, _PACE_BODY.pack(
+            us(per), us(own), min(gate.max_in_flight, 2**32 - 1), us(gate.default_deadline_s),
+            round(gate.headroom * 1000))))
 
     def _connected(self, conn: _BackendProtocol) -> None:
         self._conn = conn

@@ -168,24 +168,28 @@ def test_the_front_does_not_outlive_its_serve_process(spawn, native_front):
     until(lambda: not _alive(front), timeout=10)
 
 
-def test_a_required_front_that_cannot_be_had_stops_the_start_with_the_reason(tmp_path,
-                                                                            toy_registry):
-    env = {**os.environ, "KOOPLINE_GRPC_FRONT": "native", "KOOPLINE_MODEL_STORE": str(toy_registry),
-           "KOOPLINE_TOOLS_DIR": str(tmp_path / "no-tools"), "KOOPLINE_API_TOKENS": API_TOKEN}
+def _serve_refused(registry: Path, **env: str) -> str:
+    """`koopline serve` with `env` on top: it must stop at start with status 2; its stderr."""
+    full = {**os.environ, "KOOPLINE_MODEL_STORE": str(registry), "KOOPLINE_API_TOKENS": API_TOKEN,
+            **env}
     r = subprocess.run([sys.executable, "-m", "koopline", "serve", "--http-port", "0",
-                        "--grpc-port", "0"], env=env, capture_output=True, text=True,
+                        "--grpc-port", "0"], env=full, capture_output=True, text=True,
                        timeout=120, cwd=ROOT)
     assert r.returncode == 2, r.stderr[-2000:]
+    return r.stderr
+
+
+def test_a_required_front_that_cannot_be_had_stops_the_start_with_the_reason(tmp_path,
+                                                                            toy_registry):
+    err = _serve_refused(toy_registry, KOOPLINE_GRPC_FRONT="native",
+                         KOOPLINE_TOOLS_DIR=str(tmp_path / "no-tools"))
     assert "KOOPLINE_GRPC_FRONT=native: the compiled gRPC front cannot be had: not built" \
-        in r.stderr, r.stderr[-2000:]
+        in err, err[-2000:]
 
 
 def test_a_bad_grpc_front_setting_is_refused_by_name(tmp_path, toy_registry):
-    env = {**os.environ, "KOOPLINE_GRPC_FRONT": "cpp", "KOOPLINE_MODEL_STORE": str(toy_registry),
-           "KOOPLINE_API_TOKENS": API_TOKEN}
-    r = subprocess.run([sys.executable, "-m", "koopline", "serve"], env=env,
-                       capture_output=True, text=True, timeout=120, cwd=ROOT)
-    assert r.returncode == 2 and "grpc_front" in r.stderr, r.stderr[-2000:]
+    err = _serve_refused(toy_registry, KOOPLINE_GRPC_FRONT="cpp")
+    assert "grpc_front" in err, err[-2000:]
 
 
 def test_a_prebuilt_front_is_used_as_is_without_build_tools(spawn, native_front, tmp_path):
@@ -204,14 +208,10 @@ def test_a_prebuilt_front_is_used_as_is_without_build_tools(spawn, native_front,
 
 def test_a_prebuilt_front_that_is_missing_or_of_another_version_is_refused(
         tmp_path, toy_registry, native_front):
-    env = {**os.environ, "KOOPLINE_GRPC_FRONT": "native", "KOOPLINE_MODEL_STORE": str(toy_registry),
-           "KOOPLINE_GRPC_FRONT_EXE": str(tmp_path / "nothing"), "KOOPLINE_API_TOKENS": API_TOKEN}
-    r = subprocess.run([sys.executable, "-m", "koopline", "serve", "--http-port", "0",
-                        "--grpc-port", "0"], env=env, capture_output=True, text=True,
-                       timeout=120, cwd=ROOT)
-    assert r.returncode == 2, r.stderr[-2000:]
+    err = _serve_refused(toy_registry, KOOPLINE_GRPC_FRONT="native",
+                         KOOPLINE_GRPC_FRONT_EXE=str(tmp_path / "nothing"))
     assert f"KOOPLINE_GRPC_FRONT_EXE={tmp_path / 'nothing'} is not an executable file" \
-        in r.stderr, r.stderr[-2000:]
+        in err, err[-2000:]
     # a front of another frame protocol says so and binds nothing
     r = subprocess.run([str(native_front), "--listen", "127.0.0.1:0", "--backend",
                         str(tmp_path / "sock"), "--max-message", "1000", "--protocol", "1"],
