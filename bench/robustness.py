@@ -36,6 +36,9 @@ is the target's ``oracle``.  It is no strict bound (its steady-state inverse can
 service); the measured one for the envelope is ``saturated``: the products whose tension set
 points sat at the envelope's edge on the side that would have helped (:func:`_saturated`).
 A missed target whose oracle or saturated figure exceeds the limit is ``reachable`` false.
+The same oracle runs once more with the trained-on plant's physics (``controller``
+``oracle_nominal``): not told the variant, as the model was not, it shows what exact
+knowledge of the nominal plant achieves there before any measured quality corrects it.
 
 The echo gateway (run first, so that a run cut short still shows it) posts stage-1 samples
 of a plant trial for ``echo_products`` products and reports every commanded set point back as
@@ -72,6 +75,9 @@ from koopline.simulator.steady_state import nominal_stage_values
 from koopline.simulator.variants import PLANT_VARIANTS
 
 log = logging.getLogger(__name__)
+
+#: the physics oracle that is not told the variant: the trained-on plant's physics
+BLIND_ORACLE = "oracle_nominal"
 
 #: the learning window [s]: products that entered the line before it are scored apart
 LEARNING_S = 3 * ClosedLoopConfig.cycle_s
@@ -161,10 +167,13 @@ def run_benchmark(out_dir: str | Path, *, store: str | Path, shipped: bool = Tru
                                           config=cfg, duration_s=duration_s, variant=variant)
                             results.append(_row(t, vname, "none", False, o))
                         if variant.params(p) is not p:
-                            sup = OracleSupervisor(variant.params(p), bounds=envelope)
-                            o = run_trial(p, sc, sup, seed=TEST_SEED, trial=t - 1, config=cfg,
-                                          duration_s=duration_s, variant=variant)
-                            results.append(_row(t, vname, "oracle", False, o))
+                            # told the variant, and not (the trained-on plant's physics)
+                            for name, physics in (("oracle", variant.params(p)),
+                                                  (BLIND_ORACLE, p)):
+                                sup = OracleSupervisor(physics, bounds=envelope)
+                                o = run_trial(p, sc, sup, seed=TEST_SEED, trial=t - 1,
+                                              config=cfg, duration_s=duration_s, variant=variant)
+                                results.append(_row(t, vname, name, False, o))
                         bounds = {}
                         for fb in (False, True):
                             lid = f"{'fb' if fb else 'nofb'}-{vname}-{t}"
@@ -402,6 +411,7 @@ def _targets(rows: list[dict]) -> list[dict]:
         nominal = by.get(("nominal", t, "sdk", False))
         own = by[(v, t, "sdk", False)]
         oracle = by.get((v, t, "oracle", False))
+        blind = by.get((v, t, BLIND_ORACLE, False))
         for scope, key in (("trial", "max_dev_um"), ("settled", "settled_max_dev_um")):
             dev = row[key]
             if v == "nominal":
@@ -414,12 +424,13 @@ def _targets(rows: list[dict]) -> list[dict]:
                 limits.append(("<= 1.5 x nominal plant without feedback", 1.5 * nominal[key]))
             if own[key] > 15.0:
                 limits.append(("<= 0.5 x own no-feedback", 0.5 * own[key]))
-            out += [_target(row, scope, name, dev, lim, dev <= lim, orc) for name, lim in limits]
+            out += [_target(row, scope, name, dev, lim, dev <= lim, orc,
+                            blind[key] if blind else None) for name, lim in limits]
     return out
 
 
 def _target(row: dict, scope: str, name: str, value: float, limit: float | None,
-            met: bool, oracle: float | None = None) -> dict:
+            met: bool, oracle: float | None = None, blind: float | None = None) -> dict:
     """One target's entry, with what the runs measured of its reach:
 
     - ``lower_bound`` (whole trial): the largest deviation of the products no feedback on
@@ -431,7 +442,10 @@ def _target(row: dict, scope: str, name: str, value: float, limit: float | None,
     - ``saturated``: the largest deviation of the products whose tension set points sat at the
       envelope's edge on the side that would have helped (:func:`_saturated`, in the feedback
       run): no command of these levers inside the envelope does better for them;
-    - ``oracle``: the physics oracle's figure (it knows the variant; same levers and envelope).
+    - ``oracle``: the physics oracle's figure (it knows the variant; same levers and envelope);
+    - ``oracle_nominal``: the same oracle with the trained-on plant's physics, not told the
+      variant (as the model was not), for the record: what exact knowledge of the nominal
+      plant, with no measured quality, achieves on the variant (``oracle_nominal_meets``).
 
     ``reachable`` false only where the target is missed and one of these itself exceeds the
     limit.  The oracle is not a strict bound (its steady-state inverse can lose to the service,
@@ -459,6 +473,9 @@ def _target(row: dict, scope: str, name: str, value: float, limit: float | None,
     if oracle is not None:
         e["oracle"] = oracle
         e["oracle_reachable"] = oracle <= limit
+    if blind is not None:
+        e["oracle_nominal"] = blind
+        e["oracle_nominal_meets"] = blind <= limit
     bound = e["lower_bound"] if e.get("lower_bound_holds") else 0.0
     e["reachable"] = met or (bound <= limit and e["saturated"] <= limit
                              and e.get("oracle_reachable", True))
@@ -472,9 +489,9 @@ def _markdown(doc: dict) -> str:
              f"{doc['scored_on']}.", "",
              *([] if doc["complete"] else ["**Partial**: the run has not finished.", ""]),
              "| variant | trial | none | sdk | sdk + feedback | settled: sdk | settled: sdk + "
-             "feedback | drift (fb) | oracle (variant physics) | settled: oracle | lower bound: "
-             "sdk / sdk + feedback |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "feedback | drift (fb) | oracle (variant physics) | settled: oracle | oracle (nominal "
+             "physics) | settled: oracle (nominal) | lower bound: sdk / sdk + feedback |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     by = {(r["plant_variant"], r["trial"], r["controller"], r["feedback"]): r for r in doc["trials"]}
     for v in doc["variants"]:
         for t in sorted({r["trial"] for r in doc["trials"]}):
@@ -487,12 +504,16 @@ def _markdown(doc: dict) -> str:
             lines.append(f"| {v} | {t} | {f('none', False)} | {f('sdk', False)} | "
                          f"{f('sdk', True)} | {f('sdk', False, 'settled_')} | "
                          f"{f('sdk', True, 'settled_')} | {fbr.get('drift_state', '-')} | "
-                         f"{f('oracle', False)} | {f('oracle', False, 'settled_')} | {lb} |")
+                         f"{f('oracle', False)} | {f('oracle', False, 'settled_')} | "
+                         f"{f(BLIND_ORACLE, False)} | {f(BLIND_ORACLE, False, 'settled_')} | "
+                         f"{lb} |")
     e = doc["envelope"]
     lines += ["", "max / RMS of the larger of l2−l1, l3−l1 [µm]; settled: the products that "
               f"entered the line after the learning window ({doc['learning_s']:g} s); oracle: "
               "the plant's physics with the variant's parameters, tension set points inside "
-              "the same envelope (chambers left to the line), no service; lower bound: max "
+              "the same envelope (chambers left to the line), no service; oracle (nominal "
+              "physics): the same with the trained-on plant's parameters, not told the variant; "
+              "lower bound: max "
               "|l_k − l1| of the products sampled before the first answer planned with a "
               "measured quality reached the plant, in each run (what no feedback on this loop "
               "can change).", "",
@@ -520,6 +541,9 @@ def _markdown(doc: dict) -> str:
         if not t["met"] and t.get("oracle_reachable") is False:
             why += (f"; the physics oracle that knows the variant, with the same levers and "
                     f"envelope, misses it too ({t['oracle']:.1f} um)")
+        if not t["met"] and t.get("oracle_nominal_meets") is False:
+            why += (f"; the same oracle with the trained-on plant's physics (not told the "
+                    f"variant) misses it too ({t['oracle_nominal']:.1f} um)")
         lines.append(f"- {t['plant_variant']} trial {t['trial']} ({t['scope']}): {t['target']}: "
                      f"{t['value']:.2f}{lim} — {'met' if t['met'] else 'MISSED'}{why}")
     return "\n".join(lines) + "\n"

@@ -100,3 +100,33 @@ def test_saturated_products_are_those_the_envelope_edge_could_not_help():
     assert _saturated(o, posted, env) == 30.0  # A's stage 2; its stage 3 is too long
     assert _saturated(o, posted, env, entered_after_s=5.0) == 25.0  # B's stage 3 (and C)
     assert _saturated(o, posted, env, entered_after_s=11.0) == 5.0  # C's stage 2
+
+
+def test_the_oracle_not_told_the_variant_is_recorded_beside_the_target_not_as_its_reach():
+    row = {"plant_variant": "v", "trial": 1, "saturated_max_dev_um": 0.0,
+           "settled_saturated_max_dev_um": 0.0}
+    e = _target(row, "settled", "t", 30.0, 20.0, False, oracle=10.0, blind=45.0)
+    assert e["oracle_nominal"] == 45.0 and e["oracle_nominal_meets"] is False
+    # it knows less than the variant's oracle: it says what the missing knowledge costs, not
+    # that the limit is out of reach
+    assert e["reachable"] is True
+    assert _target(row, "settled", "t", 30.0, 20.0, False, blind=12.0)["oracle_nominal_meets"]
+
+
+def test_the_oracle_not_told_the_variant_misses_what_the_told_one_meets_on_a_thinner_web():
+    """The nominal physics on the thin-web plant: a real difference the benchmark measures
+    (the oracle's set points come from the physics it is given, not from the plant)."""
+    from koopline.simulator.closed_loop import OracleSupervisor, calibrated_test_trials, run_trial
+    from koopline.simulator.params import R2RParams
+    from koopline.simulator.variants import PLANT_VARIANTS
+
+    p = R2RParams()
+    sc = calibrated_test_trials(p, None)[0]
+    v = PLANT_VARIANTS["thin_web"]
+    told = run_trial(p, sc, OracleSupervisor(v.params(p)), seed=0, trial=0,
+                     duration_s=60.0, variant=v)
+    blind = run_trial(p, sc, OracleSupervisor(p), seed=0, trial=0, duration_s=60.0, variant=v)
+
+    def worst(o):
+        return max(max(abs(r["dev2_um"]), abs(r["dev3_um"])) for r in o.products)
+    assert worst(blind) > 2 * worst(told)
