@@ -102,7 +102,11 @@ def test_the_front_refuses_on_arrival_while_the_serve_process_is_busy(spawn, nat
     (SIGSTOP: as busy as it gets), a burst is answered RESOURCE_EXHAUSTED at once, beyond the
     few calls that fit the deadline, each in the gate's words; once the process runs again
     it answers or refuses those few, and counts every refusal the front made."""
-    svc = spawn(KOOPLINE_GRPC_FRONT="native", KOOPLINE_DEFAULT_DEADLINE_MS="5")
+    # the bound on posts in flight is what the front may hand over at most: on a fast host
+    # the pace alone lets ≈ 25 through within a 5 ms deadline (measured)
+    bound = 12
+    svc = spawn(KOOPLINE_GRPC_FRONT="native", KOOPLINE_DEFAULT_DEADLINE_MS="5",
+                KOOPLINE_MAX_IN_FLIGHT=str(bound))
     svc.wait_ready()
     for i in range(20):  # the gate learns its pace (and tells the front)
         assert _call(svc, f"warm-{i}").stage == 1
@@ -144,7 +148,11 @@ def test_refusals_do_not_wait_for_a_serve_process_that_does_not_read(spawn, nati
     should refuse the next calls.  Thousands of calls to a frozen serve process are all
     refused while it stays frozen, but for the few it had admitted; once it runs again the
     reports reach it, every refusal counted."""
-    svc = spawn(KOOPLINE_GRPC_FRONT="native", KOOPLINE_DEFAULT_DEADLINE_MS="5")
+    # the bound on posts in flight is what the front may hand over at most: on a fast host
+    # the pace alone lets ≈ 25 through within a 5 ms deadline (measured)
+    bound = 12
+    svc = spawn(KOOPLINE_GRPC_FRONT="native", KOOPLINE_DEFAULT_DEADLINE_MS="5",
+                KOOPLINE_MAX_IN_FLIGHT=str(bound))
     svc.wait_ready()
     for i in range(20):  # the gate learns its pace (and tells the front)
         assert _call(svc, f"warm-{i}").stage == 1
@@ -160,7 +168,7 @@ def test_refusals_do_not_wait_for_a_serve_process_that_does_not_read(spawn, nati
                     stage=1, product_id=f"flood-{i}", measurements=stage_inputs(1)),
                     metadata=MD, timeout=60))
             t_end = time.monotonic() + 10
-            while time.monotonic() < t_end and sum(not f.done() for f in futs) > 20:
+            while time.monotonic() < t_end and sum(not f.done() for f in futs) > bound:
                 time.sleep(0.05)
             waiting = [i for i, f in enumerate(futs) if not f.done()]
             os.kill(svc.pid, signal.SIGCONT)
@@ -168,7 +176,7 @@ def test_refusals_do_not_wait_for_a_serve_process_that_does_not_read(spawn, nati
                 f.exception()
     finally:
         os.kill(svc.pid, signal.SIGCONT)
-    assert len(waiting) <= 20, f"{len(waiting)} of {n} calls unanswered while frozen"
+    assert len(waiting) <= bound, f"{len(waiting)} of {n} calls unanswered while frozen"
     codes = [f.exception().code() if f.exception() else grpc.StatusCode.OK for f in futs]
     assert set(codes) <= {grpc.StatusCode.OK, grpc.StatusCode.RESOURCE_EXHAUSTED}
     assert all(codes[i] == grpc.StatusCode.RESOURCE_EXHAUSTED
