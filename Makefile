@@ -39,7 +39,7 @@ test: venv services
 	$(VENV)/bin/ruff check .
 	@bash tests/ensure_loadgen.sh $(PY); rc=$$?; \
 	  if [ $$rc -eq 0 ]; then export KLTEST_REQUIRE_LOADGEN=1; elif [ $$rc -ne 3 ]; then exit $$rc; fi; \
-	  echo "$(PY) -m pytest -q"; $(PY) -m pytest -q
+	  echo "$(PY) -m pytest -q --durations=25"; $(PY) -m pytest -q --durations=25
 
 # The repository's own targets keep their datasets in data/ (the default is the user's data
 # directory); `make bench` retrains into the shipped bundles' folder and serves from it.
