@@ -102,11 +102,7 @@ def test_the_front_refuses_on_arrival_while_the_serve_process_is_busy(spawn, nat
     (SIGSTOP: as busy as it gets), a burst is answered RESOURCE_EXHAUSTED at once, beyond the
     few calls that fit the deadline, each in the gate's words; once the process runs again
     it answers or refuses those few, and counts every refusal the front made."""
-    # the bound on posts in flight is what the front may hand over at most: on a fast host
-    # the pace alone lets ≈ 25 through within a 5 ms deadline (measured)
-    bound = 12
-    svc = spawn(KOOPLINE_GRPC_FRONT="native", KOOPLINE_DEFAULT_DEADLINE_MS="5",
-                KOOPLINE_MAX_IN_FLIGHT=str(bound))
+    svc = spawn(KOOPLINE_GRPC_FRONT="native", KOOPLINE_DEFAULT_DEADLINE_MS="5")
     svc.wait_ready()
     for i in range(20):  # the gate learns its pace (and tells the front)
         assert _call(svc, f"warm-{i}").stage == 1
