@@ -72,9 +72,10 @@ def test_memory_store_keeps_complete_products_compactly():
     s = MemoryStateStore(60.0, max_objects=1)
     s.commit(Commit(_state("open", 1), 0, 1, {}))
     s.commit(Commit(_state("done", 1), 0, 1, {}, complete=True))
-    assert isinstance(s._products[("L", "open")][1], ProductState)
-    assert isinstance(s._products[("L", "done")][1], str)
+    assert isinstance(s._objects["L|open"][1], ProductState)
+    assert "L|done" not in s._objects and s._products["L|done"].endswith(_state("done", 1).to_json())
     assert s.load("L", "done")[0] == _state("done", 1)
+    assert s.load("L", "open")[0] is s._objects["L|open"][1]
 
 
 def test_memory_store_keeps_every_product_as_json_by_default():
@@ -83,7 +84,7 @@ def test_memory_store_keeps_every_product_as_json_by_default():
     s = MemoryStateStore(60.0)
     damaged = _state("open", 1).model_copy(update={"latent": [float("nan"), float("inf"), 1.0]})
     s.commit(Commit(damaged, 0, 1, {}))
-    assert isinstance(s._products[("L", "open")][1], str)
+    assert not s._objects and isinstance(s._products["L|open"], str)
     got = s.load("L", "open")[0].latent
     assert math.isnan(got[0]) and got[1:] == [float("inf"), 1.0]
 
@@ -92,13 +93,13 @@ def test_memory_store_keeps_at_most_max_objects_as_objects():
     s = MemoryStateStore(60.0, max_objects=3)
     for i in range(6):
         s.commit(Commit(_state(f"p{i}", 1), 0, 1, {}))
-    kinds = {k[1]: isinstance(v[1], ProductState) for k, v in s._products.items()}
+    kinds = {k.split("|")[1]: k in s._objects for k in s._products}
     assert kinds == {"p0": False, "p1": False, "p2": False, "p3": True, "p4": True, "p5": True}
     assert [s.load("L", f"p{i}")[0] for i in range(6)] == [_state(f"p{i}", 1) for i in range(6)]
-    assert list(s._products) == [("L", f"p{i}") for i in range(6)]  # recency order unchanged
+    assert list(s._products) == [f"L|p{i}" for i in range(6)]  # recency order unchanged
     none = make_store("memory", ttl_s=60.0, max_objects=0)
     none.commit(Commit(_state("p", 1), 0, 1, {}))
-    assert isinstance(none._products[("L", "p")][1], str)
+    assert not none._objects and none._products["L|p"].endswith(_state("p", 1).to_json())
     assert none.load("L", "p")[0] == _state("p", 1)
 
 
@@ -108,8 +109,8 @@ def test_an_evicted_product_frees_its_object_slot():
         s.commit(Commit(_state(f"p{i}", 1), 0, 1, {}))
     assert s.load("L", "p0") == (None, 0)
     # p0's object slot went with it: the slots count live products only
-    assert list(s._objects) == list(s._products) == [("L", "p1"), ("L", "p2")]
-    assert all(isinstance(v[1], ProductState) for v in s._products.values())
+    assert list(s._objects) == list(s._products) == ["L|p1", "L|p2"]
+    assert all(isinstance(v[1], ProductState) for v in s._objects.values())
 
 
 def test_commit_is_compare_and_set(make):
@@ -196,3 +197,29 @@ def test_memory_store_is_bounded_and_evicts_the_oldest():
     assert s.n_products() == 3 and len(evicted) == 2
     assert s.load("L", "p0") == (None, 0) and s.load("L", "p4")[0] is not None
     assert s.idempotent("L", "k0") is None and s.idempotent("L", "k4") is not None
+
+
+def test_a_full_memory_store_leaves_nothing_for_the_collector_to_track():
+    """Every commit of a full store frees an old entry as it makes a new one, so the count
+    that triggers the young generation's collections stays flat; entries that were tuples
+    stayed tracked until a full collection came, which then took 24.7 ms (measured, 10,000
+    products past the bound).  Strings are never tracked."""
+    import gc
+
+    s = MemoryStateStore(60.0, max_products=500)
+    key = IdempotencyRecord(fingerprint="f", response="{}")
+    gc.collect()
+    gc.disable()
+    try:
+        before = len(gc.get_objects())
+        for j in range(3000):
+            st = _state(f"p{j}", 1)
+            assert s.commit(Commit(st, 0, 1, None, idempotency_key=f"k{j}", idempotency=key,
+                                   complete=True))
+            del st
+        grown = len(gc.get_objects()) - before
+    finally:
+        gc.enable()
+    assert s.n_products() == 500 and s.idempotent("L", "k2999") == key
+    assert s.idempotent("L", "k0") is None and s.load("L", "p0") == (None, 0)  # evicted
+    assert grown < 100, f"{grown} objects left tracked by 3000 commits"
