@@ -188,9 +188,9 @@ class MemoryStateStore(StateStore):
     Redis store's keys: ids cannot contain ``|``; the value ``<rev> <expiry> <JSON>``), never
     tuples: the cyclic collector tracks a new tuple until a collection of its generation
     looks at it, and a full store, where every commit frees an old entry as it makes a new
-    one, leaves the allocation count that triggers those collections flat.  Measured: three
-    tuples per commit piled up untracked-by-nobody, 72,905 objects after 10,000 products
-    past the bound, and the full collection that finally came took 24.7 ms.
+    one, leaves the allocation count that triggers those collections flat.  Measured: the
+    store's tuples piled up, still tracked, 72,905 objects 10,000 products past the bound,
+    and the full collection that finally came took 24.7 ms.
     """
 
     def __init__(self, ttl_s: float, max_products: int = DEFAULT_MAX_PRODUCTS,
@@ -199,8 +199,8 @@ class MemoryStateStore(StateStore):
         super().__init__(ttl_s)
         self.max_products = int(max_products)
         self.max_objects = int(max_objects)
-        # the products kept as objects: key -> (revision, state, expiry)
-        self._objects: OrderedDict[str, tuple[int, ProductState, float]] = OrderedDict()
+        # the products kept as objects (their revision and expiry are in _products)
+        self._objects: OrderedDict[str, ProductState] = OrderedDict()
         self._on_evict = on_evict
         self._lock = threading.Lock()
         # insertion order == expiry order, since every write moves the entry to the end;
@@ -214,9 +214,9 @@ class MemoryStateStore(StateStore):
         return f"{line_id}|{name}"
 
     def _purge(self, now: float) -> None:
-        while self._products and _product_expiry(next(iter(self._products.values()))) <= now:
+        while self._products and _product_head(next(iter(self._products.values())))[1] <= now:
             self._drop_oldest_product()
-        while self._idem and float(next(iter(self._idem.values())).split(" ", 1)[0]) <= now:
+        while self._idem and _idem_head(next(iter(self._idem.values())))[0] <= now:
             self._idem.popitem(last=False)
 
     def _drop_oldest_product(self) -> None:
@@ -231,12 +231,10 @@ class MemoryStateStore(StateStore):
             obj = self._objects.get(key) if entry is not None else None
         if entry is None:
             return None, 0
-        rev, expiry, data = _split_product(entry)
+        rev, expiry, at = _product_head(entry)
         if expiry <= time.monotonic():
             return None, 0
-        if obj is not None:
-            return obj[1], rev
-        return ProductState.from_json(data), rev
+        return (obj if obj is not None else ProductState.from_json(entry[at:])), rev
 
     def commit(self, c: Commit) -> bool:
         key = self._key(c.state.line_id, c.state.product_id)
@@ -245,7 +243,7 @@ class MemoryStateStore(StateStore):
         with self._lock:
             self._purge(now)
             entry = self._products.get(key)
-            rev = _split_product(entry)[0] if entry is not None else 0
+            rev = _product_head(entry)[0] if entry is not None else 0
             if rev != c.expected_rev:
                 return False
             if c.complete or self.max_objects <= 0:
@@ -253,12 +251,13 @@ class MemoryStateStore(StateStore):
                 self._objects.pop(key, None)
             else:
                 self._products[key] = f"{rev + 1} {expiry!r}"
-                self._objects[key] = (rev + 1, c.state, expiry)
+                self._objects[key] = c.state
                 self._objects.move_to_end(key)
                 while len(self._objects) > self.max_objects:  # the oldest become JSON
-                    old, (orev, ostate, oexp) = self._objects.popitem(last=False)
-                    if old in self._products:
-                        self._products[old] = f"{orev} {oexp!r} {ostate.to_json()}"
+                    old, state = self._objects.popitem(last=False)
+                    head = self._products.get(old)
+                    if head is not None:
+                        self._products[old] = f"{head} {state.to_json()}"
             self._products.move_to_end(key)
             if c.idempotency_key is not None and c.idempotency is not None:
                 ikey = self._key(c.state.line_id, c.idempotency_key)
@@ -282,10 +281,10 @@ class MemoryStateStore(StateStore):
             entry = self._idem.get(self._key(line_id, key))
         if entry is None:
             return None
-        expiry, data = entry.split(" ", 1)
-        if float(expiry) <= time.monotonic():
+        expiry, at = _idem_head(entry)
+        if expiry <= time.monotonic():
             return None
-        return IdempotencyRecord.from_json(data)
+        return IdempotencyRecord.from_json(entry[at:])
 
     def line_settings(self, line_id: str) -> dict[int, dict[str, float]]:
         with self._lock:
@@ -301,15 +300,21 @@ class MemoryStateStore(StateStore):
         return True
 
 
-def _split_product(entry: str) -> tuple[int, float, str]:
-    """A memory-store product entry "<rev> <expiry> <JSON>" (JSON "" where kept as an
-    object) as (revision, expiry, JSON)."""
-    parts = entry.split(" ", 2)
-    return int(parts[0]), float(parts[1]), parts[2] if len(parts) > 2 else ""
+def _product_head(entry: str) -> tuple[int, float, int]:
+    """A memory-store product entry "<rev> <expiry> <JSON>" (or "<rev> <expiry>" where the
+    product is kept as an object): its revision, its expiry and where its JSON starts (the
+    JSON itself is not copied)."""
+    i = entry.index(" ")
+    j = entry.find(" ", i + 1)
+    j = len(entry) if j < 0 else j
+    return int(entry[:i]), float(entry[i + 1:j]), j + 1
 
 
-def _product_expiry(entry: str) -> float:
-    return float(entry.split(" ", 2)[1])
+def _idem_head(entry: str) -> tuple[float, int]:
+    """A memory-store idempotency entry "<expiry> <JSON>": its expiry and where its JSON
+    starts."""
+    i = entry.index(" ")
+    return float(entry[:i]), i + 1
 
 
 # KEYS: product hash, idempotency key, line-settings hash, products zset, store epoch

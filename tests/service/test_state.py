@@ -72,10 +72,10 @@ def test_memory_store_keeps_complete_products_compactly():
     s = MemoryStateStore(60.0, max_objects=1)
     s.commit(Commit(_state("open", 1), 0, 1, {}))
     s.commit(Commit(_state("done", 1), 0, 1, {}, complete=True))
-    assert isinstance(s._objects["L|open"][1], ProductState)
+    assert isinstance(s._objects["L|open"], ProductState)
     assert "L|done" not in s._objects and s._products["L|done"].endswith(_state("done", 1).to_json())
     assert s.load("L", "done")[0] == _state("done", 1)
-    assert s.load("L", "open")[0] is s._objects["L|open"][1]
+    assert s.load("L", "open")[0] is s._objects["L|open"]
 
 
 def test_memory_store_keeps_every_product_as_json_by_default():
@@ -110,7 +110,7 @@ def test_an_evicted_product_frees_its_object_slot():
     assert s.load("L", "p0") == (None, 0)
     # p0's object slot went with it: the slots count live products only
     assert list(s._objects) == list(s._products) == ["L|p1", "L|p2"]
-    assert all(isinstance(v[1], ProductState) for v in s._objects.values())
+    assert all(isinstance(v, ProductState) for v in s._objects.values())
 
 
 def test_commit_is_compare_and_set(make):
