@@ -38,7 +38,7 @@ from pathlib import Path
 from urllib.parse import urlsplit
 
 import numpy as np
-from koopline.model_store.provenance import host_text, machine_info, timestamp
+from koopline.model_store.provenance import host_text, machine_info, python_speed, timestamp
 from koopline.service.contracts import SchemaResponse
 
 __all__ = ["FLOOR_SERVERS", "LoadtestConfig", "LoadtestReport", "ProtocolResult", "idle_wakeup_probe",
@@ -135,6 +135,7 @@ class LoadtestReport:
     ready_s: float | None = None
     model_version: str | None = None
     idle_wakeup: dict | None = None  # idle_wakeup_probe() before the load
+    speed_before: dict | None = None  # python_speed() before the load
 
     @property
     def total_errors(self) -> int:
@@ -157,7 +158,7 @@ class LoadtestReport:
             "idle_wakeup": self.idle_wakeup,
             "targets": {"rate_rps": 300, "duration_s": 60, "http_p99_ms": 3.0,
                         "grpc_p99_ms": 3.0, "errors": 0, "rss_mb": 300, "ready_s": 10.0},
-            "machine": machine_info(),
+            "machine": machine_info(self.speed_before),
             "timestamp": timestamp(),
         })
         return doc
@@ -669,6 +670,7 @@ def run_floor(cfg: LoadtestConfig) -> dict:
                                                  enumerate(bundle.nominal_inputs, start=1)})
     source = ProductSource(schema_resp, cfg)
     doc: dict = {"idle_wakeup": _run_probe(cfg)}
+    speed_before = python_speed()
     for name in FLOOR_SERVERS:
         cmd = ([str(canned_cxx), cfg.grpc] if name == "cxx" else
                [sys.executable, "-m", "koopline.bench.loadgen.canned", cfg.grpc])
@@ -687,7 +689,7 @@ def run_floor(cfg: LoadtestConfig) -> dict:
         doc[f"{name}_canned"] = {k: s[k] for k in ("rate_rps", "duration_s", "requests", "p50_ms",
                                                    "p99_ms", "max_ms", "errors", "client")}
     doc.update({"target_rate_rps": cfg.rate_rps, "model_version": bundle.version,
-                "machine": machine_info(), "timestamp": timestamp()})
+                "machine": machine_info(speed_before), "timestamp": timestamp()})
     if cfg.out:
         _write_results(cfg.out, doc, _floor_markdown(doc))
     return doc
@@ -844,6 +846,7 @@ def run_loadtest(cfg: LoadtestConfig) -> LoadtestReport:
     generators = {p: _generator(p, cfg.http_client if p == "http" else cfg.grpc_client,
                                 cfg.tools_dir) for p in cfg.protocols}
     wakeup = _run_probe(cfg)  # before anything runs
+    speed_before = python_speed()
     spawned = None
     ready_s = None
     pid = cfg.serve_pid
@@ -886,7 +889,8 @@ def run_loadtest(cfg: LoadtestConfig) -> LoadtestReport:
             results[proto] = res
         rss = _rss_mb(pid) if pid else _rss_from_metrics(cfg.url)
         report = LoadtestReport(results, cfg, rss_mb=rss, ready_s=ready_s,
-                                model_version=schema_resp.model_version, idle_wakeup=wakeup)
+                                model_version=schema_resp.model_version, idle_wakeup=wakeup,
+                                speed_before=speed_before)
     finally:
         if spawned is not None:
             spawned.stop(30.0)

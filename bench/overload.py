@@ -493,7 +493,7 @@ def run_overload(cfg: OverloadConfig) -> dict:
         _spawn,
         _write_results,
     )
-    from koopline.model_store.provenance import machine_info, timestamp
+    from koopline.model_store.provenance import machine_info, python_speed, timestamp
     from koopline.service.contracts import SchemaResponse
 
     for p in cfg.protocols:
@@ -512,6 +512,7 @@ def run_overload(cfg: OverloadConfig) -> dict:
     clients = {proto: client_name(exe) for proto, exe in programs.items()}
     lt = LoadtestConfig(url=cfg.url, grpc=cfg.grpc, token=cfg.token, seed=cfg.seed,
                         line_id=cfg.line_id)
+    speed_before = python_speed()
     spawned = None
     try:
         if cfg.spawn:
@@ -549,7 +550,7 @@ def run_overload(cfg: OverloadConfig) -> dict:
            "targets": TARGETS,
            "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in cfg.__dict__.items()
                       if k not in ("token", "out")},
-           "model_version": schema.model_version, "machine": machine_info(),
+           "model_version": schema.model_version, "machine": machine_info(speed_before),
            "timestamp": timestamp()}
     if cfg.out:
         _write_results(cfg.out, doc, markdown(doc))

@@ -208,8 +208,9 @@ def run_scaling(*, stages=DEFAULT_STAGES, latents=DEFAULT_LATENTS, n: int = 1000
                 throughput: dict | None = None) -> dict:
     """The benchmark document (benchmarks.md "Result files": ``cases``, ``bytes_per_product``;
     with `throughput` (:func:`service_throughput`'s keyword arguments) also ``throughput``)."""
-    from koopline.model_store.provenance import machine_info, timestamp
+    from koopline.model_store.provenance import machine_info, python_speed, timestamp
 
+    speed_before = python_speed()
     cases = []
     for s in stages:
         for lat in latents:
@@ -221,7 +222,7 @@ def run_scaling(*, stages=DEFAULT_STAGES, latents=DEFAULT_LATENTS, n: int = 1000
     return {"cases": cases, **mem, **extra,
             "targets": {"10x160_fast_p99_ms": TARGET_10x160_P99_MS},
             "meets_target": None if target is None else target["p99_ms"] <= TARGET_10x160_P99_MS,
-            "machine": machine_info(), "timestamp": timestamp()}
+            "machine": machine_info(speed_before), "timestamp": timestamp()}
 
 
 def markdown(doc: dict) -> str:

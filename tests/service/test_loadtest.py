@@ -113,6 +113,10 @@ def test_ci_loadtest_zero_errors_and_solves_under_10_ms(toy_registry, solver_cac
     assert doc["grpc"]["client"] == doc["http"]["client"] == "python"
     assert 0 < doc["rss_mb"] < 1000 and 0 < doc["ready_s"] < 60
     assert doc["machine"]["cores"] >= 1 and doc["timestamp"]
+    # the host's Python speed before and after the load, and the report says both
+    m = doc["machine"]
+    assert 0 < m["speed_before"]["loop_ms"] and 0 < m["speed"]["loop_ms"]
+    assert f"{m['speed_before']['loop_ms']:g} ms before the run" in (tmp_path / "service.md").read_text()
     wake = doc["idle_wakeup"]
     assert wake["gap_ms"] == 10.0 and wake["samples"] == 200  # the gap between posts at 100/s
     assert 0 < wake["p50_us"] <= wake["p99_us"]
@@ -280,6 +284,7 @@ def test_overload_benchmark_classifies_every_post(toy_registry, solver_cache, tm
     # warm-up 20, baseline 40, overload 80, after 40 per protocol
     assert refused_server == (0 if outcome == "accepted" else 2 * (20 + 40 + 80 + 40))
     assert doc["machine"]["cores"] >= 1 and doc["timestamp"]
+    assert doc["machine"]["speed_before"]["loop_ms"] > 0 and doc["machine"]["speed"]["loop_ms"] > 0
     md = (tmp_path / "overload.md").read_text()
     assert md.startswith("# Overload")
     name = "the compiled generator" if client == "native" else "the Python asyncio client"
