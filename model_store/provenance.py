@@ -20,7 +20,8 @@ _SPEED_ITERATIONS = 1_000_000
 
 def python_speed(samples: int = _SPEED_SAMPLES, iterations: int = _SPEED_ITERATIONS) -> dict:
     """How fast this host runs plain Python now: the milliseconds a loop of a million integer
-    additions takes (``loop_ms``: the median of `samples`; ``fastest_ms``, ``slowest_ms``).
+    additions takes (``loop_ms``: the median of `samples`; ``fastest_ms``, ``slowest_ms``;
+    scaled to a million where `iterations` is another count).
 
     The hosts these benchmarks run on differ several-fold in speed (on 2026-12-24 the fast
     path's solve p99 in the service benchmark was 7-10x that of the host before), and one host
