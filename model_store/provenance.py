@@ -28,7 +28,9 @@ def python_speed(samples: int = _SPEED_SAMPLES, iterations: int = _SPEED_ITERATI
     changes speed by itself: on 2026-12-24 an AMD EPYC vCPU pair ran this loop in 71-80 ms in
     one process and 140-149 ms in the next, seconds apart, on either vCPU, with nothing else
     running; such drift swamped an A/B of two settings run one after the other.  A latency
-    figure is comparable only beside this.  Takes `samples` x ``loop_ms``."""
+    figure is comparable only beside this.  It times the interpreter alone: the same host
+    also drifted while this figure held steady (the refusals of one overload setting fell
+    from 1985 to 21 over six runs at 70-88 ms).  Takes `samples` x ``loop_ms``."""
     if samples < 1 or iterations < 1:
         raise ValueError(f"python_speed: samples and iterations must be >= 1, got {samples}, "
                          f"{iterations}")
