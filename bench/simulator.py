@@ -47,19 +47,20 @@ def run_benchmark(trials: int = 200, duration_s: float = 100.0, workers: int | N
         devs = load_dataset(Path(tmp) / "test").manifest["max_pitch_deviation_um"]
     peak_kb = max(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
                   resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)
+    machine = machine_info()  # once: it times the host's Python speed
     result = {
         "generate_trials": trials,
         "generate_duration_s": duration_s,
         "generate_s": round(generate_s, 2),
         "generate_rows": rows,
-        "workers": workers or machine_info()["cores"],
+        "workers": workers or machine["cores"],
         "uncontrolled_max_dev_um": [round(d, 2) for d in devs],
         "uncontrolled_targets_um": list(cal.targets_um),
         "disturbance_amplitude_k": [round(a, 3) for a in cal.amplitude_k],
         "calibration": asdict(cal),
         "scenarios_s": round(scenarios_s, 2),
         "peak_rss_mb": round(peak_kb / 1024, 1),
-        "machine": machine_info(),
+        "machine": machine,
         "timestamp": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
     out = Path(out)
