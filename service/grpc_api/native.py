@@ -484,15 +484,19 @@ class NativeGrpcServer:
     def _turn(self) -> None:
         """One queued post per loop iteration, so the loop reads (and refuses) in between.
 
-        After each answer this thread gives up its CPU for a moment
-        (``sched_yield``): past saturation it would otherwise compute post after post for a
-        whole scheduler slice while the front's threads that woke on its core (the one that
-        forwards this answer, those that refuse the next calls) wait behind it.  Measured on
-        a 2-core AMD EPYC host at 1940 calls/s (twice gRPC's saturation there), four
-        alternating pairs of 20 s runs: refusals' p99 3.4-4.7 ms with the yield against
-        4.6-7.6 ms without (the pair's own figure lower every time), 1.6-3.4 % of refusals
-        over 2 ms against 1.9-5.8 %; at 700 calls/s (below saturation) no difference
-        beyond the runs' spread."""
+        After each answer this thread gives up its CPU for a moment (``sched_yield``)
+        while every post in flight in the process is one of its own: past saturation it
+        would otherwise compute post after post for a whole scheduler slice while the front's
+        threads that woke on its core (the one that forwards this answer, those that refuse
+        the next calls) wait behind it.  Measured on a 2-core AMD EPYC host at 1940 calls/s
+        (twice gRPC's saturation there), four alternating pairs of 20 s runs: refusals' p99
+        3.4-4.7 ms with the yield against 4.6-7.6 ms without (the pair's own figure lower
+        every time), 1.6-3.4 % of refusals over 2 ms against 1.9-5.8 %; at 700 calls/s
+        (below saturation) no difference beyond the runs' spread.  Not while HTTP posts are
+        in flight too: ``os.sched_yield`` lets go of the GIL, and under both protocols' load
+        at once (700 + 700 posts/s) a yield after every answer accepted fewer posts in three
+        of four pairs (10.3-17.8 against 12.9-21.6 thousand in 20 s; the host's drift is as
+        wide)."""
         self._scheduled = False
         if not self._queue:
             return
@@ -502,7 +506,8 @@ class NativeGrpcServer:
             self._reply(call, self._compute_or_error(call))
         finally:
             request_id_var.reset(token)
-        os.sched_yield()  # nothing else waiting for this CPU: it returns at once
+        if self.rt.admission.in_flight <= len(self._queue):  # no HTTP post in flight
+            os.sched_yield()  # nothing else waiting for this CPU: it returns at once
         self._received_all()
 
     def _compute(self, call: _Call):
