@@ -110,7 +110,7 @@ class AdmissionGate:
 
     def __init__(self, max_in_flight: int, default_deadline_s: float,
                  metrics: ServiceMetrics, *, concurrent: bool = False,
-                 headroom: float = 0.3) -> None:
+                 headroom: float = 0.6) -> None:
         """`concurrent`: posts run on worker threads and overlap (see the module docstring).
         `headroom`: the share of a post's deadline that admission on arrival keeps free.
         The posts ahead are judged at their mean pace, and they vary (a stage-1 solve takes
@@ -146,13 +146,22 @@ class AdmissionGate:
         return Refused(code, message, reason)
 
     def enter(self, protocol: str, arrival: float | None = None,
-              deadline_s: float | None = None, *, unread_turn: bool = True) -> None:
+              deadline_s: float | None = None, *, front_judged: bool = False) -> None:
         """Count one more post in flight, or raise :class:`Refused`: when the bound is hit,
         or (given its `arrival`, ``time.perf_counter()``) when the posts in flight ahead of
         it would keep it from starting and finishing within `deadline_s` (None: the
-        default) at the recent service time each.  `unread_turn`: the arrival was stamped
-        when this process's loop read the request, after it may have sat unread for a turn
-        (false where a front stamped it as it came in)."""
+        default) at the recent service time each, less the headroom.
+
+        `front_judged`: a front (the compiled gRPC front) stamped the arrival as the call came
+        in and admitted it by this same rule, at this gate's pace, before handing it over.
+        Then no unread turn is counted (the wait in the socket is in the time waited), and
+        only half the headroom is kept: the front and this gate judge from views a socket
+        apart (the front counts the calls it handed over at their arrival; this gate those in
+        flight here once it reads the call, and the time it waited), so a call near the
+        threshold admitted by one would otherwise often be refused by the other, after its
+        wait in the socket instead of at once (measured at twice gRPC's saturation: 7-9 % of
+        refusals, p99 3.2-3.9 ms against the front's 0.6-1.1 ms).  Half the headroom still
+        refuses here, at once, the call whose wait in the socket ate into its margin."""
         with self._lock:
             ahead = self._in_flight
             if ahead >= self.max_in_flight:
@@ -171,8 +180,9 @@ class AdmissionGate:
         deadline = self.default_deadline_s if deadline_s is None else deadline_s
         waited = time.perf_counter() - arrival
         each, own = self.pace()
-        need = waited + ahead * each + own + (each if unread_turn and not self.concurrent else 0.0)
-        if need > deadline * (1.0 - self.headroom):
+        unread = each if not front_judged and not self.concurrent else 0.0
+        need = waited + ahead * each + own + unread
+        if need > deadline * (1.0 - (self.headroom / 2 if front_judged else self.headroom)):
             self.leave(finished=False)
             raise self._refuse(
                 protocol, "queue", "overloaded",

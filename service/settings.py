@@ -135,11 +135,12 @@ class ServiceSettings(RegistrySettings):
         "request names none (HTTP X-Deadline-Ms / Request-Timeout, the gRPC deadline); "
         "default: the latency budget.  A post that cannot start in time is refused at once")
     admission_headroom: float = Field(
-        default=0.3, ge=0.0, le=0.9, description="the share of a post's deadline that "
+        default=0.6, ge=0.0, le=0.9, description="the share of a post's deadline that "
         "admission on arrival keeps free: a post is refused at once when the posts ahead of "
         "it, at their mean pace, and itself would not finish within (1 - headroom) x its "
-        "deadline (the posts ahead vary; one admitted to finish just in time would often be "
-        "refused late or answered late)")
+        "deadline (the posts ahead vary, and a host's slow spell slows all of them: one "
+        "admitted to finish just in time would often be refused late or answered late; 0.6 "
+        "holds through a spell 2.5 times slower than the mean)")
     grpc_max_pending: int = Field(
         default=32, ge=1, description="grpcio's server (grpc_front python) only: gRPC calls "
         "the gRPC core holds before the server picks them up; beyond, the core cancels a call "

@@ -97,7 +97,8 @@ class PostCalls:
         """Authorise, decode and validate the call and pass the admission gate (one more post
         in flight: the caller calls ``rt.admission.leave()`` after :meth:`post`); returns the
         stage, the request and the post's deadline.  `stamped_on_arrival`: `arrival` is when
-        the call came in (the compiled front's stamp), not when this process read it.
+        the call came in (the compiled front's stamp), not when this process read it, and
+        the front admitted it at the gate's pace (``AdmissionGate.enter``'s `front_judged`).
         Raises :class:`ServiceError`."""
         if self.rt.settings.auth != "off":
             check_bearer(md.get("authorization"), self.rt.api_tokens, field="authorization")
@@ -113,7 +114,7 @@ class PostCalls:
         remaining = client_remaining_s
         if remaining is not None:
             remaining = min(remaining, self.rt.admission.default_deadline_s)
-        self.rt.admission.enter("grpc", arrival, remaining, unread_turn=not stamped_on_arrival)
+        self.rt.admission.enter("grpc", arrival, remaining, front_judged=stamped_on_arrival)
         return k, req, remaining
 
     def post(self, md: dict, k: int, req: MeasurementRequest, arrival: float,

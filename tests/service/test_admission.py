@@ -43,10 +43,32 @@ def test_the_headroom_keeps_a_share_of_the_deadline_free_on_arrival():
         gate.enter("http", now, 1.0)
     with pytest.raises(Refused, match="3 posts ahead"):
         gate.enter("http", now, 1.0)
-    gate.enter("grpc", now, 1.0, unread_turn=False)
+    gate.enter("grpc", now, 1.0, front_judged=True)
     assert gate.in_flight == 4
     with pytest.raises(ValueError, match="headroom"):
         AdmissionGate(32, 0.010, ServiceMetrics(process=False), headroom=1.0)
+
+
+def test_a_call_the_front_admitted_is_refused_here_only_past_half_the_headroom():
+    """Headroom 0.6 of a 1 s deadline at 95 ms a post: on arrival here the work ahead must
+    fit 0.4 s, so 3 ahead + itself + its unread turn (0.475 s) is refused.  A call the front
+    already admitted by that rule keeps only half the headroom here (0.7 s): up to 6 ahead +
+    itself (0.665 s) is admitted, 7 ahead (0.76 s) refused, and so is a call whose wait in
+    the socket ate the margin (0.15 s waited + 6 ahead + itself: 0.815 s)."""
+    gate = _gate(0.095, headroom=0.6)
+    now = time.perf_counter()
+    for _ in range(3):
+        gate.enter("grpc", now, 1.0, front_judged=True)
+    with pytest.raises(Refused, match="3 posts ahead"):
+        gate.enter("http", now, 1.0)
+    for _ in range(3):  # 3, 4 and 5 ahead
+        gate.enter("grpc", now, 1.0, front_judged=True)
+    with pytest.raises(Refused, match="6 posts ahead"):
+        gate.enter("grpc", time.perf_counter() - 0.15, 1.0, front_judged=True)
+    gate.enter("grpc", now, 1.0, front_judged=True)  # 6 ahead
+    with pytest.raises(Refused, match="7 posts ahead"):
+        gate.enter("grpc", now, 1.0, front_judged=True)
+    assert gate.in_flight == 7
 
 
 def test_overlapping_posts_are_judged_at_the_process_cpu_pace_not_their_duration():
