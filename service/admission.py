@@ -112,11 +112,16 @@ class AdmissionGate:
                  metrics: ServiceMetrics, *, concurrent: bool = False,
                  headroom: float = 0.6) -> None:
         """`concurrent`: posts run on worker threads and overlap (see the module docstring).
-        `headroom`: the share of a post's deadline that admission on arrival keeps free.
-        The posts ahead are judged at their mean pace, and they vary (a stage-1 solve takes
-        longer than a stage-3 one, a collection or a descheduled vCPU stalls the loop): a
-        post admitted to finish just within its deadline at the mean pace would often be
-        refused late (when its turn comes), or answered late."""
+        `headroom`: the share of the time the posts ahead may take that admission on
+        arrival keeps free for them to run slow: they must fit in ``(1 - headroom)`` of what
+        the deadline leaves after the post's wait and its own time.  The posts ahead are
+        judged at their mean pace, and they vary (a stage-1 solve takes longer than a
+        stage-3 one, a collection or a descheduled vCPU stalls the loop, a host's slow spell
+        slows all of them at once): a post admitted to finish just within its deadline at
+        the mean pace would often be refused late (when its turn comes), or answered late.
+        0.6 admits a queue that may run 2.5 times slower than its mean.  The share is of
+        the queue's time, not of the deadline: where a post is slow (a slow host, a large
+        model) a share of the deadline would refuse even the post behind a single one."""
         if not 0.0 <= headroom < 1.0:
             raise ValueError(f"headroom must be in [0, 1), got {headroom}")
         self.headroom = float(headroom)
@@ -150,18 +155,20 @@ class AdmissionGate:
         """Count one more post in flight, or raise :class:`Refused`: when the bound is hit,
         or (given its `arrival`, ``time.perf_counter()``) when the posts in flight ahead of
         it would keep it from starting and finishing within `deadline_s` (None: the
-        default) at the recent service time each, less the headroom.
+        default): the time it waited, its own time and the posts ahead at the recent pace
+        each, these counted ``1 / (1 - headroom)`` times over (see ``__init__``).
 
         `front_judged`: a front (the compiled gRPC front) stamped the arrival as the call came
         in and admitted it by this same rule, at this gate's pace, before handing it over.
         Then no unread turn is counted (the wait in the socket is in the time waited), and
-        only half the headroom is kept: the front and this gate judge from views a socket
-        apart (the front counts the calls it handed over at their arrival; this gate those in
-        flight here once it reads the call, and the time it waited), so a call near the
-        threshold admitted by one would otherwise often be refused by the other, after its
-        wait in the socket instead of at once (measured at twice gRPC's saturation: 7-9 % of
-        refusals, p99 3.2-3.9 ms against the front's 0.6-1.1 ms).  Half the headroom still
-        refuses here, at once, the call whose wait in the socket ate into its margin."""
+        only half the headroom is kept for the posts ahead: the front and this gate judge
+        from views a socket apart (the front counts the calls it handed over at their
+        arrival; this gate those in flight here once it reads the call, and the time it
+        waited), so a call near the threshold admitted by one would otherwise often be
+        refused by the other, after its wait in the socket instead of at once (measured at
+        twice gRPC's saturation: 7-9 % of refusals, p99 3.2-3.9 ms against the front's
+        0.6-1.1 ms).  Half the headroom still refuses here, at once, the call whose wait in
+        the socket ate into its margin."""
         with self._lock:
             ahead = self._in_flight
             if ahead >= self.max_in_flight:
@@ -180,9 +187,9 @@ class AdmissionGate:
         deadline = self.default_deadline_s if deadline_s is None else deadline_s
         waited = time.perf_counter() - arrival
         each, own = self.pace()
-        unread = each if not front_judged and not self.concurrent else 0.0
-        need = waited + ahead * each + own + unread
-        if need > deadline * (1.0 - (self.headroom / 2 if front_judged else self.headroom)):
+        turns = ahead + (1 if not front_judged and not self.concurrent else 0)
+        headroom = self.headroom / 2 if front_judged else self.headroom
+        if waited + own + turns * each / (1.0 - headroom) > deadline:
             self.leave(finished=False)
             raise self._refuse(
                 protocol, "queue", "overloaded",

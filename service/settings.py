@@ -135,12 +135,13 @@ class ServiceSettings(RegistrySettings):
         "request names none (HTTP X-Deadline-Ms / Request-Timeout, the gRPC deadline); "
         "default: the latency budget.  A post that cannot start in time is refused at once")
     admission_headroom: float = Field(
-        default=0.6, ge=0.0, le=0.9, description="the share of a post's deadline that "
-        "admission on arrival keeps free: a post is refused at once when the posts ahead of "
-        "it, at their mean pace, and itself would not finish within (1 - headroom) x its "
-        "deadline (the posts ahead vary, and a host's slow spell slows all of them: one "
-        "admitted to finish just in time would often be refused late or answered late; 0.6 "
-        "holds through a spell 2.5 times slower than the mean)")
+        default=0.6, ge=0.0, le=0.9, description="the share of the time the posts ahead "
+        "may take that admission on arrival keeps free for them to run slow: a post is "
+        "refused at once when the posts in flight ahead of it, at their mean pace, would not "
+        "fit in (1 - headroom) of what its deadline leaves after its own time and its wait "
+        "(0.6: they may run 2.5 times slower than their mean; the posts ahead vary, and a "
+        "host's slow spell slows all of them: one admitted to finish just in time would "
+        "often be refused late or answered late)")
     grpc_max_pending: int = Field(
         default=32, ge=1, description="grpcio's server (grpc_front python) only: gRPC calls "
         "the gRPC core holds before the server picks them up; beyond, the core cancels a call "

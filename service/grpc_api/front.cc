@@ -38,10 +38,11 @@
 // refuses at once what the admission gate would refuse on arrival (service/admission.py):
 // given the gate's pace (PACE: a post ahead costs per_ahead, this one own, at most
 // max_in_flight in flight), a call with n calls already handed over and not answered is
-// refused with RESOURCE_EXHAUSTED when n >= max_in_flight, or when n x per_ahead + own
-// exceeds its deadline (the client's, capped at the default) less the headroom the gate
-// keeps for the posts ahead that take longer than their mean, with the gate's message and
-// trailing metadata; the serve process hears of each refusal (REFUSED, for its metrics).
+// refused with RESOURCE_EXHAUSTED when n >= max_in_flight, or when n x per_ahead, counted
+// 1 / (1 - headroom) times over (the gate's margin for posts ahead that run slower than
+// their mean), plus own exceeds its deadline (the client's, capped at the default), with
+// the gate's message and trailing metadata; the serve process hears of each refusal
+// (REFUSED, for its metrics).
 // Before the first PACE, and while per_ahead is 0, every call is handed over; the serve
 // process's gate still judges every call it receives.
 
@@ -74,7 +75,7 @@
 
 namespace {
 
-constexpr int kProtocol = 2;  // the frames below; service/grpc_api/native.py PROTOCOL
+constexpr int kProtocol = 3;  // the frames below; service/grpc_api/native.py PROTOCOL
 constexpr uint8_t kCall = 1, kOk = 2, kError = 3, kHealth = 4, kStop = 5, kBound = 6,
                   kPace = 7, kRefused = 8;
 const char* kForwarded[] = {"authorization", "idempotency-key", "x-request-id"};
@@ -351,8 +352,9 @@ class Front final : public koopline::v1::QualityControl::CallbackService {
     }
     int64_t deadline = p.default_deadline_ns;
     if (client_ns > 0 && client_ns < deadline) deadline = client_ns;
-    const int64_t need = static_cast<int64_t>(ahead) * p.per_ahead_ns + p.own_ns;
-    if (need * 1000 <= deadline * (1000 - p.headroom_permille)) return {};
+    // ahead x per_ahead / (1 - headroom) + own <= deadline, in integers (headroom < 1000)
+    const int64_t queue = static_cast<int64_t>(ahead) * p.per_ahead_ns;
+    if (queue * 1000 <= (deadline - p.own_ns) * (1000 - p.headroom_permille)) return {};
     *reason = 0;
     return "refused at once: " + std::to_string(ahead) +
            " posts ahead would keep this one from finishing within its " +

@@ -65,7 +65,7 @@ DEBIAN_PACKAGES = ("libgrpc++-dev protobuf-compiler-grpc libprotobuf-dev protobu
 
 #: the frame protocol's version (front.cc's kProtocol): a front of another version refuses
 #: to start, naming both
-PROTOCOL = 2
+PROTOCOL = 3
 _CALL, _OK, _ERROR, _HEALTH, _STOP, _BOUND, _PACE, _REFUSED = 1, 2, 3, 4, 5, 6, 7, 8
 _CALL_HEAD = struct.Struct("<QqqH")
 _PACE_BODY = struct.Struct("<IIIII")

@@ -32,11 +32,13 @@ def test_a_post_is_refused_on_arrival_when_the_work_ahead_would_miss_its_deadlin
     assert gate.in_flight == 4
 
 
-def test_the_headroom_keeps_a_share_of_the_deadline_free_on_arrival():
-    """Headroom 0.2 of a 1 s deadline: the work ahead must fit 0.8 s.  At 0.18 s a post,
-    2 ahead + itself + its unread turn (0.72 s) fits; 3 ahead (0.9 s) would fit the
-    deadline but not the headroom; a front's stamp (no unread turn: 0.72 s) lets it in.
-    (Seconds, so that another thread holding the interpreter cannot eat the margin.)"""
+def test_the_headroom_lets_the_posts_ahead_run_slower_than_their_mean():
+    """Headroom 0.2: the posts ahead (and the turn a post sat unread) count 1 / 0.8 times.
+    At 0.18 s a post and a 1 s deadline, 2 ahead + the unread turn (3 x 0.225 s) + itself
+    (0.855 s) fits; 3 ahead (1.08 s) would fit at the mean pace (0.9 s) but not with the
+    headroom; a front's stamp (no unread turn, half the headroom: 3 x 0.2 + 0.18 = 0.78 s)
+    lets it in.  (Seconds, so that another thread holding the interpreter cannot eat the
+    margin.)"""
     gate = _gate(0.18, headroom=0.2)
     now = time.perf_counter()
     for _ in range(3):
@@ -49,13 +51,28 @@ def test_the_headroom_keeps_a_share_of_the_deadline_free_on_arrival():
         AdmissionGate(32, 0.010, ServiceMetrics(process=False), headroom=1.0)
 
 
+def test_the_headroom_is_a_share_of_the_queue_not_of_the_deadline():
+    """Where a post is slow against its deadline (0.15 s of 1 s), headroom 0.6 still admits
+    the post behind one: itself + that one and its unread turn at 2.5 times the pace
+    (0.15 + 2 x 0.375 = 0.9 s), where keeping 0.6 of the deadline free would have left
+    0.4 s for 0.45 s of work; the post behind two (1.275 s) is refused."""
+    gate = _gate(0.15, headroom=0.6)
+    now = time.perf_counter()
+    gate.enter("http", now, 1.0)
+    gate.enter("http", now, 1.0)
+    with pytest.raises(Refused, match="2 posts ahead"):
+        gate.enter("http", now, 1.0)
+    assert gate.in_flight == 2
+
+
 def test_a_call_the_front_admitted_is_refused_here_only_past_half_the_headroom():
-    """Headroom 0.6 of a 1 s deadline at 95 ms a post: on arrival here the work ahead must
-    fit 0.4 s, so 3 ahead + itself + its unread turn (0.475 s) is refused.  A call the front
-    already admitted by that rule keeps only half the headroom here (0.7 s): up to 6 ahead +
-    itself (0.665 s) is admitted, 7 ahead (0.76 s) refused, and so is a call whose wait in
-    the socket ate the margin (0.15 s waited + 6 ahead + itself: 0.815 s)."""
-    gate = _gate(0.095, headroom=0.6)
+    """Headroom 0.6 at 0.1 s a post and a 1 s deadline: on arrival here the posts ahead and
+    the unread turn count 2.5 times, so 3 ahead (0.1 + 4 x 0.25 = 1.1 s) is refused.  A
+    call the front already admitted by that rule keeps only half the headroom here (the
+    posts ahead count 1 / 0.7 times): up to 6 ahead is admitted (0.96 s), 7 refused
+    (1.1 s), and so is a call whose wait in the socket ate the margin (0.15 s waited + 6
+    ahead: 1.11 s)."""
+    gate = _gate(0.1, headroom=0.6)
     now = time.perf_counter()
     for _ in range(3):
         gate.enter("grpc", now, 1.0, front_judged=True)
