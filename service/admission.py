@@ -155,8 +155,9 @@ class AdmissionGate:
         """Count one more post in flight, or raise :class:`Refused`: when the bound is hit,
         or (given its `arrival`, ``time.perf_counter()``) when the posts in flight ahead of
         it would keep it from starting and finishing within `deadline_s` (None: the
-        default): the time it waited, its own time and the posts ahead at the recent pace
-        each, these counted ``1 / (1 - headroom)`` times over (see ``__init__``).
+        default): the time it waited, plus its own time, plus the posts ahead at the recent
+        pace each, the posts ahead counted ``1 / (1 - headroom)`` times over (see
+        ``__init__``).
 
         `front_judged`: a front (the compiled gRPC front) stamped the arrival as the call came
         in and admitted it by this same rule, at this gate's pace, before handing it over.
