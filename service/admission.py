@@ -131,6 +131,7 @@ class AdmissionGate:
         self.metrics = metrics
         self._lock = threading.Lock()
         self._in_flight = 0
+        self._front_in_flight = 0  # of those, entered front_judged
         self.service_s = 0.0  # running mean of an admitted post's duration
         # running mean of the time between two posts' ends while others wait: what a post
         # in line really costs (its parsing, answer and the refusals in between included)
@@ -145,6 +146,13 @@ class AdmissionGate:
     @property
     def in_flight(self) -> int:
         return self._in_flight
+
+    @property
+    def in_flight_beside_front(self) -> int:
+        """Posts in flight that the front did not admit (HTTP's, while gRPC goes through
+        the compiled front): the front counts its own calls ahead, not these, and they are
+        ahead of its next call just the same (one order for both: :class:`LoopTurns`)."""
+        return self._in_flight - self._front_in_flight
 
     def _refuse(self, protocol: str, reason: str, code: str, message: str) -> Refused:
         self.metrics.child(self.metrics.refused, protocol, reason).inc()
@@ -177,6 +185,7 @@ class AdmissionGate:
             else:
                 full = False
                 self._in_flight += 1
+                self._front_in_flight += front_judged
                 n = self._in_flight
         if full:
             raise self._refuse(protocol, "in_flight", "overloaded",
@@ -191,7 +200,7 @@ class AdmissionGate:
         turns = ahead + (1 if not front_judged and not self.concurrent else 0)
         headroom = self.headroom / 2 if front_judged else self.headroom
         if waited + own + turns * each / (1.0 - headroom) > deadline:
-            self.leave(finished=False)
+            self.leave(finished=False, front_judged=front_judged)
             raise self._refuse(
                 protocol, "queue", "overloaded",
                 f"refused at once: {ahead} posts ahead would keep this one from finishing "
@@ -214,11 +223,13 @@ class AdmissionGate:
         post (a stall is not the line's pace)."""
         return min(sample, _STALL * self.service_s) if self.service_s > 0 else sample
 
-    def leave(self, *, finished: bool = True) -> None:
-        """One post fewer in flight; `finished`: it was computed (its end paces the line)."""
+    def leave(self, *, finished: bool = True, front_judged: bool = False) -> None:
+        """One post fewer in flight; `finished`: it was computed (its end paces the line);
+        `front_judged`: as it was entered (:meth:`enter`)."""
         now = time.perf_counter()
         with self._lock:
             self._in_flight -= 1
+            self._front_in_flight -= front_judged
             n = self._in_flight
             if finished:
                 if self._last_leave is not None:  # it waited behind the last: the pace
@@ -276,44 +287,95 @@ class AdmissionGate:
 
 
 class LoopTurns:
-    """Posts computed inline on one event loop take turns, at most one per loop iteration,
-    first come first served (see the module docstring).  A finished post keeps the turn
-    until the loop's next iteration, so the loop reads its sockets (stamps arrivals, refuses
-    what must be refused) before the next post is computed.  Not thread-safe: one per loop,
-    used from coroutines on it."""
+    """Posts computed inline take turns, at most one at a time in the process, first come
+    first served across its event loops (uvicorn's for HTTP, the gRPC bridge's: they share
+    one interpreter, and without one order between them the interpreter lock, not the
+    arrival, decided who went next: with both protocols offered 2000 posts/s, HTTP's
+    accepted p50 was 0.8-1.9 ms and gRPC's 6.1-6.8 ms, and gRPC's posts waited past what the
+    gate foresaw).  A finished post hands the turn on in a later iteration of the next
+    post's loop, so every loop reads its sockets (stamps arrivals, refuses what must be
+    refused) before its next post is computed.  Thread-safe; coroutines use
+    :meth:`acquire`, callback code :meth:`request`; both give the turn back with
+    :meth:`release`."""
 
     def __init__(self) -> None:
-        self._waiting: deque[asyncio.Future] = deque()
+        self._lock = threading.Lock()
+        # the waiters, in order: (their loop, the callable that hands them the turn there)
+        self._waiting: deque[tuple[asyncio.AbstractEventLoop, Callable[[], None]]] = deque()
         self._held = False
 
     @property
     def waiting(self) -> int:
         return len(self._waiting)
 
+    def request(self, grant: Callable[[], None]) -> bool:
+        """The turn for a post of the running loop: True when it is free (the caller holds
+        it now); else False, and `grant` is called on this loop when the turn comes (the
+        caller then holds it)."""
+        entry = (asyncio.get_running_loop(), grant)
+        with self._lock:
+            if not self._held:
+                self._held = True
+                return True
+            self._waiting.append(entry)
+            return False
+
+    def withdraw(self, grant: Callable[[], None], n: int) -> None:
+        """Take back up to `n` requests made with `grant` that are still waiting (posts
+        dropped before their turn)."""
+        with self._lock:
+            kept: deque = deque()
+            for e in self._waiting:
+                if n > 0 and e[1] == grant:
+                    n -= 1
+                else:
+                    kept.append(e)
+            self._waiting = kept
+
     async def acquire(self) -> None:
         """Wait for the turn (at once when nobody holds it)."""
-        if not self._held:
-            self._held = True
-            return
         fut = asyncio.get_running_loop().create_future()
-        self._waiting.append(fut)
+
+        def grant() -> None:
+            if fut.cancelled():  # its waiter was cancelled as the turn came: hand it on
+                self.release()
+            else:
+                fut.set_result(None)
+
+        if self.request(grant):
+            return
         try:
             await fut
         except asyncio.CancelledError:
             if fut.done() and not fut.cancelled():  # handed the turn as it was cancelled
                 self.release()
             else:
-                self._waiting.remove(fut)
+                with self._lock:
+                    self._waiting = deque(e for e in self._waiting if e[1] is not grant)
             raise
 
     def release(self) -> None:
-        """Give the turn up: the next waiter gets it in the loop's next iteration."""
-        asyncio.get_running_loop().call_soon(self._hand_on)
+        """Give the turn up: it stays held until this loop's next iteration, then goes to
+        the next waiter (in a later iteration of its own loop)."""
+        try:
+            asyncio.get_running_loop().call_soon(self._hand_on)
+        except RuntimeError:  # not on a loop
+            self._hand_on()
 
     def _hand_on(self) -> None:
-        while self._waiting:
-            fut = self._waiting.popleft()
-            if not fut.done():
-                fut.set_result(None)
+        with self._lock:
+            if not self._waiting:
+                self._held = False
                 return
-        self._held = False
+            loop, grant = self._waiting.popleft()
+        try:
+            here = asyncio.get_running_loop() is loop
+        except RuntimeError:
+            here = False
+        if here:
+            grant()
+            return
+        try:
+            loop.call_soon_threadsafe(grant)
+        except RuntimeError:  # its loop is closed: nobody waits there any more
+            self._hand_on()

@@ -144,7 +144,7 @@ async def run_stage_post(rt: ServiceRuntime, k: int, *, arrival: float,
         if rt.offload:  # the store does blocking network I/O: keep it off the event loop
             out = await run_in_threadpool(run)
         else:  # in-process store: the sub-millisecond CPU work is cheaper than a thread hop
-            turns = rt.http_turns
+            turns = rt.turns
             await turns.acquire()
             try:
                 out = run()

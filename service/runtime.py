@@ -71,8 +71,9 @@ class ServiceRuntime:
         self.admission = AdmissionGate(settings.max_in_flight, settings.deadline_s, self.metrics,
                                        concurrent=self.offload,
                                        headroom=settings.admission_headroom)
-        # inline HTTP posts take turns on uvicorn's event loop (admission.py)
-        self.http_turns = LoopTurns()
+        # inline posts take turns, HTTP's on uvicorn's event loop and gRPC's on the compiled
+        # front's bridge, first come first served across both (admission.py)
+        self.turns = LoopTurns()
         # a remote store's health and product count are read by a background thread:
         # /readyz, /metrics and gRPC health report its last result and never wait on it
         self._store_up = True

@@ -28,8 +28,10 @@
 //                    4 HEALTH u8 serving (0 or 1)
 //                    5 STOP   u32 grace_ms: stop taking calls, finish those in flight, exit
 //                    7 PACE   u32 per_ahead_us, u32 own_us, u32 max_in_flight,
-//                             u32 default_deadline_us, u32 headroom (per mille): the
-//                             admission gate's pace and bounds (below)
+//                             u32 default_deadline_us, u32 headroom (per mille),
+//                             u32 others: the admission gate's pace and bounds, and the
+//                             posts in flight there that this front did not hand over
+//                             (HTTP's), sent whenever that count changes (below)
 //   front -> serve   8 REFUSED u8 reason (0: queue, 1: in_flight), i64 arrival_ns,
 //                             u32 answer_ns (arrival to Finish), u32 ahead
 //
@@ -37,7 +39,8 @@
 // busy computing, and a call it has to refuse waits for it like any other.  So this program
 // refuses at once what the admission gate would refuse on arrival (service/admission.py):
 // given the gate's pace (PACE: a post ahead costs per_ahead, this one own, at most
-// max_in_flight in flight), a call with n calls already handed over and not answered is
+// max_in_flight in flight), a call with n posts ahead (the calls already handed over and
+// not answered, and the others the serve process last reported) is
 // refused with RESOURCE_EXHAUSTED when n >= max_in_flight, or when n x per_ahead, counted
 // 1 / (1 - headroom) times over (the gate's margin for posts ahead that run slower than
 // their mean), plus own exceeds its deadline (the client's, capped at the default), with
@@ -261,6 +264,7 @@ struct Pace {  // the admission gate's, from the last PACE frame
   uint64_t max_in_flight = 0;
   int64_t default_deadline_ns = 0;
   int64_t headroom_permille = 0;
+  uint64_t others = 0;  // posts in flight in the serve process that this front did not hand over
 };
 
 std::string fixed1(double v) {
@@ -320,7 +324,7 @@ class Front final : public koopline::v1::QualityControl::CallbackService {
                                      "the service process is not answering; retry later"));
         return reactor;
       }
-      ahead = pending_.size();
+      ahead = pending_.size() + pace_.others;
       refusal = admission(ahead, deadline == 0 ? 0 : deadline - arrival, &reason);
       if (refusal.empty()) pending_.emplace(id, Pending{ctx, resp, reactor});
     }
@@ -523,6 +527,7 @@ int main(int argc, char** argv) {
         p.max_in_flight = r.get<uint32_t>();
         p.default_deadline_ns = static_cast<int64_t>(r.get<uint32_t>()) * 1000;
         p.headroom_permille = std::min<uint32_t>(r.get<uint32_t>(), 1000);
+        p.others = r.get<uint32_t>();
         if (r.ok) front.set_pace(p);
       } else if (kind == kStop) {  // go on reading: the calls in flight get their answers
         grace_ms = r.get<uint32_t>();

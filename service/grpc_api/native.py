@@ -68,7 +68,7 @@ DEBIAN_PACKAGES = ("libgrpc++-dev protobuf-compiler-grpc libprotobuf-dev protobu
 PROTOCOL = 3
 _CALL, _OK, _ERROR, _HEALTH, _STOP, _BOUND, _PACE, _REFUSED = 1, 2, 3, 4, 5, 6, 7, 8
 _CALL_HEAD = struct.Struct("<QqqH")
-_PACE_BODY = struct.Struct("<IIIII")
+_PACE_BODY = struct.Struct("<IIIIII")
 _REFUSED_BODY = struct.Struct("<BqII")
 _REFUSAL_REASONS = ("queue", "in_flight")
 #: the gate's pace is sent to the front when it moved by this fraction, or after this long
@@ -241,7 +241,6 @@ class _BackendProtocol(asyncio.Protocol):
             frame = bytes(buf[4:4 + n])
             del buf[:4 + n]
             self.owner._frame(frame)
-        self.owner._received_all()
 
     def connection_lost(self, exc) -> None:
         self.owner._lost(self)
@@ -270,9 +269,9 @@ class NativeGrpcServer:
         self._proc: subprocess.Popen | None = None
         self._conn: _BackendProtocol | None = None
         self._bound: asyncio.Future | None = None
-        self._queue: deque[_Call] = deque()
-        self._scheduled = False
-        self._pace_sent: tuple[float, float, float] = (0.0, 0.0, 0.0)  # per, own, when
+        self._queue: deque[_Call] = deque()  # admitted, each with a turn requested
+        # per, own, when, others (see _send_pace)
+        self._pace_sent: tuple[float, float, float, int] = (0.0, 0.0, 0.0, 0)
         self._stopping = False
         self._workers = (futures.ThreadPoolExecutor(runtime.settings.grpc_workers,
                                                     thread_name_prefix="koopline-grpc")
@@ -361,25 +360,29 @@ class NativeGrpcServer:
             await asyncio.wait([self._bound], timeout=0.02)
         self.port = self._bound.result()
         self._send(_frame(_HEALTH, bytes((1 if self.rt.is_ready() else 0,))))
-        self._pace_sent = (0.0, 0.0, 0.0)
+        self._pace_sent = (0.0, 0.0, 0.0, 0)
         self._send_pace()
 
     def _send_pace(self) -> None:
-        """Tell the front the admission gate's pace where it moved (or now and then)."""
+        """Tell the front the admission gate's pace where it moved (or now and then), and
+        how many posts it did not admit are in flight (HTTP's: they are ahead of its next
+        call too; sent with an answer whenever that count changed)."""
         gate = self.rt.admission
         per, own = gate.pace()
-        last_per, last_own, when = self._pace_sent
+        others = max(gate.in_flight_beside_front, 0)
+        last_per, last_own, when, last_others = self._pace_sent
         now = time.monotonic()
         if (abs(per - last_per) <= _PACE_CHANGE * last_per
-                and abs(own - last_own) <= _PACE_CHANGE * last_own and now - when < _PACE_EVERY_S):
+                and abs(own - last_own) <= _PACE_CHANGE * last_own and now - when < _PACE_EVERY_S
+                and others == last_others):
             return
-        self._pace_sent = (per, own, now)
+        self._pace_sent = (per, own, now, others)
         def us(v: float) -> int:
             return min(int(v * 1e6), 2**32 - 1)
 
         self._send(_frame(_PACE, _PACE_BODY.pack(
             us(per), us(own), min(gate.max_in_flight, 2**32 - 1), us(gate.default_deadline_s),
-            round(gate.headroom * 1000))))
+            round(gate.headroom * 1000), min(others, 2**32 - 1))))
 
     def _connected(self, conn: _BackendProtocol) -> None:
         self._conn = conn
@@ -388,9 +391,11 @@ class NativeGrpcServer:
         if conn is not self._conn:
             return
         self._conn = None
+        dropped = len(self._queue)
         while self._queue:  # their answers have nowhere to go: not computed, not stored
             self._queue.popleft()
-            self.rt.admission.leave(finished=False)
+            self.rt.admission.leave(finished=False, front_judged=True)
+        self.rt.turns.withdraw(self._turn, dropped)
         if self._stopping:
             return
         code = self._proc.poll() if self._proc is not None else None
@@ -474,15 +479,14 @@ class NativeGrpcServer:
             fut.add_done_callback(functools.partial(self._computed, call))
             return
         self._queue.append(call)
-
-    def _received_all(self) -> None:
-        """Every call that waited in the socket has been read: compute the next one."""
-        if self._queue and not self._scheduled:
-            self._scheduled = True
+        if self.rt.turns.request(self._turn):  # free: computed once the socket is read
             asyncio.get_running_loop().call_soon(self._turn)
 
     def _turn(self) -> None:
-        """One queued post per loop iteration, so the loop reads (and refuses) in between.
+        """The process's turn has come for the oldest queued post (:class:`LoopTurns`,
+        shared with HTTP's posts, one a loop iteration, so the loop reads and refuses in
+        between): compute it, answer, give the turn on.  A call dropped from the queue
+        (the front went away) leaves its turn to the next.
 
         After each answer this thread gives up its CPU for a moment (``sched_yield``)
         while every post in flight in the process is one of its own: past saturation it
@@ -497,8 +501,8 @@ class NativeGrpcServer:
         at once (700 + 700 posts/s) a yield after every answer accepted fewer posts in three
         of four pairs (10.3-17.8 against 12.9-21.6 thousand in 20 s; the host's drift is as
         wide)."""
-        self._scheduled = False
         if not self._queue:
+            self.rt.turns.release()
             return
         call = self._queue.popleft()
         token = request_id_var.set(new_request_id(call.md.get("x-request-id")))
@@ -506,15 +510,15 @@ class NativeGrpcServer:
             self._reply(call, self._compute_or_error(call))
         finally:
             request_id_var.reset(token)
+            self.rt.turns.release()
         if self.rt.admission.in_flight <= len(self._queue):  # no HTTP post in flight
             os.sched_yield()  # nothing else waiting for this CPU: it returns at once
-        self._received_all()
 
     def _compute(self, call: _Call):
         try:
             return self.calls.post(call.md, call.k, call.req, call.arrival, call.remaining)
         finally:
-            self.rt.admission.leave()
+            self.rt.admission.leave(front_judged=True)
 
     def _compute_or_error(self, call: _Call):
         try:
@@ -551,3 +555,4 @@ class NativeGrpcServer:
                       trailing: tuple[tuple[str, str], ...]) -> None:
         self._send(_error_frame(call.id, code, message, trailing))
         self.calls.observe(code, call.arrival)
+        self._send_pace()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import threading
 import time
 
 import pytest
@@ -221,3 +222,84 @@ def test_a_stall_counts_as_at_most_twice_the_running_mean():
     assert gate.interval_s == pytest.approx(0.05 * 0.020, rel=1e-6)
     gate.run("http", time.perf_counter(), 1.0, lambda: time.sleep(0.1))  # a stalled post
     assert gate.service_s == pytest.approx(0.010 + 0.05 * (0.020 - 0.010), rel=1e-6)
+
+
+def test_posts_of_two_event_loops_take_turns_in_the_order_they_asked():
+    """HTTP's loop and the gRPC bridge's share one order: with the turn held on loop A, a
+    post of loop B (a thread of its own) asks first, then one of A; A's release hands the
+    turn to B's post, on B's thread, and B's release to A's."""
+    turns, events = LoopTurns(), []
+    b_loop = asyncio.new_event_loop()
+    b_thread = threading.Thread(target=b_loop.run_forever, daemon=True)
+    b_thread.start()
+
+    def b_post() -> None:  # callback style, as the gRPC bridge
+        def run() -> None:
+            events.append(("b runs", threading.current_thread() is b_thread))
+            turns.release()
+
+        if turns.request(run):
+            b_loop.call_soon(run)
+
+    async def main() -> None:
+        await turns.acquire()
+        b_loop.call_soon_threadsafe(b_post)
+        while turns.waiting == 0:  # b's request is in
+            await asyncio.sleep(0.001)
+        second = asyncio.ensure_future(turns.acquire())
+        await asyncio.sleep(0.01)
+        assert not second.done() and turns.waiting == 2
+        events.append(("a releases", True))
+        turns.release()
+        await asyncio.wait_for(second, 5)
+        events.append(("a's second runs", True))
+        turns.release()
+
+    try:
+        asyncio.run(main())
+    finally:
+        b_loop.call_soon_threadsafe(b_loop.stop)
+        b_thread.join(5)
+        b_loop.close()
+    assert events == [("a releases", True), ("b runs", True), ("a's second runs", True)], events
+    assert turns.waiting == 0
+
+
+def test_requests_of_dropped_posts_are_taken_back():
+    async def main() -> None:
+        turns, ran = LoopTurns(), []
+
+        def grant() -> None:
+            ran.append("dropped one ran")
+            turns.release()
+
+        await turns.acquire()
+        assert not turns.request(grant) and not turns.request(grant)
+        turns.withdraw(grant, 1)
+        assert turns.waiting == 1
+        turns.release()
+        for _ in range(3):
+            await asyncio.sleep(0)
+        assert ran == ["dropped one ran"] and turns.waiting == 0
+        await asyncio.wait_for(turns.acquire(), 1)  # free again
+        turns.release()
+
+    asyncio.run(main())
+
+
+def test_the_posts_a_front_did_not_admit_are_counted_apart():
+    """The gRPC front counts its own calls ahead; the gate tells it how many others (HTTP's)
+    are in flight, through every path in and out, a refusal on entry included."""
+    gate = _gate(0.001, headroom=0.0)
+    now = time.perf_counter()
+    gate.enter("grpc", now, 1.0, front_judged=True)
+    gate.enter("grpc", now, 1.0, front_judged=True)
+    gate.enter("http", now, 1.0)
+    assert gate.in_flight == 3 and gate.in_flight_beside_front == 1
+    with pytest.raises(Refused):  # 3 ahead of a 2 ms deadline: refused, counted out again
+        gate.enter("grpc", now, 0.002, front_judged=True)
+    assert gate.in_flight == 3 and gate.in_flight_beside_front == 1
+    gate.leave(front_judged=True)
+    assert gate.in_flight_beside_front == 1
+    gate.leave()
+    assert gate.in_flight == 1 and gate.in_flight_beside_front == 0

@@ -8,6 +8,7 @@ from __future__ import annotations
 import os
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -135,6 +136,53 @@ def test_the_front_refuses_on_arrival_while_the_serve_process_is_busy(spawn, nat
     until(lambda: metric(svc, "koopline_refused_total", protocol="grpc") - refused_before
           == refused)
     assert metric(svc, "koopline_posts_in_flight") == 0
+
+
+def test_the_front_counts_the_http_posts_in_flight_ahead_of_its_calls(spawn, native_front):
+    """HTTP's posts share the serve process with gRPC's calls, so the front counts them
+    ahead of its calls too.  Three HTTP posts whose bodies are still coming in are in flight
+    (a post is admitted before its body is read); the serve process tells the front so with
+    its next answer; then, with the serve process frozen, a burst of 5 calls against
+    KOOPLINE_MAX_IN_FLIGHT=4: the front hands over one (1 + 3 in flight) and refuses the
+    other four at once, naming the bound (counting only its own calls it would have handed
+    over four)."""
+    svc = spawn(KOOPLINE_GRPC_FRONT="native", KOOPLINE_MAX_IN_FLIGHT="4",
+                KOOPLINE_HTTP_BODY_TIMEOUT_S="60")
+    svc.wait_ready()
+    for i in range(10):  # the gate learns its pace (and tells the front)
+        assert _call(svc, f"warm-{i}").stage == 1
+    host, port = svc.url.removeprefix("http://").rsplit(":", 1)
+    head = (f"POST /stages/1/measurements HTTP/1.1\r\nHost: {host}\r\n"
+            f"Authorization: Bearer {API_TOKEN}\r\nContent-Type: application/json\r\n"
+            "Content-Length: 400\r\n\r\n{").encode()
+    socks = [socket.create_connection((host, int(port)), timeout=10) for _ in range(3)]
+    try:
+        for s in socks:
+            s.sendall(head)
+        until(lambda: metric(svc, "koopline_posts_in_flight") == 3)
+        assert _call(svc, "after-http").stage == 1  # its answer tells the front of the three
+        os.kill(svc.pid, signal.SIGSTOP)
+        try:
+            with grpc.insecure_channel(svc.grpc) as ch:
+                stub = pb2_grpc.QualityControlStub(ch)
+                futs = [stub.PostMeasurements.future(pb2.MeasurementRequest(
+                    stage=1, product_id=f"mixed-{i}", measurements=stage_inputs(1)),
+                    metadata=MD, timeout=30) for i in range(5)]
+                time.sleep(1.0)
+                early = [f.exception() for f in futs if f.done()]
+                os.kill(svc.pid, signal.SIGCONT)
+                for f in futs:
+                    f.exception()
+        finally:
+            os.kill(svc.pid, signal.SIGCONT)
+    finally:
+        for s in socks:
+            s.close()
+    assert len(early) == 4, [e.details() if e else "OK" for e in early]
+    assert all(e is not None and e.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+               and "4 posts are in flight (KOOPLINE_MAX_IN_FLIGHT)" in e.details()
+               for e in early), [e.details() if e else "OK" for e in early]
+    until(lambda: metric(svc, "koopline_posts_in_flight") == 0)
 
 
 def test_refusals_do_not_wait_for_a_serve_process_that_does_not_read(spawn, native_front):
