@@ -291,7 +291,7 @@ class LoopTurns:
     first served across its event loops (uvicorn's for HTTP, the gRPC bridge's: they share
     one interpreter, and without one order between them the interpreter lock, not the
     arrival, decided who went next: with both protocols offered 2000 posts/s, HTTP's
-    accepted p50 was 0.8-1.9 ms and gRPC's 6.1-6.8 ms, and gRPC's posts waited past what the
+    accepted p50 was 0.8-0.9 ms and gRPC's 6.6-6.7 ms, and gRPC's posts waited past what the
     gate foresaw).  A finished post hands the turn on in a later iteration of the next
     post's loop, so every loop reads its sockets (stamps arrivals, refuses what must be
     refused) before its next post is computed.  Thread-safe; coroutines use
