@@ -350,8 +350,7 @@ class LoopTurns:
             if fut.done() and not fut.cancelled():  # handed the turn as it was cancelled
                 self.release()
             else:
-                with self._lock:
-                    self._waiting = deque(e for e in self._waiting if e[1] is not grant)
+                self.withdraw(grant, 1)
             raise
 
     def release(self) -> None:

@@ -511,7 +511,7 @@ class NativeGrpcServer:
         finally:
             request_id_var.reset(token)
             self.rt.turns.release()
-        if self.rt.admission.in_flight <= len(self._queue):  # no HTTP post in flight
+        if self.rt.admission.in_flight_beside_front == 0:  # no HTTP post in flight
             os.sched_yield()  # nothing else waiting for this CPU: it returns at once
 
     def _compute(self, call: _Call):

@@ -65,6 +65,27 @@ def _call(svc, pid: str, timeout: float = 10):
             metadata=MD, timeout=timeout)
 
 
+def _burst_while_frozen(svc, prefix: str, n: int):
+    """`n` stage-1 calls sent at once while the serve process is frozen (SIGSTOP: as busy as
+    it gets): the errors of those answered within 1 s (the front's own refusals), and every
+    call's future, all answered once the process runs again."""
+    os.kill(svc.pid, signal.SIGSTOP)
+    try:
+        with grpc.insecure_channel(svc.grpc) as ch:
+            stub = pb2_grpc.QualityControlStub(ch)
+            futs = [stub.PostMeasurements.future(pb2.MeasurementRequest(
+                stage=1, product_id=f"{prefix}-{i}", measurements=stage_inputs(1)),
+                metadata=MD, timeout=30) for i in range(n)]
+            time.sleep(1.0)
+            early = [f.exception() for f in futs if f.done()]
+            os.kill(svc.pid, signal.SIGCONT)
+            for f in futs:
+                f.exception()
+    finally:
+        os.kill(svc.pid, signal.SIGCONT)
+    return early, futs
+
+
 def test_a_burst_beyond_what_fits_the_deadline_is_refused_not_cancelled(spawn, native_front):
     """300 calls at once with the real 10 ms deadline: grpcio's server leaves most in the
     core's queue (beyond KOOPLINE_GRPC_MAX_PENDING it cancels them); through the front every
@@ -108,21 +129,7 @@ def test_the_front_refuses_on_arrival_while_the_serve_process_is_busy(spawn, nat
     for i in range(20):  # the gate learns its pace (and tells the front)
         assert _call(svc, f"warm-{i}").stage == 1
     refused_before = metric(svc, "koopline_refused_total", protocol="grpc") or 0
-    os.kill(svc.pid, signal.SIGSTOP)
-    try:
-        with grpc.insecure_channel(svc.grpc) as ch:
-            stub = pb2_grpc.QualityControlStub(ch)
-            futs = [stub.PostMeasurements.future(pb2.MeasurementRequest(
-                stage=1, product_id=f"frozen-{i}", measurements=stage_inputs(1)), metadata=MD,
-                timeout=30) for i in range(60)]
-            time.sleep(1.0)
-            done = [f for f in futs if f.done()]
-            early = [f.exception() for f in done]
-            os.kill(svc.pid, signal.SIGCONT)
-            for f in futs:
-                f.exception()
-    finally:
-        os.kill(svc.pid, signal.SIGCONT)
+    early, futs = _burst_while_frozen(svc, "frozen", 60)
     # a post of the toy model costs well under 1 ms: a few of them fit 5 ms, handed over
     assert len(early) >= 30, len(early)
     assert all(e is not None and e.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
@@ -161,20 +168,7 @@ def test_the_front_counts_the_http_posts_in_flight_ahead_of_its_calls(spawn, nat
             s.sendall(head)
         until(lambda: metric(svc, "koopline_posts_in_flight") == 3)
         assert _call(svc, "after-http").stage == 1  # its answer tells the front of the three
-        os.kill(svc.pid, signal.SIGSTOP)
-        try:
-            with grpc.insecure_channel(svc.grpc) as ch:
-                stub = pb2_grpc.QualityControlStub(ch)
-                futs = [stub.PostMeasurements.future(pb2.MeasurementRequest(
-                    stage=1, product_id=f"mixed-{i}", measurements=stage_inputs(1)),
-                    metadata=MD, timeout=30) for i in range(5)]
-                time.sleep(1.0)
-                early = [f.exception() for f in futs if f.done()]
-                os.kill(svc.pid, signal.SIGCONT)
-                for f in futs:
-                    f.exception()
-        finally:
-            os.kill(svc.pid, signal.SIGCONT)
+        early, _ = _burst_while_frozen(svc, "mixed", 5)
     finally:
         for s in socks:
             s.close()
